@@ -1,0 +1,1 @@
+"""kvd.planning."""
