@@ -1,0 +1,55 @@
+# kvd bench configuration: `kvd bench check --config examples/bench.yaml`.
+# Every key is validated; an unknown key or a value out of range is an error naming the key.
+driver: robot            # robot (serial feeding robot) | console (master-slave console over TCP)
+
+robot:
+  port: /dev/ttyUSB0     # `kvd bench emulate` prints a pty path to use instead
+  baud: 115200
+  reply_timeout_ms: 200  # ACK / STAT / PONG
+  done_margin_ms: 500    # allowed past the motor time T_P / T_R before a missing DONE is an error
+  poll_interval_ms: 50   # STAT heartbeat while a motor runs
+  watchdog_ms: 300       # no reply for this long during a motion: STOP and raise
+  retries: 1             # resends of a garbled / lost reply before STOP and raise
+  motor:                 # T_P = 60000 S / (2 pi rpm d (r + eps)), T_R = 60000 theta / (360 rpm d c)
+    push_rpm: 1000.0
+    rotate_rpm: 1000.0
+    reduction_ratio: 0.02     # d
+    wheel_radius_mm: 8.0      # r
+    wheel_correction_mm: 0.2  # eps: `kvd bench calibrate eps`
+    gear_ratio: 0.5           # c
+
+console:
+  host: 127.0.0.1
+  port: 5555
+  connect_timeout_s: 2.0
+  reply_timeout_s: 2.0
+  move_timeout_s: 30.0
+  reconnect_attempts: 5
+  backoff_initial_s: 0.1
+  backoff_max_s: 5.0
+
+camera:
+  kind: opencv           # opencv (live) | replay (folder of frames or a video) | none
+  device: 0              # OpenCV index or URL / GStreamer pipeline
+  path: null             # replay: folder or video file
+  loop: false
+  width_px: 2448
+  height_px: 2048
+  exposure: null         # backend-specific units; null leaves the driver's setting
+  gain: null
+  frame_timeout_s: 1.0
+  record_dir: null       # save every captured frame as PNG (replay it later with kind: replay)
+
+limits:                  # the paper's S, R and movement range [-d_b, d_f]
+  max_translation_mm: 20.0
+  max_rotation_deg: 90.0
+  forward_range_mm: 400.0
+  backward_range_mm: 20.0
+
+calibration:             # `kvd bench calibrate scale`
+  mm_per_px: 0.1
+  origin_mm: [0.0, 0.0]
+  width_px: 2448
+  height_px: 2048
+
+log_path: null           # JSONL file of every command and reply

@@ -1,0 +1,207 @@
+"""``kvd bench``: run the bench emulators, check a bench, calibrate eps and mm per px."""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add ``emulate``, ``check`` and ``calibrate`` to the ``kvd bench`` group."""
+    emulate = subparsers.add_parser(
+        "emulate", help="run the robot (pty) and console (TCP) emulators"
+    )
+    emulate.add_argument("--time-scale", type=float, default=1.0, help="wall time per motor time")
+    emulate.add_argument(
+        "--sim", action="store_true", help="back the emulators with kvd.sim.SimPlatform"
+    )
+    emulate.add_argument(
+        "--write-config", type=Path, help="write a bench.yaml pointing at the emulators"
+    )
+    emulate.add_argument(
+        "--duration-s", type=float, default=None, help="stop after this long (default: Ctrl-C)"
+    )
+    emulate.set_defaults(func=_emulate)
+
+    check = subparsers.add_parser("check", help="connect, query status, make a small move, report")
+    check.add_argument("--config", type=Path, required=True)
+    check.add_argument(
+        "--move-mm", type=float, default=1.0, help="size of the test push (and pull back)"
+    )
+    check.add_argument(
+        "--turn-deg", type=float, default=10.0, help="size of the test turn (and back)"
+    )
+    check.set_defaults(func=_check)
+
+    calibrate = subparsers.add_parser(
+        "calibrate", help="measure eps (push-pull) or mm per px (camera)"
+    )
+    calibrate.add_argument("what", choices=("eps", "scale"))
+    calibrate.add_argument("--config", type=Path, required=True)
+    calibrate.add_argument(
+        "--command-mm", type=float, default=10.0, help="eps: distance to command"
+    )
+    calibrate.add_argument(
+        "--measured-mm", type=float, help="eps: measured distance (else prompted)"
+    )
+    calibrate.add_argument("--image", type=Path, help="scale: image file (else one camera frame)")
+    calibrate.add_argument("--points", type=str, help="scale: 'u0,v0,u1,v1' of two marks in px")
+    calibrate.add_argument("--known-mm", type=float, help="scale: distance between the two marks")
+    calibrate.add_argument("--checkerboard", type=str, help="scale: inner corners 'COLSxROWS'")
+    calibrate.add_argument("--square-mm", type=float, help="scale: checkerboard square size")
+    calibrate.add_argument("--circle-mm", type=float, help="scale: diameter of a disc marker")
+    calibrate.add_argument(
+        "--write", action="store_true", help="save the result into the config file"
+    )
+    calibrate.set_defaults(func=_calibrate)
+
+
+def _emulate(args: argparse.Namespace) -> int:
+    from kvd.hardware.camera import BenchCameraConfig
+    from kvd.hardware.config import BenchConfig, CalibrationConfig, save_bench_config
+    from kvd.hardware.console import ConsoleConfig
+    from kvd.hardware.emulators import ConsoleEmulator, KinematicWire, RobotEmulator, SimWire
+    from kvd.hardware.robot import RobotConfig
+
+    robot_wire = SimWire.default() if args.sim else KinematicWire()
+    console_wire = SimWire.default() if args.sim else KinematicWire()
+    with (
+        RobotEmulator(robot_wire, time_scale=args.time_scale) as robot,
+        ConsoleEmulator(console_wire, time_scale=args.time_scale) as console,
+    ):
+        print(f"robot tty: {robot.port}")
+        print(f"console tcp: {console.host}:{console.port}")
+        if args.write_config:
+            cal = robot_wire.calibration
+            config = BenchConfig(
+                robot=RobotConfig(port=robot.port),
+                camera=BenchCameraConfig(kind="none"),
+                console=ConsoleConfig(host=console.host, port=console.port),
+                calibration=CalibrationConfig(
+                    cal.mm_per_px, cal.origin_mm, cal.width_px, cal.height_px
+                ),
+            )
+            print(f"wrote {save_bench_config(config, args.write_config)}")
+        print("emulating; Ctrl-C to stop", flush=True)
+        end = None if args.duration_s is None else time.monotonic() + args.duration_s
+        try:
+            while end is None or time.monotonic() < end:
+                time.sleep(0.1)
+        except KeyboardInterrupt:
+            pass
+    print("emulators stopped")
+    return 0
+
+
+def _check(args: argparse.Namespace) -> int:
+    from kvd.hardware.config import load_bench_config
+    from kvd.hardware.errors import HardwareError
+    from kvd.hardware.platform import BenchPlatform
+
+    config = load_bench_config(args.config)
+    where = (
+        config.robot.port
+        if config.driver == "robot"
+        else f"{config.console.host}:{config.console.port}"
+    )
+    print(f"driver: {config.driver} at {where}")
+    try:
+        with BenchPlatform(config) as bench:
+            status = bench.driver.status()
+            print(
+                f"status: {status.state}, position {status.position_mm:.3f} mm, "
+                f"rotation {status.rotation_deg:.3f} deg, fault {status.fault_code}"
+            )
+            for t_mm, r_deg in ((args.move_mm, args.turn_deg), (-args.move_mm, -args.turn_deg)):
+                t0 = time.monotonic()
+                report = bench.move(t_mm, r_deg)
+                print(
+                    f"move {t_mm:+.3f} mm {r_deg:+.3f} deg: executed {report.translation_mm:+.3f} mm "
+                    f"{report.rotation_deg:+.3f} deg, T_P {report.push_time_ms:.1f} ms, "
+                    f"T_R {report.rotate_time_ms:.1f} ms, wall {1000 * (time.monotonic() - t0):.0f} ms"
+                    + (f", {report.message}" if report.message else "")
+                )
+            if bench.frame_source is not None:
+                frame = bench.capture()
+                print(
+                    f"camera: frame {frame.shape[1]}x{frame.shape[0]} px, mean {frame.mean():.1f}"
+                )
+            else:
+                print("camera: none configured")
+    except HardwareError as exc:
+        print(f"check failed: {type(exc).__name__}: {exc}")
+        return 1
+    print("check ok")
+    return 0
+
+
+def _calibrate(args: argparse.Namespace) -> int:
+    import dataclasses
+
+    from kvd.hardware.config import load_bench_config, save_bench_config
+
+    config = load_bench_config(args.config)
+    if args.what == "eps":
+        from kvd.hardware.robot import SerialRobot
+
+        if config.driver != "robot":
+            print("eps calibration needs driver: robot")
+            return 2
+
+        def measure(report) -> float:
+            if args.measured_mm is not None:
+                return args.measured_mm
+            return float(
+                input(f"commanded {report.translation_mm:.3f} mm; measured distance in mm: ")
+            )
+
+        with SerialRobot(config.robot, config.limits) as robot:
+            eps = robot.calibrate_wheel_correction(args.command_mm, measure)
+        old = config.robot.motor.wheel_correction_mm
+        print(f"wheel_correction_mm: {eps:.4f} (was {old:.4f})")
+        motor = dataclasses.replace(config.robot.motor, wheel_correction_mm=eps)
+        config = dataclasses.replace(config, robot=dataclasses.replace(config.robot, motor=motor))
+    else:
+        mm_per_px = _measure_scale(args, config)
+        if mm_per_px is None:
+            return 2
+        print(f"mm_per_px: {mm_per_px:.6f} (was {config.calibration.mm_per_px:.6f})")
+        config = dataclasses.replace(
+            config, calibration=dataclasses.replace(config.calibration, mm_per_px=mm_per_px)
+        )
+    if args.write:
+        print(f"wrote {save_bench_config(config, args.config)}")
+    return 0
+
+
+def _measure_scale(args: argparse.Namespace, config) -> float | None:
+    import cv2
+
+    from kvd.hardware import camera
+
+    if args.image is not None:
+        image = cv2.imread(str(args.image), cv2.IMREAD_UNCHANGED)
+        if image is None:
+            print(f"cannot read image {args.image}")
+            return None
+        image = camera.to_mono8(image)
+    else:
+        source = camera.open_frame_source(config.camera)
+        if source is None:
+            print("no --image and no camera configured")
+            return None
+        with source:
+            image = source.read()
+    if args.points and args.known_mm:
+        u0, v0, u1, v1 = (float(v) for v in args.points.split(","))
+        return camera.mm_per_px_from_points((u0, v0), (u1, v1), args.known_mm)
+    if args.checkerboard and args.square_mm:
+        cols, rows = (int(v) for v in args.checkerboard.lower().split("x"))
+        mm_per_px, spread = camera.mm_per_px_from_checkerboard(image, (cols, rows), args.square_mm)
+        print(f"checkerboard corner spacing spread: {100 * spread:.2f} %")
+        return mm_per_px
+    if args.circle_mm:
+        return camera.mm_per_px_from_circle(image, args.circle_mm)
+    print("scale needs --points with --known-mm, --checkerboard with --square-mm, or --circle-mm")
+    return None

@@ -1,0 +1,178 @@
+"""The validated bench configuration file (``bench.yaml``): robot, console, camera, limits, calibration."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from kvd.hardware.camera import BenchCameraConfig
+from kvd.hardware.console import ConsoleConfig
+from kvd.hardware.robot import RobotConfig
+from kvd.platform import Calibration
+from kvd.robot import ActionLimits, MotorConfig
+
+DRIVERS = ("robot", "console")
+
+
+@dataclass(frozen=True)
+class CalibrationConfig:
+    """Camera calibration of the bench (``kvd bench calibrate scale`` measures mm_per_px).
+
+    Attributes:
+        mm_per_px: Size of one pixel on the phantom plane.
+        origin_mm: Plane coordinates (x, y) of the top-left image corner.
+        width_px: Frame width the calibration belongs to.
+        height_px: Frame height.
+    """
+
+    mm_per_px: float = 0.1
+    origin_mm: tuple[float, float] = (0.0, 0.0)
+    width_px: int = 2448
+    height_px: int = 2048
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.mm_per_px) and self.mm_per_px > 0):
+            raise ValueError(f"CalibrationConfig.mm_per_px must be > 0, got {self.mm_per_px!r}")
+        if len(self.origin_mm) != 2 or not all(math.isfinite(v) for v in self.origin_mm):
+            raise ValueError(
+                f"CalibrationConfig.origin_mm must be two finite numbers, got {self.origin_mm!r}"
+            )
+        for name in ("width_px", "height_px"):
+            if not 1 <= getattr(self, name) <= 100_000:
+                raise ValueError(
+                    f"CalibrationConfig.{name} must be in [1, 100000], got {getattr(self, name)}"
+                )
+
+    def to_calibration(self) -> Calibration:
+        """As the Platform's :class:`kvd.platform.Calibration`."""
+        return Calibration(
+            self.mm_per_px,
+            (float(self.origin_mm[0]), float(self.origin_mm[1])),
+            self.width_px,
+            self.height_px,
+        )
+
+
+@dataclass(frozen=True)
+class BenchConfig:
+    """Everything :class:`kvd.hardware.platform.BenchPlatform` needs.
+
+    Attributes:
+        driver: ``"robot"`` (serial feeding robot) or ``"console"`` (master-slave console over TCP).
+        robot: Serial link and motor parameters.
+        console: Console address and timeouts.
+        camera: Frame source.
+        limits: S, R, d_f, d_b.
+        calibration: mm per px and image frame.
+        log_path: JSONL file of every command and reply (None: logging module only).
+    """
+
+    driver: str = "robot"
+    robot: RobotConfig = field(default_factory=RobotConfig)
+    console: ConsoleConfig = field(default_factory=ConsoleConfig)
+    camera: BenchCameraConfig = field(default_factory=BenchCameraConfig)
+    limits: ActionLimits = field(default_factory=ActionLimits)
+    calibration: CalibrationConfig = field(default_factory=CalibrationConfig)
+    log_path: str | None = None
+
+    def __post_init__(self) -> None:
+        if self.driver not in DRIVERS:
+            raise ValueError(f"BenchConfig.driver must be one of {DRIVERS}, got {self.driver!r}")
+
+
+# Nested sections: (dotted key) -> dataclass.
+_SECTIONS: dict[str, type] = {
+    "": BenchConfig,
+    "robot": RobotConfig,
+    "robot.motor": MotorConfig,
+    "console": ConsoleConfig,
+    "camera": BenchCameraConfig,
+    "limits": ActionLimits,
+    "calibration": CalibrationConfig,
+}
+
+
+def _coerce(where: str, type_text: str, value: Any) -> Any:
+    if value is None or isinstance(value, bool):
+        return value
+    if "tuple" in type_text and isinstance(value, list):
+        return tuple(float(v) if isinstance(v, int) else v for v in value)
+    if type_text.startswith("float") and isinstance(value, int):  # YAML writes 1000.0 as 1000
+        return float(value)
+    base = type_text.replace(" | None", "")
+    numeric = base in ("float", "int")
+    if numeric and not isinstance(value, (int, float)):
+        raise ValueError(f"{where} must be a number, got {value!r}")
+    if base == "int" and isinstance(value, float):
+        if not value.is_integer():
+            raise ValueError(f"{where} must be an integer, got {value!r}")
+        return int(value)
+    return value
+
+
+def _build(prefix: str, data: Any) -> Any:
+    cls = _SECTIONS[prefix]
+    name = prefix or "bench config"
+    if not isinstance(data, dict):
+        raise ValueError(f"{name} must be a mapping, got {type(data).__name__}")
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - set(fields))
+    if unknown:
+        raise ValueError(f"unknown key(s) {unknown} in {name}; allowed: {sorted(fields)}")
+    kwargs = {}
+    for key, value in data.items():
+        dotted = f"{prefix}.{key}" if prefix else key
+        if dotted in _SECTIONS:
+            kwargs[key] = _build(dotted, value if value is not None else {})
+        else:
+            kwargs[key] = _coerce(dotted, str(fields[key].type), value)
+    return cls(**kwargs)
+
+
+def bench_config_from_dict(data: dict[str, Any]) -> BenchConfig:
+    """Build and validate a :class:`BenchConfig`; unknown keys are errors that name the key."""
+    return _build("", data or {})
+
+
+def bench_config_to_dict(config: BenchConfig) -> dict[str, Any]:
+    """Plain dict (lists for tuples) suitable for YAML."""
+
+    def plain(value: Any) -> Any:
+        if dataclasses.is_dataclass(value) and not isinstance(value, type):
+            return {f.name: plain(getattr(value, f.name)) for f in dataclasses.fields(value)}
+        if isinstance(value, tuple):
+            return [plain(v) for v in value]
+        return value
+
+    return plain(config)
+
+
+def load_bench_config(path: str | Path) -> BenchConfig:
+    """Read and validate ``bench.yaml``.
+
+    Raises:
+        FileNotFoundError: No such file.
+        ValueError: Invalid content (the message names the key and the allowed range).
+    """
+    import yaml
+
+    path = Path(path)
+    with path.open(encoding="utf-8") as handle:
+        data = yaml.safe_load(handle)
+    try:
+        return bench_config_from_dict(data or {})
+    except ValueError as exc:
+        raise ValueError(f"{path}: {exc}") from exc
+
+
+def save_bench_config(config: BenchConfig, path: str | Path) -> Path:
+    """Write a config as YAML (comments of a hand-written file are not kept)."""
+    import yaml
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(yaml.safe_dump(bench_config_to_dict(config), sort_keys=False), encoding="utf-8")
+    return path

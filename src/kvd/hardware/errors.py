@@ -1,0 +1,55 @@
+"""Typed errors of the bench drivers: every failure a caller can handle has its own class."""
+
+from __future__ import annotations
+
+
+class HardwareError(RuntimeError):
+    """Base class of every bench-driver error."""
+
+
+class PortNotFoundError(HardwareError):
+    """The serial port (or TCP endpoint) does not exist or cannot be opened."""
+
+
+class ReplyTimeoutError(HardwareError):
+    """No (valid) reply arrived within the allowed time; the motors have been stopped."""
+
+
+class ChecksumError(HardwareError):
+    """A received frame failed its checksum or could not be parsed."""
+
+
+class RobotFaultError(HardwareError):
+    """The robot or console reported a fault; the motors have been stopped.
+
+    Attributes:
+        code: Fault code reported by the device (see docs/bench_protocol.md).
+    """
+
+    def __init__(self, message: str, code: int = 0) -> None:
+        super().__init__(message)
+        self.code = code
+
+
+class SafetyLimitError(HardwareError, ValueError):
+    """A command was refused before anything moved.
+
+    Also a ``ValueError``, like the sim platform's per-step limit error, so callers that
+    catch ``ValueError`` handle both platforms alike.
+
+    Attributes:
+        kind: ``"step"`` (per-step limit S or R exceeded) or ``"range"`` (the accumulated
+            translation would leave [-d_b, d_f]).
+    """
+
+    def __init__(self, message: str, kind: str) -> None:
+        super().__init__(message)
+        self.kind = kind
+
+
+class FrameTimeoutError(HardwareError):
+    """The camera delivered no frame within the frame timeout."""
+
+
+class EndOfReplayError(HardwareError):
+    """A replay frame source ran out of frames (and does not loop)."""
