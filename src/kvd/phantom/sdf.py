@@ -98,7 +98,9 @@ class SDFGrid:
         self.values = np.ascontiguousarray(self.values, dtype=np.float32)
         self.origin_mm = np.asarray(self.origin_mm, dtype=np.float64).reshape(3)
         if self.values.ndim != 3 or min(self.values.shape) < 2:
-            raise ValueError(f"SDFGrid.values must be 3D with >= 2 voxels per axis, got {self.values.shape}")
+            raise ValueError(
+                f"SDFGrid.values must be 3D with >= 2 voxels per axis, got {self.values.shape}"
+            )
         if not self.spacing_mm > 0:
             raise ValueError(f"SDFGrid.spacing_mm must be > 0, got {self.spacing_mm}")
 
