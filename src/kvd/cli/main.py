@@ -21,6 +21,7 @@ _COMMAND_MODULES: list[tuple[str, str | None, str]] = [
     ("kvd.cli.perception_tip", "perception", "vessel segmentation and tip detection"),
     ("kvd.cli.knowledge", None, ""),
     ("kvd.cli.bench", "bench", "real bench: robot, camera, console, emulators"),
+    ("kvd.cli.train", None, ""),
 ]
 
 

@@ -1,0 +1,82 @@
+"""Scripted ground-truth controller: reaches the branches, and needs rotation to do so."""
+
+import numpy as np
+import pytest
+
+from kvd.sim import CameraConfig, SimPlatform, StartJitterConfig
+from kvd.sim.camera import fit_calibration
+from kvd.sim.scripted import (
+    ScriptedConfig,
+    drive_to_target,
+    target_path_mm,
+    tolerance_mm,
+    vessel_at,
+)
+
+SMALL = CameraConfig(width_px=612, height_px=512)
+TARGETS = ("LSA", "LCA", "BCA")
+
+
+@pytest.fixture(scope="module")
+def plat():
+    from kvd.phantom import Phantom
+
+    return SimPlatform(phantom=Phantom.default(), camera=SMALL)
+
+
+def test_tolerance_is_the_papers_delta_at_full_resolution(plat):
+    full = fit_calibration(plat.phantom, CameraConfig())
+    assert tolerance_mm(plat.calibration, ScriptedConfig()) == pytest.approx(40.0 * full.mm_per_px)
+
+
+def test_target_path_runs_from_the_aorta_to_the_target(plat):
+    for target in TARGETS:
+        path, radius = target_path_mm(plat.phantom, target)
+        np.testing.assert_allclose(path[-1], plat.phantom.targets_mm[target], atol=1e-6)
+        assert (radius > 0.5).all() and len(path) == len(radius)
+        assert np.linalg.norm(path[0] - plat.phantom.start_position_mm) < 20.0
+
+
+@pytest.mark.parametrize("target", TARGETS)
+def test_reaches_each_branch_on_the_default_phantom(plat, target):
+    plat.reset(seed=0)
+    res = drive_to_target(plat, target)
+    assert res.success, f"{target}: {res.final_distance_mm:.1f} mm after {res.steps} moves"
+    assert res.final_distance_mm <= res.tolerance_mm
+    tip = res.tip_mm[-1]
+    assert np.linalg.norm(tip[:2] - plat.phantom.targets_mm[target][:2]) <= res.tolerance_mm
+    assert len(res.tip_px) == res.steps + 1 and len(res.reports) == res.steps
+    assert not any(r.refused for r in res.reports)
+
+
+def test_branch_entered_by_pushing_depends_on_tip_orientation():
+    from kvd.phantom import Phantom
+
+    p = SimPlatform(phantom=Phantom.default(), camera=SMALL, jitter=StartJitterConfig(0.0, 0.0))
+    final = {}
+    for rotation_deg in (0.0, 90.0, 180.0, 270.0):
+        p.reset(seed=0, rotation_deg=rotation_deg)
+        for _ in range(24):
+            assert p.move(8.0, 0.0).rotation_deg == 0.0
+        final[rotation_deg] = vessel_at(p.phantom, p.ground_truth().tip_mm)
+    assert len(set(final.values())) >= 2, final
+
+
+def test_push_pull_only_controller_never_rotates(plat):
+    plat.reset(seed=0)
+    res = drive_to_target(plat, "LCA", ScriptedConfig(rotate=False, max_steps=60))
+    assert res.steps > 0 and all(r.rotation_deg == 0.0 for r in res.reports)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("target", TARGETS)
+def test_reaches_each_branch_on_most_random_phantoms(target):
+    from kvd.phantom import Phantom
+
+    reached = []
+    for seed in range(10):
+        p = SimPlatform(phantom=Phantom.random(seed), camera=SMALL)
+        p.reset(seed=1)
+        if drive_to_target(p, target).success:
+            reached.append(seed)
+    assert len(reached) >= 8, f"{target} reached on random phantoms {reached} only"
