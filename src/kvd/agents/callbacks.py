@@ -1,0 +1,97 @@
+"""Training callbacks: a tqdm progress bar with steps/s, episodes and the recent success rate."""
+
+from __future__ import annotations
+
+import time
+from collections import deque
+from pathlib import Path
+
+from stable_baselines3.common.callbacks import BaseCallback
+
+
+class ProgressCallback(BaseCallback):
+    """tqdm bar over the run's total steps showing steps/s, episodes and recent success rate.
+
+    Args:
+        total_steps: The step count the run ends at (a resumed run starts part-way).
+        window: Episodes in the recent success rate.
+        disable: Turn the bar off (tests).
+    """
+
+    def __init__(self, total_steps: int, window: int = 20, disable: bool = False) -> None:
+        super().__init__()
+        self.total_steps = int(total_steps)
+        self.successes: deque[bool] = deque(maxlen=window)
+        self.episodes = 0
+        self.disable = disable
+        self._bar = None
+
+    def _on_training_start(self) -> None:
+        from tqdm import tqdm
+
+        self._bar = tqdm(
+            total=self.total_steps,
+            initial=self.num_timesteps,
+            unit="step",
+            disable=self.disable,
+            dynamic_ncols=True,
+        )
+        self._t0, self._n0 = time.perf_counter(), self.num_timesteps
+
+    def _on_step(self) -> bool:
+        for done, info in zip(
+            self.locals.get("dones", []), self.locals.get("infos", []), strict=False
+        ):
+            if done:
+                self.episodes += 1
+                self.successes.append(bool(info.get("is_success", False)))
+        if self._bar is not None:
+            self._bar.n = self.num_timesteps
+            rate = (self.num_timesteps - self._n0) / max(time.perf_counter() - self._t0, 1e-9)
+            sr = sum(self.successes) / len(self.successes) if self.successes else float("nan")
+            self._bar.set_postfix(
+                {"steps/s": f"{rate:.1f}", "episodes": self.episodes, "success": f"{sr:.2f}"},
+                refresh=False,
+            )
+            self._bar.update(0)
+        return True
+
+    def _on_training_end(self) -> None:
+        if self._bar is not None:
+            self._bar.close()
+
+
+class ReplayCheckpointCallback(BaseCallback):
+    """Save model and replay buffer every ``save_every`` steps, at the end of a rollout.
+
+    SB3's ``CheckpointCallback`` saves inside ``on_step``, before the step's transition is
+    stored, so its buffer misses one transition; at rollout end the buffer is complete.
+
+    Args:
+        save_every: Steps between checkpoints.
+        folder: Where ``sac_<steps>_steps.zip`` and ``sac_replay_buffer_<steps>_steps.pkl`` go.
+    """
+
+    def __init__(self, save_every: int, folder: str | Path) -> None:
+        super().__init__()
+        self.save_every = int(save_every)
+        self.folder = Path(folder)
+        self._next = 0
+
+    def _on_training_start(self) -> None:
+        self._next = (self.num_timesteps // self.save_every + 1) * self.save_every
+
+    def _on_step(self) -> bool:
+        return True
+
+    def _on_rollout_end(self) -> None:
+        if self.num_timesteps < self._next:
+            return
+        self.folder.mkdir(parents=True, exist_ok=True)
+        n = self.num_timesteps
+        # Buffer first: a checkpoint counts as complete only once its model zip exists.
+        self.model.save_replay_buffer(  # type: ignore[attr-defined]
+            self.folder / f"sac_replay_buffer_{n}_steps.pkl"
+        )
+        self.model.save(self.folder / f"sac_{n}_steps.zip")
+        self._next = (n // self.save_every + 1) * self.save_every

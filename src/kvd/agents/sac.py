@@ -1,0 +1,378 @@
+"""SAC training of the paper's ablation variants, with logs, checkpoints and resume."""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+import os
+import re
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+
+from kvd.agents.encoders import DEFAULT_ENCODER, ENCODERS, EncoderWrapper, FrozenEncoder
+from kvd.agents.variants import VARIANT_NAMES
+from kvd.envs import TARGETS, GuidewireNavEnv, NavEnvConfig
+
+
+@dataclass(frozen=True)
+class Variant:
+    """One row of the paper's ablation: which of PC, EO and PNR are on.
+
+    Attributes:
+        name: Variant name.
+        pretrained_cnn: PC: frozen pre-trained encoder + MlpPolicy; else SB3's CnnPolicy.
+        explicit_observation: EO: the explicit observation; else raw frames.
+        path_reward: PNR: the path navigation reward; else the Euclidean baseline reward.
+        obs_size_px: Default side of the (square) observation image.
+    """
+
+    name: str
+    pretrained_cnn: bool
+    explicit_observation: bool
+    path_reward: bool
+    obs_size_px: int
+
+    @property
+    def observation(self) -> str:
+        return "explicit" if self.explicit_observation else "raw"
+
+    @property
+    def reward(self) -> str:
+        return "pnr" if self.path_reward else "euclidean"
+
+    @property
+    def policy(self) -> str:
+        return "MlpPolicy" if self.pretrained_cnn else "CnnPolicy"
+
+
+VARIANTS: dict[str, Variant] = {
+    # baseline: raw frames at CathSim's 80x80, CnnPolicy, Euclidean reward.
+    v.name: v
+    for v in (
+        Variant("baseline", False, False, False, 80),
+        Variant("pc", True, False, False, 128),
+        Variant("pc+eo", True, True, False, 128),
+        Variant("pc+pnr", True, False, True, 128),
+        Variant("kvd", True, True, True, 128),
+    )
+}
+assert tuple(VARIANTS) == VARIANT_NAMES
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """One SAC training run.
+
+    Attributes:
+        target: ``"LSA"``, ``"LCA"``, ``"BCA"`` or ``"random"``.
+        variant: A key of :data:`VARIANTS`.
+        total_steps: Env steps of the whole run (paper: 150k LSA, 300k LCA/BCA).
+        seed: Seed of SAC and of the episode draws.
+        encoder: Encoder registry name (PC variants).
+        encoder_weights: Encoder weights file; None looks it up.
+        obs_size_px: Observation side; None takes the variant's.
+        batch_size: SAC batch (one gradient step at 256 costs ~70 ms here; 64: ~29 ms).
+        buffer_size: Replay capacity (feature vectors: ~1.3 kB each at 1280-d).
+        learning_starts: Random-action steps before learning.
+        train_freq: Env steps between updates.
+        gradient_steps: Gradient steps per update.
+        learning_rate: Adam learning rate.
+        net_arch: Hidden layers of actor and critics.
+        gamma: Discount.
+        checkpoint_every: Steps between checkpoints (model + replay buffer); 0 disables.
+        eval_every: Steps between evaluations; 0 disables.
+        eval_episodes: Episodes per evaluation.
+        n_envs: Parallel envs (SubprocVecEnv when > 1).
+        env: Extra ``NavEnvConfig`` fields (e.g. ``{"tip_source": "detector"}``).
+        progress: Show the tqdm bar.
+    """
+
+    target: str = "LSA"
+    variant: str = "kvd"
+    total_steps: int = 150_000
+    seed: int = 0
+    encoder: str = DEFAULT_ENCODER
+    encoder_weights: str | None = None
+    obs_size_px: int | None = None
+    batch_size: int = 64
+    buffer_size: int = 100_000
+    learning_starts: int = 1000
+    train_freq: int = 1
+    gradient_steps: int = 1
+    learning_rate: float = 3e-4
+    net_arch: tuple[int, ...] = (256, 256)
+    gamma: float = 0.99
+    checkpoint_every: int = 5000
+    eval_every: int = 10_000
+    eval_episodes: int = 5
+    n_envs: int = 1
+    env: dict[str, Any] = dataclasses.field(default_factory=dict)
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        if self.variant not in VARIANTS:
+            raise ValueError(
+                f"TrainConfig.variant must be one of {sorted(VARIANTS)}, got {self.variant!r}"
+            )
+        if self.target not in (*TARGETS, "random"):
+            raise ValueError(
+                f"TrainConfig.target must be one of {(*TARGETS, 'random')}, got {self.target!r}"
+            )
+        if self.encoder not in ENCODERS:
+            raise ValueError(
+                f"TrainConfig.encoder must be one of {sorted(ENCODERS)}, got {self.encoder!r}"
+            )
+        ints = {
+            "total_steps": 1,
+            "batch_size": 1,
+            "buffer_size": 1,
+            "learning_starts": 0,
+            "train_freq": 1,
+            "gradient_steps": 1,
+            "checkpoint_every": 0,
+            "eval_every": 0,
+            "eval_episodes": 1,
+            "n_envs": 1,
+        }
+        for name, lo in ints.items():
+            v = getattr(self, name)
+            if not (isinstance(v, int) and v >= lo):
+                raise ValueError(f"TrainConfig.{name} must be an int >= {lo}, got {v!r}")
+        if self.obs_size_px is not None and not 16 <= self.obs_size_px <= 1024:
+            raise ValueError(
+                f"TrainConfig.obs_size_px must be in [16, 1024], got {self.obs_size_px!r}"
+            )
+        if not (0 < self.learning_rate < 1 and 0 < self.gamma <= 1):
+            raise ValueError("TrainConfig.learning_rate must be in (0, 1) and gamma in (0, 1]")
+        NavEnvConfig(**self.env)  # unknown or invalid env fields fail here, not mid-run
+
+    def env_config(self) -> NavEnvConfig:
+        """The env configuration this run trains on."""
+        v = VARIANTS[self.variant]
+        side = self.obs_size_px or v.obs_size_px
+        return NavEnvConfig(
+            **{
+                "target": self.target,
+                "observation": v.observation,
+                "reward": v.reward,
+                "obs_width_px": side,
+                "obs_height_px": side,
+                **self.env,
+            }
+        )
+
+    def to_json(self) -> str:
+        return json.dumps(dataclasses.asdict(self), indent=2)
+
+    @classmethod
+    def from_json(cls, text: str) -> TrainConfig:
+        d = json.loads(text)
+        d["net_arch"] = tuple(d["net_arch"])
+        for k, v in d[
+            "env"
+        ].items():  # JSON has no tuples; the config compares equal only with them
+            if isinstance(v, list):
+                d["env"][k] = tuple(v)
+        return cls(**d)
+
+
+PlatformFactory = Callable[[], Any]
+
+
+def make_env(
+    config: TrainConfig,
+    *,
+    platform_factory: PlatformFactory | None = None,
+    monitor_file: str | Path | None = None,
+    append_monitor: bool = False,
+) -> gym.Env:
+    """The training env of a run: nav env, optional frozen encoder, SB3 Monitor (CSV).
+
+    Args:
+        config: The run.
+        platform_factory: Builds the platform (tests: a fake); None: the sim from config.
+        monitor_file: Monitor CSV path (``.monitor.csv`` appended by SB3); None: no file.
+        append_monitor: Continue an existing CSV (resume).
+    """
+    import torch
+    from stable_baselines3.common.monitor import Monitor
+
+    torch.set_num_threads(1)  # one thread per process: two OpenMP threads thrash here
+    platform = None if platform_factory is None else platform_factory()
+    env: gym.Env = GuidewireNavEnv(config.env_config(), platform=platform)
+    if VARIANTS[config.variant].pretrained_cnn:
+        env = EncoderWrapper(env, FrozenEncoder(config.encoder, config.encoder_weights))
+    return Monitor(
+        env,
+        filename=None if monitor_file is None else str(monitor_file),
+        info_keywords=("is_success",),
+        override_existing=not append_monitor,
+    )
+
+
+def _vec_env(config: TrainConfig, out_dir: Path, factory: PlatformFactory | None, resume: bool):
+    from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
+
+    (out_dir / "monitor").mkdir(parents=True, exist_ok=True)
+    fns: list[Callable[[], gym.Env]] = [
+        functools.partial(
+            make_env,
+            config,
+            platform_factory=factory,
+            monitor_file=out_dir / "monitor" / f"train_{i}",
+            append_monitor=resume,
+        )
+        for i in range(config.n_envs)
+    ]
+    return SubprocVecEnv(fns) if config.n_envs > 1 else DummyVecEnv(fns)
+
+
+def make_model(config: TrainConfig, env: Any, out_dir: Path) -> Any:
+    """A fresh SAC for ``env`` with the run's settings (TensorBoard under ``out_dir/tb``)."""
+    from stable_baselines3 import SAC
+
+    v = VARIANTS[config.variant]
+    return SAC(
+        v.policy,
+        env,
+        learning_rate=config.learning_rate,
+        buffer_size=config.buffer_size,
+        learning_starts=config.learning_starts,
+        batch_size=config.batch_size,
+        gamma=config.gamma,
+        train_freq=config.train_freq,
+        gradient_steps=config.gradient_steps,
+        policy_kwargs={"net_arch": list(config.net_arch)},
+        tensorboard_log=str(out_dir / "tb"),
+        seed=config.seed,
+        device="cpu",
+        verbose=0,
+    )
+
+
+_CKPT = re.compile(r"sac_(\d+)_steps\.zip$")
+
+
+def latest_checkpoint(out_dir: str | Path) -> tuple[int, Path, Path] | None:
+    """``(steps, model zip, replay buffer pkl)`` of the newest complete checkpoint, or None."""
+    found = []
+    for p in (Path(out_dir) / "checkpoints").glob("sac_*_steps.zip"):
+        m = _CKPT.search(p.name)
+        buf = p.with_name(f"sac_replay_buffer_{m.group(1)}_steps.pkl") if m else None
+        if m and buf is not None and buf.is_file():
+            found.append((int(m.group(1)), p, buf))
+    return max(found) if found else None
+
+
+@dataclass(frozen=True)
+class TrainResult:
+    """What a run left behind.
+
+    Attributes:
+        out_dir: Run folder.
+        num_timesteps: Steps done in total (including those before a resume).
+        resumed_from: Step count of the checkpoint resumed from, or None.
+        final_model: Path of the saved final model.
+    """
+
+    out_dir: Path
+    num_timesteps: int
+    resumed_from: int | None
+    final_model: Path
+
+
+def train(
+    config: TrainConfig,
+    out_dir: str | Path,
+    *,
+    resume: bool = False,
+    platform_factory: PlatformFactory | None = None,
+) -> TrainResult:
+    """Train (or resume) one SAC run; files go under ``out_dir``.
+
+    Writes ``config.json``, ``monitor/*.monitor.csv`` (episode reward, length, success),
+    TensorBoard logs in ``tb/``, checkpoints (model + replay buffer) in ``checkpoints/``,
+    evaluations in ``eval/`` and ``final_model.zip``.
+
+    Args:
+        config: The run; on resume the saved ``config.json`` must match it, except
+            ``total_steps`` (extend a run) and ``progress``.
+        out_dir: Run folder.
+        resume: Continue from the newest checkpoint: weights, optimizer, replay buffer and step
+            count; only the steps since that checkpoint are lost.
+        platform_factory: Platform builder for tests; None: the sim.
+
+    Raises:
+        FileNotFoundError: ``resume`` without a checkpoint in ``out_dir``.
+        ValueError: ``resume`` with a config that differs from the saved one.
+    """
+    import torch
+    from stable_baselines3 import SAC
+    from stable_baselines3.common.callbacks import EvalCallback
+
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+    torch.set_num_threads(1)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    cfg_file = out / "config.json"
+    ckpt = latest_checkpoint(out) if resume else None
+    if resume:
+        if ckpt is None:
+            raise FileNotFoundError(
+                f"--resume: no checkpoint (model + replay buffer) in {out}/checkpoints"
+            )
+        saved = TrainConfig.from_json(cfg_file.read_text())
+        same = dataclasses.replace(saved, total_steps=config.total_steps, progress=config.progress)
+        if same != config:
+            raise ValueError(f"--resume: the run in {out} was started with another config: {saved}")
+    cfg_file.write_text(config.to_json())
+    env = _vec_env(config, out, platform_factory, resume)
+    if ckpt is not None:
+        steps, model_zip, buffer_pkl = ckpt
+        model = SAC.load(model_zip, env=env, device="cpu")
+        model.load_replay_buffer(buffer_pkl)
+        # New episode draws after the resume point, reproducible from (seed, step).
+        env.seed(config.seed + model.num_timesteps)
+    else:
+        model = make_model(config, env, out)
+    callbacks: list[Any] = []
+    from kvd.agents.callbacks import ProgressCallback, ReplayCheckpointCallback
+
+    callbacks.append(ProgressCallback(config.total_steps, disable=not config.progress))
+    if config.checkpoint_every:
+        callbacks.append(ReplayCheckpointCallback(config.checkpoint_every, out / "checkpoints"))
+    if config.eval_every:
+        from stable_baselines3.common.vec_env import DummyVecEnv
+
+        eval_env = DummyVecEnv(
+            [functools.partial(make_env, config, platform_factory=platform_factory)]
+        )
+        eval_env.seed(10_000 + config.seed)  # evaluation episodes differ from training ones
+        callbacks.append(
+            EvalCallback(
+                eval_env,
+                eval_freq=max(config.eval_every // config.n_envs, 1),
+                n_eval_episodes=config.eval_episodes,
+                log_path=str(out / "eval"),
+                best_model_save_path=str(out / "eval"),
+                deterministic=True,
+                verbose=0,
+            )
+        )
+    remaining = config.total_steps - model.num_timesteps
+    if remaining > 0:
+        model.learn(
+            remaining,
+            callback=callbacks,
+            reset_num_timesteps=ckpt is None,
+            tb_log_name="sac",
+        )
+    final = out / "final_model.zip"
+    model.save(final)
+    env.close()
+    return TrainResult(out, int(model.num_timesteps), None if ckpt is None else ckpt[0], final)

@@ -1,0 +1,3 @@
+"""Names of the paper's ablation variants (import-light, for the CLI; the table is in sac.py)."""
+
+VARIANT_NAMES = ("baseline", "pc", "pc+eo", "pc+pnr", "kvd")

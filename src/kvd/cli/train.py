@@ -1,0 +1,81 @@
+"""`kvd train`: SAC training of one ablation variant on the sim, with checkpoints and resume."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add the top-level ``kvd train`` command."""
+    from kvd.agents.variants import VARIANT_NAMES
+
+    p = subparsers.add_parser(
+        "train",
+        help="train SAC (variants: baseline, pc, pc+eo, pc+pnr, kvd)",
+        description="Train SAC on the simulated bench. Writes config.json, monitor CSV, "
+        "TensorBoard logs, evaluations and checkpoints (model + replay buffer) under --out.",
+    )
+    p.add_argument("--target", default="LSA", choices=["LSA", "LCA", "BCA", "random"])
+    p.add_argument("--variant", default="kvd", choices=VARIANT_NAMES)
+    p.add_argument("--steps", type=int, default=150_000, help="total env steps of the run")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", required=True, help="run folder")
+    p.add_argument("--resume", action="store_true", help="continue from the last checkpoint")
+    p.add_argument("--encoder", default="efficientnet-lite0")
+    p.add_argument("--encoder-weights", default=None, help="weights file of the encoder")
+    p.add_argument("--obs-size", type=int, default=None, help="observation side, px")
+    p.add_argument("--batch-size", type=int, default=64)
+    p.add_argument("--buffer-size", type=int, default=100_000)
+    p.add_argument("--learning-starts", type=int, default=1000)
+    p.add_argument("--train-freq", type=int, default=1)
+    p.add_argument("--gradient-steps", type=int, default=1)
+    p.add_argument("--checkpoint-every", type=int, default=5000)
+    p.add_argument("--eval-every", type=int, default=10_000)
+    p.add_argument("--eval-episodes", type=int, default=5)
+    p.add_argument("--n-envs", type=int, default=1, help="> 1: SubprocVecEnv")
+    p.add_argument("--tip-source", default="oracle", choices=["oracle", "detector"])
+    p.add_argument("--tip-noise-px", type=float, default=0.0, help="oracle noise, full-res px")
+    p.add_argument(
+        "--phantom-seeds",
+        type=int,
+        nargs=2,
+        default=None,
+        metavar=("LOW", "HIGH"),
+        help="draw a random phantom per episode from seeds [LOW, HIGH)",
+    )
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=_train)
+
+
+def _train(args: argparse.Namespace) -> int:
+    from kvd.agents.sac import TrainConfig, train
+
+    env: dict = {"tip_source": args.tip_source, "tip_noise_px": args.tip_noise_px}
+    if args.phantom_seeds is not None:
+        env["phantom_seeds"] = tuple(args.phantom_seeds)
+    config = TrainConfig(
+        target=args.target,
+        variant=args.variant,
+        total_steps=args.steps,
+        seed=args.seed,
+        encoder=args.encoder,
+        encoder_weights=args.encoder_weights,
+        obs_size_px=args.obs_size,
+        batch_size=args.batch_size,
+        buffer_size=args.buffer_size,
+        learning_starts=args.learning_starts,
+        train_freq=args.train_freq,
+        gradient_steps=args.gradient_steps,
+        checkpoint_every=args.checkpoint_every,
+        eval_every=args.eval_every,
+        eval_episodes=args.eval_episodes,
+        n_envs=args.n_envs,
+        env=env,
+        progress=not args.no_progress,
+    )
+    res = train(config, args.out, resume=args.resume)
+    start = "" if res.resumed_from is None else f" (resumed from step {res.resumed_from})"
+    print(
+        f"trained {res.num_timesteps} steps{start}; wrote {res.out_dir} (final: {res.final_model})"
+    )
+    return 0

@@ -1,0 +1,440 @@
+"""The KVD guidewire-navigation gymnasium env (paper Algorithm 1) over any Platform."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections import OrderedDict
+from dataclasses import dataclass, field
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from kvd.envs.observations import (
+    OBSERVATION_MODELS,
+    ExplicitMarks,
+    explicit_observation,
+    resize_gray_to_rgb,
+)
+from kvd.envs.rewards import nearest_path_point, remaining_path_length, step_reward
+from kvd.knowledge import Knowledge
+from kvd.perception.tip import TrackerSmoothing
+from kvd.planning import PlannerConfig
+from kvd.platform import MotionReport, Platform
+from kvd.robot import ActionLimits
+
+TARGETS = ("LSA", "LCA", "BCA")
+REWARD_MODELS = ("pnr", "euclidean")
+TIP_SOURCES = ("oracle", "detector")
+
+
+@dataclass(frozen=True)
+class NavEnvConfig:
+    """Configuration of :class:`GuidewireNavEnv`, with the paper's defaults.
+
+    Pixel-valued parameters marked "full-res px" are pixels of the full-resolution camera
+    (``reference_width_px`` wide, the paper's 2448x2048); the env converts them through the
+    calibration of the frames it actually gets, so physical tolerances do not change with
+    ``render_width_px``.
+
+    Attributes:
+        target: ``"LSA"``, ``"LCA"``, ``"BCA"``, or ``"random"`` (drawn per episode).
+        target_px: Explicit target (x, y) in frame px (bench); None takes it from the phantom.
+        observation: ``"explicit"`` (paper EO) or ``"raw"`` (the frame).
+        reward: ``"pnr"`` (paper path navigation reward) or ``"euclidean"`` (CathSim-style).
+        tip_source: ``"oracle"`` (sim ground truth) or ``"detector"`` (YOLOv8 + tracker).
+        tip_noise_px: Oracle tip noise, standard deviation in full-res px.
+        detector_weights: YOLOv8 tip weights file (tip_source ``"detector"``); None: default.
+        segmenter_weights: FR-UNet weights file; None uses the oracle lumen mask (sim only).
+        phantom: Named phantom of the sim platform (``Phantom.named``).
+        phantom_seeds: ``(low, high)``: draw ``Phantom.random(seed)`` per episode with seed
+            in ``[low, high)``; None keeps ``phantom``.
+        render_width_px: Sim camera width (same field of view as the 5 MP camera).
+        render_height_px: Sim camera height.
+        reference_width_px: Width of the full-resolution camera the pixel parameters refer to.
+        obs_width_px: Observation image width (the encoder input).
+        obs_height_px: Observation image height.
+        max_translation_mm: S (paper: 20 mm).
+        max_rotation_deg: R (paper: 90 deg).
+        forward_range_mm: d_f of the movement range.
+        backward_range_mm: d_b of the movement range.
+        success_distance_px: delta, full-res px (paper: 40).
+        success_reward: R_s (paper: 50).
+        boundary_penalty: R_bp (value not given in the paper).
+        w1: Path-deviation weight (paper: 0.005 per full-res px).
+        w2: Remaining-path weight (paper: 0.01 per full-res px).
+        euclidean_weight: Baseline reward per full-res px of tip-target distance.
+        max_episode_steps: Truncation (paper: 50).
+        initial_rotation_deg: Initial wire rotation drawn uniformly in +-this per episode.
+        mark_tip: ``"current"`` marks the tracked tip in EO; ``"initial"`` the path start
+            (the paper's P_g, "the initial guidewire tip position").
+        marks: Colours, radii (obs px) and blending factors of the explicit observation.
+        planner: BDA-star settings (paper: w = 2).
+        platform_cache_size: Sim platforms kept when phantoms are drawn per episode.
+    """
+
+    target: str = "LSA"
+    target_px: tuple[float, float] | None = None
+    observation: str = "explicit"
+    reward: str = "pnr"
+    tip_source: str = "oracle"
+    tip_noise_px: float = 0.0
+    detector_weights: str | None = None
+    segmenter_weights: str | None = None
+    phantom: str = "arch-I"
+    phantom_seeds: tuple[int, int] | None = None
+    render_width_px: int = 612
+    render_height_px: int = 512
+    reference_width_px: int = 2448
+    obs_width_px: int = 128
+    obs_height_px: int = 128
+    max_translation_mm: float = 20.0
+    max_rotation_deg: float = 90.0
+    forward_range_mm: float = 400.0
+    backward_range_mm: float = 20.0
+    success_distance_px: float = 40.0
+    success_reward: float = 50.0
+    boundary_penalty: float = -50.0
+    w1: float = 0.005
+    w2: float = 0.01
+    euclidean_weight: float = 0.01
+    max_episode_steps: int = 50
+    initial_rotation_deg: float = 180.0
+    mark_tip: str = "current"
+    marks: ExplicitMarks = field(default_factory=ExplicitMarks)
+    planner: PlannerConfig = field(default_factory=PlannerConfig)
+    platform_cache_size: int = 4
+
+    def __post_init__(self) -> None:
+        choices = {
+            "target": (*TARGETS, "random"),
+            "observation": OBSERVATION_MODELS,
+            "reward": REWARD_MODELS,
+            "tip_source": TIP_SOURCES,
+            "mark_tip": ("current", "initial"),
+        }
+        for name, allowed in choices.items():
+            if getattr(self, name) not in allowed:
+                raise ValueError(
+                    f"NavEnvConfig.{name} must be one of {allowed}, got {getattr(self, name)!r}"
+                )
+        ints = {
+            "render_width_px": (16, 16384),
+            "render_height_px": (16, 16384),
+            "reference_width_px": (16, 65536),
+            "obs_width_px": (16, 1024),
+            "obs_height_px": (16, 1024),
+            "max_episode_steps": (1, 100000),
+            "platform_cache_size": (1, 256),
+        }
+        for name, (lo, hi) in ints.items():
+            v = getattr(self, name)
+            if not (isinstance(v, int) and lo <= v <= hi):
+                raise ValueError(f"NavEnvConfig.{name} must be an int in [{lo}, {hi}], got {v!r}")
+        positive = (
+            "max_translation_mm",
+            "max_rotation_deg",
+            "forward_range_mm",
+            "backward_range_mm",
+            "success_distance_px",
+        )
+        for name in positive:
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"NavEnvConfig.{name} must be a finite number > 0, got {v!r}")
+        for name in ("tip_noise_px", "w1", "w2", "euclidean_weight"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and 0 <= v <= 1e3):
+                raise ValueError(f"NavEnvConfig.{name} must be in [0, 1000], got {v!r}")
+        for name in ("success_reward", "boundary_penalty"):
+            if not math.isfinite(getattr(self, name)):
+                raise ValueError(f"NavEnvConfig.{name} must be finite, got {getattr(self, name)!r}")
+        if not (math.isfinite(self.initial_rotation_deg) and 0 <= self.initial_rotation_deg <= 180):
+            raise ValueError(
+                f"NavEnvConfig.initial_rotation_deg must be in [0, 180], "
+                f"got {self.initial_rotation_deg!r}"
+            )
+        if self.phantom_seeds is not None:
+            lo, hi = self.phantom_seeds
+            if not (isinstance(lo, int) and isinstance(hi, int) and 0 <= lo < hi):
+                raise ValueError(
+                    f"NavEnvConfig.phantom_seeds must be (low, high) ints with 0 <= low < high, "
+                    f"got {self.phantom_seeds!r}"
+                )
+
+    @property
+    def limits(self) -> ActionLimits:
+        """The per-step limits and movement range as the robot model's ``ActionLimits``."""
+        return ActionLimits(
+            max_translation_mm=self.max_translation_mm,
+            max_rotation_deg=self.max_rotation_deg,
+            forward_range_mm=self.forward_range_mm,
+            backward_range_mm=self.backward_range_mm,
+        )
+
+
+@dataclass
+class _World:
+    """One platform with the knowledge stage bound to it (one per phantom)."""
+
+    platform: Platform
+    knowledge: Knowledge
+    oracle: Any  # the OracleTipDetector whose rng is reseeded per episode, or None
+    key: tuple
+
+
+class GuidewireNavEnv(gym.Env):
+    """Navigate the guidewire tip to a branch target from camera frames (paper Algorithm 1).
+
+    Reset retracts the wire to the start with a drawn initial rotation, segments the vessels
+    (cached per phantom), locates the tip and plans the BDA-star path to the target. Each step
+    scales the action from [-1, 1]^2 to (translation mm, rotation deg), executes it, locates
+    the new tip, and scores it. The episode ends on success (tip within delta of the target),
+    when a move would leave the movement range (R_bp; nothing moves), or at the step limit.
+
+    Args:
+        config: Env configuration; None is ``NavEnvConfig()``.
+        platform: Platform to drive; None builds a :class:`kvd.sim.SimPlatform` from config.
+        knowledge: Knowledge stage for ``platform``; None builds one from config.
+        render_mode: None or ``"rgb_array"`` (the current observation image).
+        **overrides: Replace fields of ``config`` (e.g. ``target="BCA"``), for ``gym.make``.
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 2}
+
+    def __init__(
+        self,
+        config: NavEnvConfig | None = None,
+        *,
+        platform: Platform | None = None,
+        knowledge: Knowledge | None = None,
+        render_mode: str | None = None,
+        **overrides: Any,
+    ) -> None:
+        config = config or NavEnvConfig()
+        if overrides:
+            config = dataclasses.replace(config, **overrides)
+        self.config = config
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        self.render_mode = render_mode
+        if platform is not None and config.phantom_seeds is not None:
+            raise ValueError("phantom_seeds draws sim platforms; do not pass a platform as well")
+        self._worlds: OrderedDict[Any, _World] = OrderedDict()
+        self._detector: Any = None
+        if platform is not None:
+            self._world = self._make_world(platform, knowledge)
+        else:
+            seeds = config.phantom_seeds
+            self._world = self._sim_world(None if seeds is None else seeds[0])
+        self.observation_space = gym.spaces.Box(
+            0, 255, (config.obs_height_px, config.obs_width_px, 3), dtype=np.uint8
+        )
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (2,), dtype=np.float32)
+        self._obs: np.ndarray | None = None
+        self._steps = 0
+
+    # ------------------------------------------------------------------ building
+    @property
+    def platform(self) -> Platform:
+        """The platform of the current episode."""
+        return self._world.platform
+
+    @property
+    def knowledge(self) -> Knowledge:
+        """The knowledge stage of the current episode."""
+        return self._world.knowledge
+
+    def _tip_detector(self, platform: Platform) -> tuple[Any, Any]:
+        cfg = self.config
+        if cfg.tip_source == "oracle":
+            from kvd.perception.tip import OracleTipDetector
+
+            noise = cfg.tip_noise_px * platform.calibration.width_px / cfg.reference_width_px
+            oracle = OracleTipDetector(platform, noise_px=noise, rng=np.random.default_rng(0))
+            return oracle, oracle
+        if self._detector is None:
+            from kvd.perception.tip import YoloTipDetector
+
+            self._detector = YoloTipDetector(cfg.detector_weights)
+        return self._detector, None
+
+    def _make_world(self, platform: Platform, knowledge: Knowledge | None) -> _World:
+        cfg = self.config
+        detector, oracle = self._tip_detector(platform)
+        if knowledge is None:
+            if cfg.segmenter_weights is None:
+                segmenter: Any = "oracle"
+            else:
+                from kvd.perception.segmentation import VesselSegmenter
+
+                segmenter = VesselSegmenter(cfg.segmenter_weights)
+            # The oracle is exact: smoothing would only make the tip lag behind small moves.
+            smoothing = 1.0 if oracle is not None else TrackerSmoothing()
+            knowledge = Knowledge(
+                segmenter, detector, cfg.planner, platform=platform, smoothing=smoothing
+            )
+        cal = platform.calibration
+        name = getattr(getattr(platform, "phantom", None), "name", type(platform).__name__)
+        key = (name, cal.mm_per_px, cal.origin_mm, cal.width_px, cal.height_px)
+        return _World(platform, knowledge, oracle, key)
+
+    def _sim_world(self, seed: int | None) -> _World:
+        if seed in self._worlds:
+            self._worlds.move_to_end(seed)
+            return self._worlds[seed]
+        from kvd.phantom import Phantom
+        from kvd.sim import CameraConfig, SimPlatform
+
+        cfg = self.config
+        phantom = Phantom.named(cfg.phantom) if seed is None else Phantom.random(seed)
+        camera = CameraConfig(width_px=cfg.render_width_px, height_px=cfg.render_height_px)
+        world = self._make_world(SimPlatform(phantom, camera=camera, limits=cfg.limits), None)
+        self._worlds[seed] = world
+        while len(self._worlds) > cfg.platform_cache_size:
+            self._worlds.popitem(last=False)
+        return world
+
+    def _target_px(self, name: str) -> np.ndarray:
+        if self.config.target_px is not None:
+            return np.asarray(self.config.target_px, dtype=np.float64)
+        phantom = getattr(self.platform, "phantom", None)
+        if phantom is None:
+            raise ValueError("this platform has no phantom: set NavEnvConfig.target_px")
+        return self.platform.calibration.mm_to_px(np.asarray(phantom.targets_mm[name])[:2])
+
+    # ------------------------------------------------------------------ episode
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        super().reset(seed=seed)
+        cfg = self.config
+        rng = self.np_random
+        if cfg.phantom_seeds is not None:
+            self._world = self._sim_world(int(rng.integers(*cfg.phantom_seeds)))
+        self.target_name = cfg.target if cfg.target != "random" else str(rng.choice(TARGETS))
+        rotation = float(rng.uniform(-cfg.initial_rotation_deg, cfg.initial_rotation_deg))
+        platform_seed = int(rng.integers(2**31 - 1))
+        if self._world.oracle is not None:
+            self._world.oracle.rng = np.random.default_rng(int(rng.integers(2**31 - 1)))
+        self.platform.reset(seed=platform_seed, rotation_deg=rotation)
+        cal = self.platform.calibration
+        self._to_full = cfg.reference_width_px / cal.width_px  # frame px -> full-res px
+        frame = self.platform.capture()
+        self._target = self._target_px(self.target_name)
+        result = self.knowledge.reset(frame, self._target, key=self._world.key)
+        assert result.tip is not None and result.path is not None
+        self._path = result.path
+        self._path_full = result.path.points_px.astype(np.float64) * self._to_full
+        self._tip = result.tip.tip_px
+        self._tip_detected = True
+        self._accumulated_mm = 0.0
+        self._steps = 0
+        self._obs = self._observe(frame)
+        info = self._measure()
+        info.update(initial_rotation_deg=rotation, platform_seed=platform_seed)
+        info.update(target=self.target_name, path_length_px=self._path.length_px * self._to_full)
+        return self._obs, info
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        if self._obs is None:
+            raise RuntimeError("call reset() before step()")
+        cfg = self.config
+        a = np.clip(np.asarray(action, dtype=np.float64).reshape(2), -1.0, 1.0)
+        t_mm, r_deg = float(a[0] * cfg.max_translation_mm), float(a[1] * cfg.max_rotation_deg)
+        # Algorithm 1: a move that would leave [-d_b, d_f] ends the episode with R_bp; it is
+        # not executed. The range is the env's (config); a platform refusal also ends it.
+        out_of_range = not cfg.limits.in_range(self.platform.accumulated_translation_mm + t_mm)
+        if out_of_range:
+            report = MotionReport(t_mm, r_deg, 0.0, 0.0, 0.0, 0.0, refused=True)
+        else:
+            report = self.platform.move(t_mm, r_deg)
+            out_of_range = report.refused
+        self._accumulated_mm += report.translation_mm
+        self._steps += 1
+        frame = self.platform.capture()
+        det = self.knowledge.update(frame)
+        self._tip_detected = det is not None
+        if det is not None:
+            self._tip = det.tip_px
+        self._obs = self._observe(frame)
+        info = self._measure()
+        success = info["distance_to_target_px"] <= cfg.success_distance_px
+        reward, terms = step_reward(
+            cfg.reward,
+            success=success,
+            out_of_range=out_of_range,
+            success_reward=cfg.success_reward,
+            boundary_penalty=cfg.boundary_penalty,
+            distance_to_path_px=info["distance_to_path_px"],
+            remaining_px=info["path_remaining_px"],
+            distance_to_target_px=info["distance_to_target_px"],
+            w1=cfg.w1,
+            w2=cfg.w2,
+            euclidean_weight=cfg.euclidean_weight,
+        )
+        terminated = bool(success or out_of_range)
+        truncated = bool(not terminated and self._steps >= cfg.max_episode_steps)
+        info.update(terms)
+        info.update(
+            commanded_translation_mm=t_mm,
+            commanded_rotation_deg=r_deg,
+            translation_mm=report.translation_mm,
+            rotation_deg=report.rotation_deg,
+            push_time_ms=report.push_time_ms,
+            rotate_time_ms=report.rotate_time_ms,
+            motor_time_ms=report.motor_time_ms,
+            stalled=bool(report.stalled),
+            out_of_range=bool(out_of_range),
+            accumulated_translation_mm=self._accumulated_mm,
+            step=self._steps,
+            is_success=bool(success),
+        )
+        return self._obs, reward, terminated, truncated, info
+
+    def _observe(self, frame: np.ndarray) -> np.ndarray:
+        cfg = self.config
+        img = resize_gray_to_rgb(frame, cfg.obs_width_px, cfg.obs_height_px)
+        if cfg.observation == "raw":
+            return img
+        h, w = np.shape(frame)[:2]
+        scale = np.array([cfg.obs_width_px / w, cfg.obs_height_px / h])
+        tip = self._tip if cfg.mark_tip == "current" else self._path.resampled_px[0]
+        return explicit_observation(
+            img, tip * scale, self._target * scale, self._path.resampled_px * scale, cfg.marks
+        )
+
+    def _measure(self) -> dict[str, Any]:
+        """Everything the metrics need about the current tip (distances in full-res px)."""
+        cal = self.platform.calibration
+        tip_full = self._tip * self._to_full
+        j, d_path = nearest_path_point(tip_full, self._path_full)
+        ndt, boundary = self._world.knowledge.vessels.boundary_at(self._tip)  # type: ignore[union-attr]
+        d_target = float(np.hypot(*(self._tip - self._target))) * self._to_full
+        return {
+            "tip_px": self._tip.copy(),
+            "tip_mm": cal.px_to_mm(self._tip),
+            "tip_detected": self._tip_detected,
+            "target_px": self._target.copy(),
+            "distance_to_target_px": d_target,
+            "distance_to_target_mm": d_target / self._to_full * cal.mm_per_px,
+            "distance_to_path_px": d_path,
+            "path_index": j,
+            "path_remaining_px": remaining_path_length(self._path_full, j),
+            "tip_ndt": ndt,
+            "tip_boundary_px": boundary * self._to_full,
+            "tip_boundary_mm": boundary * cal.mm_per_px,
+            "is_success": False,
+        }
+
+    def render(self) -> np.ndarray | None:  # type: ignore[override]
+        """The current observation image (``rgb_array``), or None without a render mode."""
+        if self.render_mode != "rgb_array":
+            return None
+        return None if self._obs is None else self._obs.copy()
+
+    @property
+    def path(self) -> Any:
+        """The BDA-star path of the current episode (frame px)."""
+        return self._path

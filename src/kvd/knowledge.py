@@ -1,0 +1,229 @@
+"""The Knowledge stage: vessel mask, NDT, guidewire tip and BDA-star path, from camera frames only."""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+from collections.abc import Hashable
+from dataclasses import dataclass
+from typing import Any, Literal, Protocol
+
+import numpy as np
+
+from kvd.perception.tip import TipDetection, TipDetector, TipTracker, TrackerSmoothing
+from kvd.planning import BDAStarPlanner, PlannedPath, PlannerConfig
+
+
+class Segmenter(Protocol):
+    """Anything that turns a mono frame into a boolean vessel mask (e.g. ``VesselSegmenter``)."""
+
+    def segment(self, frame: np.ndarray) -> np.ndarray: ...
+
+
+class OracleSegmenter:
+    """The simulator's projected lumen as the vessel mask (sim only; for fast RL training).
+
+    Args:
+        platform: A platform with ``ground_truth()`` (the :class:`kvd.sim.SimPlatform`).
+    """
+
+    def __init__(self, platform: Any) -> None:
+        if not hasattr(platform, "ground_truth"):
+            raise TypeError("OracleSegmenter needs a platform with ground_truth() (the sim)")
+        self.platform = platform
+
+    def segment(self, frame: np.ndarray) -> np.ndarray:
+        """Ground-truth lumen mask; checked to have the frame's shape."""
+        mask = np.asarray(self.platform.ground_truth().lumen_mask, dtype=bool)
+        if mask.shape != np.shape(frame)[:2]:
+            raise ValueError(
+                f"oracle lumen mask {mask.shape} does not match the frame {np.shape(frame)[:2]}"
+            )
+        return mask
+
+
+@dataclass(frozen=True, eq=False)
+class VesselMap:
+    """A segmented view: the mask and a planner holding its NDT and boundary distances.
+
+    Attributes:
+        mask: bool (H, W) vessel mask.
+        planner: BDA-star planner over ``mask`` (``planner.ndt``, ``planner.boundary_px``).
+    """
+
+    mask: np.ndarray
+    planner: BDAStarPlanner
+
+    @property
+    def ndt(self) -> np.ndarray:
+        """Normalized distance transform (H, W) in [0, 1], 0 outside the vessel."""
+        return self.planner.ndt
+
+    def boundary_at(self, point_px: np.ndarray) -> tuple[float, float]:
+        """``(ndt, boundary distance in px)`` at the pixel holding ``point_px`` (0, 0 outside)."""
+        h, w = self.mask.shape
+        x, y = int(np.floor(point_px[0])), int(np.floor(point_px[1]))
+        if not (0 <= x < w and 0 <= y < h):
+            return 0.0, 0.0
+        return float(self.planner.ndt[y, x]), float(self.planner.boundary_px[y, x])
+
+
+@dataclass(frozen=True, eq=False)
+class KnowledgeResult:
+    """Everything the knowledge stage knows about one frame.
+
+    Attributes:
+        vessels: The vessel map (mask, NDT).
+        tip: The tip detection, or None when no tip was found.
+        path: BDA-star path from the tip to the target, or None without a tip.
+        target_px: (2,) the target the path leads to.
+    """
+
+    vessels: VesselMap
+    tip: TipDetection | None
+    path: PlannedPath | None
+    target_px: np.ndarray
+
+
+# Vessel maps are the expensive part (segmentation + NDT: ~0.1-1 s); keep a few, by key.
+_MAP_CACHE: OrderedDict[Hashable, VesselMap] = OrderedDict()
+_MAP_CACHE_SIZE = 16
+
+
+def clear_map_cache() -> None:
+    """Forget all cached vessel maps (e.g. after retraining the segmenter)."""
+    _MAP_CACHE.clear()
+
+
+def build_vessel_map(
+    frame: np.ndarray,
+    segmenter: Segmenter,
+    planner_config: PlannerConfig | None = None,
+    *,
+    key: Hashable | None = None,
+) -> VesselMap:
+    """Segment ``frame`` and build its planner; cached under ``key`` when one is given.
+
+    Args:
+        frame: uint8 (H, W) mono frame.
+        segmenter: The segmenter.
+        planner_config: BDA-star settings.
+        key: Cache key (sim: phantom name and calibration; bench: the session); None: no cache.
+    """
+    config = planner_config or PlannerConfig()
+    full_key = None if key is None else (key, np.shape(frame)[:2], config)
+    if full_key is not None and full_key in _MAP_CACHE:
+        _MAP_CACHE.move_to_end(full_key)
+        return _MAP_CACHE[full_key]
+    mask = np.asarray(segmenter.segment(frame), dtype=bool)
+    vmap = VesselMap(mask=mask, planner=BDAStarPlanner(mask, config))
+    if full_key is not None:
+        _MAP_CACHE[full_key] = vmap
+        while len(_MAP_CACHE) > _MAP_CACHE_SIZE:
+            _MAP_CACHE.popitem(last=False)
+    return vmap
+
+
+def knowledge_for_frame(
+    frame: np.ndarray,
+    target_px: np.ndarray | tuple[float, float],
+    segmenter: Segmenter,
+    tip_detector: TipDetector | None = None,
+    *,
+    tip_px: np.ndarray | tuple[float, float] | None = None,
+    planner_config: PlannerConfig | None = None,
+    mm_per_px: float | None = None,
+    key: Hashable | None = None,
+) -> KnowledgeResult:
+    """One-shot knowledge of a single frame: mask, NDT, tip and the path tip -> target.
+
+    Args:
+        frame: uint8 (H, W) mono frame.
+        target_px: (x, y) target in the frame's pixels.
+        segmenter: Vessel segmenter.
+        tip_detector: Finds the tip when ``tip_px`` is not given.
+        tip_px: A known tip position (x, y) px; overrides the detector.
+        planner_config: BDA-star settings.
+        mm_per_px: Image scale, for ``path.length_mm``.
+        key: Vessel-map cache key, if the view is reused.
+
+    Returns:
+        The result; ``tip`` and ``path`` are None when no tip is known.
+    """
+    vessels = build_vessel_map(frame, segmenter, planner_config, key=key)
+    target = np.asarray(target_px, dtype=np.float64).reshape(2)
+    if tip_px is not None:
+        tip: TipDetection | None = TipDetection(np.asarray(tip_px, dtype=np.float64), 1.0)
+    elif tip_detector is not None:
+        tip = tip_detector.detect(frame)
+    else:
+        tip = None
+    path = None if tip is None else vessels.planner.plan(tip.tip_px, target, mm_per_px=mm_per_px)
+    return KnowledgeResult(vessels=vessels, tip=tip, path=path, target_px=target)
+
+
+class Knowledge:
+    """Per-episode knowledge from frames: cached vessel map, tracked tip, planned path.
+
+    The same code runs on the sim and the bench: it sees frames only (the oracle segmenter
+    and tip detector read the sim's ground truth instead of the pixels, for speed).
+
+    Args:
+        segmenter: A segmenter, or ``"oracle"`` for the sim's lumen mask (needs ``platform``).
+        tip_detector: The tip detector (oracle or YOLOv8); wrapped in a :class:`TipTracker`.
+        planner_config: BDA-star settings (paper: w = 2).
+        platform: The platform, needed by ``"oracle"``.
+        max_missed: Tracker: frames over which a missed tip is held.
+        smoothing: Tracker smoothing gains; None: the tracker's default.
+    """
+
+    def __init__(
+        self,
+        segmenter: Segmenter | Literal["oracle"],
+        tip_detector: TipDetector,
+        planner_config: PlannerConfig | None = None,
+        *,
+        platform: Any = None,
+        max_missed: int = 2,
+        smoothing: TrackerSmoothing | float | None = None,
+    ) -> None:
+        if isinstance(segmenter, str):
+            if segmenter != "oracle":
+                raise ValueError(f"segmenter must be a Segmenter or 'oracle', got {segmenter!r}")
+            if platform is None:
+                raise ValueError("segmenter='oracle' needs the platform (platform=...)")
+            segmenter = OracleSegmenter(platform)
+        self.segmenter: Segmenter = segmenter
+        self.planner_config = planner_config or PlannerConfig()
+        self.tracker = TipTracker(
+            tip_detector, max_missed=max_missed, smoothing=smoothing or TrackerSmoothing()
+        )
+        self.vessels: VesselMap | None = None
+        self.path: PlannedPath | None = None
+        self.target_px: np.ndarray | None = None
+
+    def reset(
+        self,
+        frame: np.ndarray,
+        target_px: np.ndarray | tuple[float, float],
+        *,
+        key: Hashable | None = None,
+        mm_per_px: float | None = None,
+    ) -> KnowledgeResult:
+        """Start an episode: vessel map (cached by ``key``), tip, path from the tip to the target.
+
+        Raises:
+            RuntimeError: No tip found in the first frame (nothing to plan from).
+            kvd.planning.PlanningError: Tip or target off the vessels, or not connected.
+        """
+        self.vessels = build_vessel_map(frame, self.segmenter, self.planner_config, key=key)
+        self.target_px = np.asarray(target_px, dtype=np.float64).reshape(2)
+        self.tracker.reset()
+        tip = self.tracker.update(frame)
+        if tip is None:
+            raise RuntimeError("no guidewire tip found in the first frame of the episode")
+        self.path = self.vessels.planner.plan(tip.tip_px, self.target_px, mm_per_px=mm_per_px)
+        return KnowledgeResult(self.vessels, tip, self.path, self.target_px)
+
+    def update(self, frame: np.ndarray) -> TipDetection | None:
+        """Locate the tip in a new frame (tracked); None when the track is lost."""
+        return self.tracker.update(frame)

@@ -1,0 +1,76 @@
+"""SAC smoke runs per ablation variant (tiny, on the fake platform) and resume."""
+
+import csv
+
+import pytest
+
+from kvd.agents.sac import VARIANTS, TrainConfig, latest_checkpoint, train
+from kvd.envs.testing import FakePlatform
+
+TINY = dict(
+    total_steps=300,
+    batch_size=32,
+    learning_starts=50,
+    train_freq=4,
+    encoder="test-cnn",
+    obs_size_px=40,
+    net_arch=(32, 32),
+    buffer_size=1000,
+    checkpoint_every=0,
+    eval_every=0,
+    progress=False,
+    env={"max_episode_steps": 20},
+)
+
+
+@pytest.mark.parametrize("variant", sorted(VARIANTS))
+def test_smoke_run_per_variant(variant, tmp_path):
+    extra = {"eval_every": 150, "eval_episodes": 1} if variant == "kvd" else {}
+    cfg = TrainConfig(variant=variant, **{**TINY, **extra})
+    res = train(cfg, tmp_path, platform_factory=FakePlatform)
+    assert res.num_timesteps == 300 and res.final_model.is_file()
+    if extra:
+        assert (tmp_path / "eval" / "evaluations.npz").is_file()
+    with open(tmp_path / "monitor" / "train_0.monitor.csv") as f:
+        rows = list(csv.DictReader(line for line in f if not line.startswith("#")))
+    assert len(rows) >= 300 // 20 and {"r", "l", "is_success"} <= set(rows[0])
+    assert any((tmp_path / "tb").rglob("events.out.tfevents*"))
+
+
+def test_variant_table_flags():
+    v = VARIANTS["kvd"]
+    assert (v.observation, v.reward, v.policy) == ("explicit", "pnr", "MlpPolicy")
+    b = VARIANTS["baseline"]
+    assert (b.observation, b.reward, b.policy) == ("raw", "euclidean", "CnnPolicy")
+    assert TrainConfig(variant="pc+eo").env_config().observation == "explicit"
+    with pytest.raises(ValueError, match="TrainConfig.variant"):
+        TrainConfig(variant="pc+xx")
+
+
+def test_config_json_round_trip():
+    cfg = TrainConfig(variant="pc+pnr", env={"phantom_seeds": (0, 10), "tip_noise_px": 2.0})
+    assert TrainConfig.from_json(cfg.to_json()) == cfg
+
+
+def test_resume_continues_step_count_and_replay(tmp_path):
+    from stable_baselines3 import SAC
+
+    cfg = TrainConfig(variant="kvd", **{**TINY, "total_steps": 250, "checkpoint_every": 100})
+    train(cfg, tmp_path, platform_factory=FakePlatform)  # "killed" after its 200-step checkpoint
+    steps, model_zip, buf = latest_checkpoint(tmp_path)
+    assert steps == 200
+    m = SAC.load(model_zip)
+    m.load_replay_buffer(buf)
+    assert m.num_timesteps == 200 and m.replay_buffer.size() == 200
+    res = train(
+        TrainConfig(variant="kvd", **{**TINY, "checkpoint_every": 100}),
+        tmp_path,
+        resume=True,
+        platform_factory=FakePlatform,
+    )
+    assert res.resumed_from == 200 and res.num_timesteps == 300
+    assert latest_checkpoint(tmp_path)[0] == 300
+    with pytest.raises(ValueError, match="another config"):
+        train(
+            TrainConfig(variant="pc", **TINY), tmp_path, resume=True, platform_factory=FakePlatform
+        )

@@ -1,0 +1,165 @@
+"""The navigation env: checkers on every id, determinism, EO pixels, boundary, truncation."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env as gym_check_env
+from stable_baselines3.common.env_checker import check_env as sb3_check_env
+
+from kvd.envs import ENV_IDS, GuidewireNavEnv, NavEnvConfig
+from kvd.envs.testing import FakePlatform
+
+
+@pytest.fixture(scope="module")
+def sim_platform():
+    from kvd.phantom import Phantom
+    from kvd.sim import CameraConfig, SimPlatform
+
+    cfg = NavEnvConfig()
+    return SimPlatform(
+        Phantom.default(),
+        camera=CameraConfig(width_px=cfg.render_width_px, height_px=cfg.render_height_px),
+        limits=cfg.limits,
+    )
+
+
+@pytest.mark.parametrize("env_id", sorted(ENV_IDS))
+def test_checkers_on_registered_ids(env_id, sim_platform):
+    env = gym.make(env_id, platform=sim_platform, obs_width_px=64, obs_height_px=48)
+    gym_check_env(env.unwrapped, skip_render_check=True)
+    sb3_check_env(env.unwrapped, warn=True)
+    obs, info = env.reset(seed=3)
+    assert env.observation_space.contains(obs)
+    assert info["distance_to_target_px"] > NavEnvConfig().success_distance_px
+
+
+def test_sim_episode_info_and_same_seed_determinism(sim_platform):
+    def rollout(seed):
+        env = GuidewireNavEnv(platform=sim_platform, target="LCA")
+        env.action_space.seed(seed)
+        obs, info = env.reset(seed=seed)
+        out = [(obs, info["tip_px"], info["initial_rotation_deg"])]
+        for _ in range(4):
+            obs, r, term, trunc, info = env.step(env.action_space.sample())
+            out.append((obs, info["tip_px"], r))
+            if term or trunc:
+                break
+        return out, info
+
+    a, info = rollout(7)
+    b, _ = rollout(7)
+    c, _ = rollout(8)
+    for (oa, ta, xa), (ob, tb, xb) in zip(a, b, strict=True):
+        assert np.array_equal(oa, ob) and np.allclose(ta, tb) and xa == xb
+    assert not np.array_equal(a[0][0], c[0][0])  # another seed: another trial
+    for key in (
+        "tip_px",
+        "tip_mm",
+        "distance_to_target_px",
+        "distance_to_path_px",
+        "tip_ndt",
+        "tip_boundary_px",
+        "translation_mm",
+        "rotation_deg",
+        "push_time_ms",
+        "rotate_time_ms",
+        "is_success",
+        "reward_path_deviation",
+        "reward_path_remaining",
+    ):
+        assert key in info
+    assert np.isfinite(info["distance_to_path_px"]) and 0.0 <= info["tip_ndt"] <= 1.0
+
+
+def test_explicit_observation_marks_the_tip_and_target():
+    kw = dict(platform=FakePlatform(), obs_width_px=80, obs_height_px=64)
+    raw_env = GuidewireNavEnv(observation="raw", **kw)
+    eo_env = GuidewireNavEnv(observation="explicit", **kw)
+    raw, _ = raw_env.reset(seed=5)
+    eo, info = eo_env.reset(seed=5)
+    marks = eo_env.config.marks
+    scale = np.array([80 / 160, 64 / 128])
+    for point, rgb, alpha in (
+        (info["tip_px"], marks.tip_rgb, marks.tip_alpha),
+        (info["target_px"], marks.target_rgb, marks.target_alpha),
+    ):
+        x, y = np.floor(point * scale).astype(int)
+        want = np.rint((1 - alpha) * raw[y, x] + alpha * np.array(rgb, float)).astype(np.uint8)
+        assert np.array_equal(eo[y, x], want)
+    # a path point half-way, away from tip and target, is marked with C3
+    mid = eo_env.path.resampled_px[len(eo_env.path.resampled_px) // 2] * scale
+    x, y = np.floor(mid).astype(int)
+    want = np.rint(
+        (1 - marks.path_alpha) * raw[y, x] + marks.path_alpha * np.array(marks.path_rgb, float)
+    )
+    assert np.array_equal(eo[y, x], want.astype(np.uint8))
+    assert (np.abs(eo.astype(int) - raw).sum(axis=2) > 0).mean() < 0.3
+
+
+def test_boundary_penalty_terminates_without_moving():
+    plat = FakePlatform()
+    env = GuidewireNavEnv(platform=plat, backward_range_mm=5.0, boundary_penalty=-33.0)
+    _, info0 = env.reset(seed=0)
+    obs, r, term, trunc, info = env.step(np.array([-1.0, 0.5], dtype=np.float32))
+    assert term and not trunc and r == -33.0 and info["out_of_range"]
+    assert info["translation_mm"] == 0.0 and plat.accumulated_translation_mm == 0.0
+    assert np.allclose(info["tip_px"], info0["tip_px"])
+    # a move inside the range is executed
+    env.reset(seed=0)
+    _, _, term, _, info = env.step(np.array([-0.2, 0.0], dtype=np.float32))
+    assert not term and info["translation_mm"] == pytest.approx(-4.0)
+
+
+def test_truncation_at_the_step_limit_and_success():
+    env = GuidewireNavEnv(platform=FakePlatform(), max_episode_steps=3)
+    env.reset(seed=1)
+    flags = [env.step(np.zeros(2, dtype=np.float32))[2:4] for _ in range(3)]
+    assert flags == [(False, False), (False, False), (False, True)]
+    env = GuidewireNavEnv(platform=FakePlatform(), success_distance_px=1e6)
+    env.reset(seed=1)
+    _, r, term, _, info = env.step(np.zeros(2, dtype=np.float32))
+    assert term and info["is_success"] and r == 50.0
+
+
+def test_action_scaling_and_pnr_reward_in_info():
+    plat = FakePlatform()
+    env = GuidewireNavEnv(platform=plat)
+    env.reset(seed=2)
+    _, r, _, _, info = env.step(np.array([0.25, -0.5], dtype=np.float32))
+    assert info["commanded_translation_mm"] == pytest.approx(5.0)
+    assert info["commanded_rotation_deg"] == pytest.approx(-45.0)
+    expected = -(np.exp(0.005 * info["distance_to_path_px"]) + 0.01 * info["path_remaining_px"])
+    assert r == pytest.approx(expected)
+
+
+def test_config_validation_names_the_field():
+    with pytest.raises(ValueError, match="NavEnvConfig.observation"):
+        NavEnvConfig(observation="depth")
+    with pytest.raises(ValueError, match="NavEnvConfig.success_distance_px"):
+        NavEnvConfig(success_distance_px=0.0)
+    with pytest.raises(ValueError, match="phantom_seeds"):
+        NavEnvConfig(phantom_seeds=(5, 5))
+
+
+def test_random_target_and_oracle_noise_in_frame_px():
+    env = GuidewireNavEnv(platform=FakePlatform(), target="random")
+    names = {env.reset(seed=s)[1]["target"] for s in range(12)}
+    assert names == {"LSA", "LCA", "BCA"}
+    plat = FakePlatform()
+    env = GuidewireNavEnv(platform=plat, tip_noise_px=2448.0 / 160 * 3.0)  # 3 frame px
+    err = []
+    for s in range(10):
+        _, info = env.reset(seed=s)
+        err.append(np.hypot(*(info["tip_px"] - plat.ground_truth().tip_px)))
+    assert 1.0 < np.median(err) < 8.0
+
+
+@pytest.mark.slow
+def test_phantom_drawn_per_episode():
+    env = GuidewireNavEnv(phantom_seeds=(0, 3), render_width_px=306, render_height_px=256)
+    seen = set()
+    for s in range(4):
+        obs, info = env.reset(seed=s)
+        seen.add(env.platform.phantom.name)
+        assert env.observation_space.contains(obs) and np.isfinite(info["distance_to_path_px"])
+    assert len(seen) >= 2
