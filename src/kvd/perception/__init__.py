@@ -1,1 +1,1 @@
-"""kvd.perception."""
+"""Perception: vessel segmentation (FR-UNet) and guidewire tip detection (import-light, no torch)."""

@@ -1,0 +1,119 @@
+"""`kvd perception train-seg | eval-seg | segment`: FR-UNet vessel segmentation commands."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add the segmentation subcommands to the ``kvd perception`` group."""
+    p = subparsers.add_parser(
+        "train-seg",
+        help="train FR-UNet on sim frames of random phantoms (resumes from --out)",
+        description="Train FR-UNet on simulated frames (random phantoms, randomized appearance, "
+        "wire at random insertions), then score it on 20 frames of unseen phantoms. "
+        "A killed run continues from its last checkpoint when restarted with the same --out.",
+    )
+    p.add_argument("--out", type=Path, default=Path("runs/seg"), help="output folder")
+    p.add_argument("--epochs", type=int, default=12)
+    p.add_argument("--iterations", type=int, default=40, help="steps per epoch")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--images", type=int, default=10, help="training frames (phantoms)")
+    p.add_argument("--batch-size", type=int, default=4)
+    p.add_argument("--patch", type=int, default=96, help="patch side in working px")
+    p.add_argument("--base-channels", type=int, default=8, help="FR-UNet width (32 published)")
+    p.add_argument("--lr", type=float, default=2e-3)
+    p.add_argument("--working-width", type=int, default=612, help="working width in px")
+    p.add_argument("--eval-frames", type=int, default=20)
+    p.add_argument("--frame-scale", type=float, default=1.0, help="render at this x 2448x2048")
+    p.set_defaults(func=_train)
+
+    e = subparsers.add_parser(
+        "eval-seg", help="Dice / clDice / ms of FR-UNet weights on held-out sim frames"
+    )
+    e.add_argument("--weights", type=Path, default=None, help="weights file (default: shipped)")
+    e.add_argument("--frames", type=int, default=20)
+    e.add_argument("--frame-scale", type=float, default=1.0)
+    e.add_argument("--json", type=Path, default=None, help="also write the figures here")
+    e.add_argument(
+        "--all-components",
+        action="store_true",
+        help="keep every DTI component (default: only the largest, the connected vessel tree)",
+    )
+    e.set_defaults(func=_eval)
+
+    s = subparsers.add_parser("segment", help="segment one image file, write the mask as PNG")
+    s.add_argument("image", type=Path)
+    s.add_argument("--weights", type=Path, default=None)
+    s.add_argument("--out", type=Path, default=None, help="mask PNG (default: IMAGE.mask.png)")
+    s.set_defaults(func=_segment)
+
+
+def _set_torch_threads() -> None:
+    import os
+
+    import torch
+
+    torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "1")))
+
+
+def _train(args: argparse.Namespace) -> int:
+    _set_torch_threads()
+    from kvd.perception.segmentation.dataset import PatchConfig
+    from kvd.perception.segmentation.train import SegTrainConfig, train_segmenter
+
+    config = SegTrainConfig(
+        images=args.images,
+        epochs=args.epochs,
+        iterations_per_epoch=args.iterations,
+        batch_size=args.batch_size,
+        patch=PatchConfig(patch_px=args.patch),
+        base_channels=args.base_channels,
+        learning_rate=args.lr,
+        working_width_px=args.working_width,
+        seed=args.seed,
+        eval_frames=args.eval_frames,
+        frame_scale=args.frame_scale,
+    )
+    summary = train_segmenter(config, args.out)
+    for key in ("seg_dice", "seg_cldice", "seg_dice_min", "seg_ms", "final_epoch_loss"):
+        if key in summary:
+            print(f"{key}: {summary[key]:.4f}")
+    print(f"wrote {summary['weights']}, {summary['checkpoint']} and {args.out / 'eval.json'}")
+    return 0
+
+
+def _eval(args: argparse.Namespace) -> int:
+    _set_torch_threads()
+    from kvd.perception.segmentation.dataset import eval_seeds
+    from kvd.perception.segmentation.infer import VesselSegmenter, evaluate_segmentation
+
+    seg = VesselSegmenter(args.weights, keep_largest_component=not args.all_components)
+    metrics = evaluate_segmentation(
+        seg, seeds=eval_seeds(args.frames), frame_scale=args.frame_scale, progress=True
+    )
+    print(f"weights: {seg.weights_path}")
+    for key, value in metrics.items():
+        print(f"{key}: {value:.4f}")
+    if args.json is not None:
+        args.json.write_text(json.dumps(metrics, indent=2) + "\n")
+        print(f"wrote {args.json}")
+    return 0
+
+
+def _segment(args: argparse.Namespace) -> int:
+    _set_torch_threads()
+    import cv2
+
+    from kvd.perception.segmentation.infer import VesselSegmenter
+
+    frame = cv2.imread(str(args.image), cv2.IMREAD_GRAYSCALE)
+    if frame is None:
+        raise SystemExit(f"cannot read image {args.image}")
+    mask = VesselSegmenter(args.weights).segment(frame)
+    out = args.out or args.image.with_suffix(".mask.png")
+    cv2.imwrite(str(out), mask.astype("uint8") * 255)
+    print(f"wrote {out}")
+    return 0
