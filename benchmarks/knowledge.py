@@ -1,4 +1,4 @@
-"""Figures of the knowledge stage: planning speed and path centring (segmentation, tip: later)."""
+"""Figures of the knowledge stage: planning speed and path centring, segmentation, tip detection."""
 
 from __future__ import annotations
 
@@ -97,8 +97,16 @@ def segmentation_section(runs: int = 5) -> dict[str, float | str]:
     if _missing("kvd.perception.segmentation"):
         print("# segmentation: skipped (kvd.perception.segmentation not installed)")
         return {}
-    print("# segmentation: no figures in this benchmark yet")
-    return {}
+    from kvd.perception.segmentation import VesselSegmenter, evaluate_segmentation
+
+    # The shipped weights on 20 frames of phantoms never seen in training, full resolution.
+    figures = evaluate_segmentation(VesselSegmenter(), progress=True)
+    return {
+        "seg_dice": float(figures["seg_dice"]),
+        "seg_dice_min": float(figures["seg_dice_min"]),
+        "seg_cldice": float(figures["seg_cldice"]),
+        "seg_ms": float(figures["seg_ms"]),
+    }
 
 
 def tip_section(runs: int = 5) -> dict[str, float | str]:
