@@ -114,8 +114,22 @@ def tip_section(runs: int = 5) -> dict[str, float | str]:
     if _missing("kvd.perception.tip"):
         print("# tip: skipped (kvd.perception.tip not installed)")
         return {}
-    print("# tip: no figures in this benchmark yet")
-    return {}
+    from kvd.perception.tip import YoloTipDetector, evaluate_tip_detector
+    from kvd.perception.tip.dataset import SimDriveConfig, sim_episodes
+
+    # The shipped detector with its tracker on phantoms disjoint from its training seeds
+    # (the same held-out set as `kvd perception eval-tip --seed 1`).
+    drive = SimDriveConfig(
+        phantom_seeds=tuple(range(91000, 91010)),
+        episodes_per_phantom=2,
+        moves_per_episode=10,
+        seed=2,
+    )
+    figures = evaluate_tip_detector(
+        YoloTipDetector(), sim_episodes(drive), use_tracker=True, total=drive.n_episodes
+    )
+    keys = ("tip_median_px", "tip_p95_px", "tip_median_mm", "tip_miss_rate", "tip_ms")
+    return {k: float(figures[k]) for k in keys}
 
 
 SECTIONS: dict[str, Callable[[int], dict[str, float | str]]] = {
