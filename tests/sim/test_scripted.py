@@ -68,6 +68,39 @@ def test_push_pull_only_controller_never_rotates(plat):
     assert res.steps > 0 and all(r.rotation_deg == 0.0 for r in res.reports)
 
 
+def test_config_rejects_bad_slack():
+    with pytest.raises(ValueError, match="slack_mm"):
+        ScriptedConfig(slack_mm=50.0, max_slack_mm=40.0)
+    with pytest.raises(ValueError, match="through_ostium_mm"):
+        ScriptedConfig(through_ostium_mm=-1.0)
+
+
+def _reached(rotate: bool) -> set[tuple[str, str]]:
+    """(phantom, target) pairs the controller reaches on arch-I and random phantoms 0..9."""
+    from kvd.phantom import Phantom
+
+    reached = set()
+    for seed in [None, *range(10)]:
+        phantom = Phantom.default() if seed is None else Phantom.random(seed)
+        p = SimPlatform(phantom=phantom, camera=SMALL)
+        for target in TARGETS:
+            p.reset(seed=0 if seed is None else 1)
+            if drive_to_target(p, target, ScriptedConfig(rotate=rotate)).success:
+                reached.add((str(seed), target))
+    return reached
+
+
+@pytest.mark.slow
+def test_without_rotation_some_branch_is_missed():
+    # Branch choice depends on the tip: with push/pull only (retract-and-retry still on),
+    # some branches the rotating controller reaches are missed.
+    with_rotation = _reached(rotate=True)
+    without = _reached(rotate=False)
+    assert {("None", t) for t in TARGETS} <= with_rotation
+    assert with_rotation - without, f"push/pull alone reached {sorted(without)}"
+    assert len(without) < len(with_rotation)
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("target", TARGETS)
 def test_reaches_each_branch_on_most_random_phantoms(target):

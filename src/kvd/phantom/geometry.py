@@ -98,7 +98,8 @@ class ArchParams:
     Attributes (the less obvious ones):
         arch_type: 'I', 'II' or 'III'; must match ``bca_height_mm / lca_diameter_mm``
             (<1, 1-2, >2), which :func:`kvd.phantom.phantom.validate_tree` checks.
-        bovine: The LCA leaves the BCA ``bovine_lca_offset_mm`` past the BCA ostium; the
+        bovine: The LCA leaves the BCA ``bovine_lca_offset_mm`` past the BCA ostium (its
+            crossing of the aortic wall; a few mm in a common-origin arch); the
             LSA then sits where it would with an aortic LCA (``gap_bca_lca_mm`` + LCA
             ostium + ``gap_lca_lsa_mm`` from the BCA).
         bovine_lca_angle_deg: Angle between the BCA and the bovine LCA where it leaves
@@ -177,7 +178,7 @@ class ArchParams:
             "bca_height_mm": (0.0, 40.0),
             "gap_bca_lca_mm": (1.0, 30.0),
             "gap_lca_lsa_mm": (1.0, 40.0),
-            "bovine_lca_offset_mm": (3.0, 30.0),
+            "bovine_lca_offset_mm": (0.5, 30.0),
             "bovine_lca_angle_deg": (20.0, 90.0),
             "bca_length_mm": (20.0, 90.0),
             "lca_length_mm": (20.0, 90.0),
@@ -240,7 +241,12 @@ NAMED_PARAMS: dict[str, ArchParams] = {
         gap_lca_lsa_mm=12.0,
     ),
     "bovine": ArchParams(
-        name="bovine", bovine=True, bca_height_mm=6.0, lca_tilt_deg=-12.0, gap_lca_lsa_mm=12.0
+        name="bovine",
+        bovine=True,
+        bca_height_mm=6.0,
+        lca_tilt_deg=-12.0,
+        gap_lca_lsa_mm=12.0,
+        bovine_lca_offset_mm=1.0,
     ),
 }
 
@@ -289,7 +295,9 @@ def random_params(
         bca_height_mm=factor * lca_d,
         gap_bca_lca_mm=u(5.5, 11.5),
         gap_lca_lsa_mm=u(6.5, 18.0),
-        bovine_lca_offset_mm=u(8.0, 14.0),
+        # Bovine (common origin): the LCA leaves the very proximal BCA, within a few mm of
+        # its ostium (the shared-ostium form is the commonest), not ~1 cm up the trunk.
+        bovine_lca_offset_mm=u(0.5, 5.0),
         bovine_lca_angle_deg=u(40.0, 60.0),
         bca_length_mm=u(45.0, 60.0),
         lca_length_mm=u(45.0, 60.0),

@@ -41,6 +41,13 @@ class ScriptedConfig:
         final_approach_mm: Inside the target branch and this close, swing the tip onto
             the target (rotation and feed chosen together).
         min_rotation_deg: Rotations smaller than this are skipped (saves motor time).
+        through_ostium_mm: A branch on the path whose own next branch on the path leaves it
+            within this distance of its ostium (the bovine LCA off the common trunk) is
+            entered aiming straight into that next branch.
+        max_slack_mm: Inserted wire beyond the tip's progress along the path that counts
+            as a loop (the shaft buckling into the arch or ascending aorta while the tip
+            is held); the controller then pulls until the slack is below ``slack_mm``.
+        slack_mm: Slack left after unlooping.
         off_path_margin_mm: Clearance beyond the local lumen radius that counts as off path.
         max_steps: Give up after this many moves.
         delta_px: Success tolerance in px of the reference (full-resolution) frame.
@@ -58,6 +65,9 @@ class ScriptedConfig:
     retry_backoff_mm: float = 0.0
     final_approach_mm: float = 15.0
     min_rotation_deg: float = 8.0
+    through_ostium_mm: float = 12.0
+    max_slack_mm: float = 120.0
+    slack_mm: float = 40.0
     off_path_margin_mm: float = 1.0
     max_steps: int = 400
     delta_px: float = PAPER_DELTA_PX
@@ -83,6 +93,17 @@ class ScriptedConfig:
         if not (0 <= self.final_approach_mm <= 100):
             raise ValueError(
                 f"ScriptedConfig.final_approach_mm must be in [0, 100], got {self.final_approach_mm!r}"
+            )
+        if not (0 <= self.through_ostium_mm <= 50):
+            raise ValueError(
+                "ScriptedConfig.through_ostium_mm must be in [0, 50], "
+                f"got {self.through_ostium_mm!r}"
+            )
+        if not (0 < self.slack_mm < self.max_slack_mm <= 1000):
+            raise ValueError(
+                "ScriptedConfig.slack_mm and max_slack_mm must satisfy "
+                f"0 < slack_mm < max_slack_mm <= 1000, got {self.slack_mm!r}, "
+                f"{self.max_slack_mm!r}"
             )
         if not (0 <= self.min_rotation_deg <= 90):
             raise ValueError(
@@ -321,6 +342,24 @@ class _Locator:
                     best = (branch, into, gap)
         return best
 
+    def through(self, branch: str, within_mm: float) -> np.ndarray | None:
+        """Direction into the next path branch when it leaves ``branch`` right at its ostium.
+
+        The bovine LCA leaves the common trunk within a few mm of the aortic wall: the tip
+        must face the LCA already when it passes the shared ostium, not the trunk.
+        """
+        child = self.child.get(branch)
+        if child is None:
+            return None
+        v, c = self.vessels[branch], self.vessels[child]
+        s = self.arclength[branch]
+        if s[c.ostium_index] - s[v.wall_index or 0] > within_mm:
+            return None
+        for _, _, name, into, _ in self.ostia:
+            if name == child:
+                return into
+        return None
+
     def _first_index(self, name: str) -> int:
         v = self.vessels[name]
         if v.parent is None:
@@ -413,8 +452,9 @@ def drive_to_target(
     retractions = 0
     recovering: tuple[str, float] | None = None
     retries: dict[str, int] = {}
-    # Consecutive rotate-only moves, pulls left to unfold a loop, stuck pulls in a row.
-    spins = [0, 0, 0]
+    # Consecutive rotate-only moves, pulls left to unfold a loop, stuck pulls in a row,
+    # unlooping (1 while pulling slack out).
+    spins = [0, 0, 0, 0]
     dist = _distance(gt.tip_mm, goal, cfg)
     for step in range(cfg.max_steps):
         if dist <= tol:
@@ -424,6 +464,7 @@ def drive_to_target(
             gt,
             goal,
             dist,
+            _slack_mm(gt, path, s_path),
             path,
             s_path,
             locator,
@@ -475,6 +516,7 @@ def _decide(
     gt: Any,
     goal: np.ndarray,
     dist: float,
+    slack_mm: float,
     path: np.ndarray,
     s_path: np.ndarray,
     locator: _Locator,
@@ -517,6 +559,19 @@ def _decide(
         return 2.0, turn, recovering, new_retraction
     if recovering is not None:
         return -cfg.retract_mm, 0.0, recovering, new_retraction
+    if slack_mm > cfg.max_slack_mm and not spins[3]:
+        # Far more wire in than the tip has advanced: the shaft is looping while the tip is
+        # held. Pull the loop out and count it as a failed try at the ostium ahead, so the
+        # next approach uses another tip orientation.
+        spins[3] = 1
+        ahead = locator.next_ostium(vessel, s_vessel, cfg.approach_mm)
+        if ahead is not None:
+            retries[ahead[0]] = retries.get(ahead[0], 0) + 1
+        new_retraction = True
+    if spins[3]:
+        if slack_mm > cfg.slack_mm:
+            return -cfg.retract_mm, 0.0, None, new_retraction
+        spins[3] = 0
     if spins[1] > 0:
         # The tip went backward while pushing: the wire is folding into a loop, which more
         # pushing only makes worse. Pull it straight first.
@@ -547,6 +602,10 @@ def _decide(
         enter = branch in locator.chain
         tries = retries.get(branch, 0)
         want = into if enter else -into
+        if enter and branch != locator.target:
+            deeper = locator.through(branch, cfg.through_ostium_mm)
+            if deeper is not None:
+                want = deeper
         if tries:
             # A retry after a wrong turn: try another tip orientation around the shaft.
             want = _rotate(want, axis, math.radians(90.0 * ((tries + 1) // 2) * (-1) ** tries))
@@ -573,6 +632,14 @@ def _decide(
                 t_mm = 0.0
     spins[0] = spins[0] + 1 if t_mm == 0.0 else 0
     return t_mm, r_deg, None, new_retraction
+
+
+def _slack_mm(gt: Any, path: np.ndarray, s_path: np.ndarray) -> float:
+    """Inserted wire length minus the tip's progress along the path (loops show here)."""
+    wire = np.asarray(gt.wire_mm, dtype=np.float64)
+    length = float(np.linalg.norm(np.diff(wire, axis=0), axis=1).sum())
+    i = int(np.argmin(np.linalg.norm(path - np.asarray(gt.tip_mm), axis=1)))
+    return length - float(s_path[i])
 
 
 def _distance(tip_mm: np.ndarray, goal_mm: np.ndarray, cfg: ScriptedConfig) -> float:
