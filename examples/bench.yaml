@@ -52,4 +52,14 @@ calibration:             # `kvd bench calibrate scale`
   width_px: 2448
   height_px: 2048
 
-log_path: null           # JSONL file of every command and reply
+log_path: null           # JSONL file of every command and reply (`kvd run` writes OUT/bench_log.jsonl)
+
+# `kvd run --platform bench`: where the task lies in the camera frame (px of the calibrated
+# width_px x height_px frame; pick them once on a frame of your phantom). The values below are
+# those of the simulated arch-I phantom in the 2448x2048 sim camera: replace them with yours.
+targets_px:              # the target point per branch; --target LSA|LCA|BCA needs its entry
+  LSA: [1531.9, 351.1]
+  LCA: [1236.4, 277.5]
+  BCA: [968.6, 339.8]
+start_tip_px: null       # [x, y] where the tip lies at the start; null: not checked
+start_tip_tolerance_px: 50.0  # kvd run refuses to move when the detected start tip is farther

@@ -22,6 +22,7 @@ _COMMAND_MODULES: list[tuple[str, str | None, str]] = [
     ("kvd.cli.knowledge", None, ""),
     ("kvd.cli.bench", "bench", "real bench: robot, camera, console, emulators"),
     ("kvd.cli.train", None, ""),
+    ("kvd.cli.run", None, ""),
 ]
 
 

@@ -15,6 +15,7 @@ from kvd.platform import Calibration
 from kvd.robot import ActionLimits, MotorConfig
 
 DRIVERS = ("robot", "console")
+BRANCHES = ("LSA", "LCA", "BCA")
 
 
 @dataclass(frozen=True)
@@ -68,6 +69,13 @@ class BenchConfig:
         limits: S, R, d_f, d_b.
         calibration: mm per px and image frame.
         log_path: JSONL file of every command and reply (None: logging module only).
+        targets_px: Target pixel (x, y) per branch (``LSA``, ``LCA``, ``BCA``) in frames of
+            the calibration's size, picked once on the phantom (``kvd run --target``).
+        start_tip_px: Where the tip lies in the frame at the start (out of the sheath);
+            None: not checked. ``kvd run`` refuses to move when the tip it detects at the
+            start is farther than ``start_tip_tolerance_px`` from it (wrong camera,
+            calibration or detection).
+        start_tip_tolerance_px: That tolerance, px of the calibrated frame.
     """
 
     driver: str = "robot"
@@ -77,10 +85,44 @@ class BenchConfig:
     limits: ActionLimits = field(default_factory=ActionLimits)
     calibration: CalibrationConfig = field(default_factory=CalibrationConfig)
     log_path: str | None = None
+    targets_px: dict[str, tuple[float, float]] = field(default_factory=dict)
+    start_tip_px: tuple[float, float] | None = None
+    start_tip_tolerance_px: float = 50.0
 
     def __post_init__(self) -> None:
         if self.driver not in DRIVERS:
             raise ValueError(f"BenchConfig.driver must be one of {DRIVERS}, got {self.driver!r}")
+        cal = self.calibration
+        points = {f"targets_px.{k}": v for k, v in self.targets_px.items()}
+        unknown = sorted(set(self.targets_px) - set(BRANCHES))
+        if unknown:
+            raise ValueError(f"BenchConfig.targets_px keys must be in {BRANCHES}, got {unknown}")
+        if self.start_tip_px is not None:
+            points["start_tip_px"] = self.start_tip_px
+        for name, xy in points.items():
+            ok = len(xy) == 2 and all(isinstance(v, (int, float)) and math.isfinite(v) for v in xy)
+            if not ok or not (0 <= xy[0] < cal.width_px and 0 <= xy[1] < cal.height_px):
+                raise ValueError(
+                    f"BenchConfig.{name} must be (x, y) px inside the {cal.width_px}x"
+                    f"{cal.height_px} calibrated frame, got {xy!r}"
+                )
+        tol = self.start_tip_tolerance_px
+        if not (isinstance(tol, (int, float)) and math.isfinite(tol) and tol > 0):
+            raise ValueError(f"BenchConfig.start_tip_tolerance_px must be > 0, got {tol!r}")
+
+    def target_px(self, name: str) -> tuple[float, float]:
+        """The target pixel of a branch.
+
+        Raises:
+            ValueError: The config has none for it (names the key to add).
+        """
+        if name not in self.targets_px:
+            raise ValueError(
+                f"the bench config has no target for {name!r}: add targets_px: {{{name}: [x, y]}} "
+                f"(pixels of the {self.calibration.width_px}x{self.calibration.height_px} frame)"
+            )
+        x, y = self.targets_px[name]
+        return float(x), float(y)
 
 
 # Nested sections: (dotted key) -> dataclass.
@@ -98,6 +140,10 @@ _SECTIONS: dict[str, type] = {
 def _coerce(where: str, type_text: str, value: Any) -> Any:
     if value is None or isinstance(value, bool):
         return value
+    if type_text.startswith("dict") and isinstance(value, dict):  # targets_px: {LSA: [x, y]}
+        return {str(k): _coerce(f"{where}.{k}", "tuple[float, float]", v) for k, v in value.items()}
+    if type_text.startswith("dict"):
+        raise ValueError(f"{where} must be a mapping, got {value!r}")
     if "tuple" in type_text and isinstance(value, list):
         return tuple(float(v) if isinstance(v, int) else v for v in value)
     if type_text.startswith("float") and isinstance(value, int):  # YAML writes 1000.0 as 1000
@@ -145,6 +191,8 @@ def bench_config_to_dict(config: BenchConfig) -> dict[str, Any]:
             return {f.name: plain(getattr(value, f.name)) for f in dataclasses.fields(value)}
         if isinstance(value, tuple):
             return [plain(v) for v in value]
+        if isinstance(value, dict):
+            return {k: plain(v) for k, v in value.items()}
         return value
 
     return plain(config)

@@ -122,6 +122,36 @@ class BenchPlatform(Platform):
             turn -= step
         self.driver.zero()
 
+    def odometry_mm(self) -> float:
+        """The push-pull position the device itself reports (``STAT`` / ``STATUS``), mm."""
+        self.connect()
+        return float(self.driver.status().position_mm)
+
+    def resync_translation(self, start_odometry_mm: float) -> float:
+        """Book a translation the host never saw complete (a motion cut short by an error or
+        Ctrl-C), so that a retraction afterwards brings the wire back to the start.
+
+        The driver books a move when its DONE / reply arrives; a motion stopped half-way has
+        moved the wire without being booked. The device's odometry knows how far: the
+        accumulated translation is set to ``odometry_mm() - start_odometry_mm``.
+
+        Args:
+            start_odometry_mm: :meth:`odometry_mm` read at the start of the range (after reset).
+
+        Returns:
+            The correction applied, mm (0 when host and device agree to the device's 3
+            reported decimals).
+        """
+        actual = self.odometry_mm() - start_odometry_mm
+        correction = actual - self.driver.guard.accumulated_translation_mm
+        if abs(correction) <= 5e-3:  # the device reports mm with 3 decimals
+            return 0.0
+        self.driver.guard.accumulated_translation_mm = actual
+        self.log.record(
+            "platform", "event", "resync", correction_mm=correction, accumulated_mm=actual
+        )
+        return correction
+
     def capture(self) -> np.ndarray:
         """One mono uint8 frame from the configured camera (recorded if ``record_dir`` is set)."""
         if self.frame_source is None:
