@@ -176,7 +176,7 @@ def test_bench_config_targets_and_start_tip_are_validated():
 
 
 def test_a_motion_cut_short_by_ctrl_c_is_booked_then_retracted(tmp_path):
-    """What `kvd run` does after Ctrl-C on the bench: resync from the robot's odometry, retract."""
+    """After Ctrl-C on the bench the cut move is booked from the odometry; retraction goes home."""
     import _thread
     import threading
 
@@ -197,11 +197,10 @@ def test_a_motion_cut_short_by_ctrl_c_is_booked_then_retracted(tmp_path):
             threading.Timer(0.2, _thread.interrupt_main).start()  # T_P of 10 mm: ~580 ms
             with pytest.raises(KeyboardInterrupt):
                 bench.move(10.0, 0.0)
-            assert bench.accumulated_translation_mm == pytest.approx(5.0)  # the cut move: unbooked
-            fix = bench.resync_translation(start)
-            assert 1.0 < fix < 9.0 and emu.commands("STOP")
+            # The driver books the part of the cut move that happened, from the odometry.
+            assert 6.0 < bench.accumulated_translation_mm < 14.0 and emu.commands("STOP")
             assert bench.accumulated_translation_mm == pytest.approx(emu.position_mm, abs=1e-3)
-            assert bench.resync_translation(start) == 0.0  # agreed now
+            assert bench.resync_translation(start) == 0.0  # host and robot agree
             res = retract(bench, 20.0)
             assert res.complete and abs(emu.position_mm) < 1e-2
             assert abs(emu.wire.inserted_mm) < 1e-2

@@ -174,6 +174,10 @@ def test_ctrl_c_during_a_move_stops_the_motors():
         assert not emu.motors_running
         assert emu.commands("STOP")
         assert emu.wire.inserted_mm < 15.0
+        # The part of the move that happened is booked, so a retraction brings the wire home.
+        moved_mm = robot.status().position_mm
+        assert moved_mm > 0.0
+        assert robot.accumulated_translation_mm == pytest.approx(moved_mm, abs=1e-3)
         robot.disconnect()
 
 

@@ -200,7 +200,13 @@ class SerialRobot(MotionDriver):
             notes.append(f"rotation stopped early (code {done_r[2]})")
         trans_exec = 0.0
         if translation_mm != 0.0 and not notes:
-            done_p = self._run_motor("MOVE", translation_mm, t_p)
+            try:
+                done_p = self._run_motor("MOVE", translation_mm, t_p)
+            except BaseException:
+                # The motion was cut short (error, Ctrl-C) after the wire may have moved:
+                # book what the robot's odometry says, so a retraction brings it home.
+                self._book_from_odometry()
+                raise
             trans_exec = done_p[1]
             if done_p[2] != proto.CODE_OK:
                 notes.append(f"translation stopped early (code {done_p[2]})")
@@ -215,6 +221,15 @@ class SerialRobot(MotionDriver):
             stalled=bool(notes),
             message="; ".join(notes),
         )
+
+    def _book_from_odometry(self) -> None:
+        """Set the accumulated translation to the robot's odometry (zeroed with it); best effort."""
+        try:
+            position_mm = self.status().position_mm
+        except Exception as exc:  # the link may be what failed: keep the host's count
+            logger.warning("could not read the odometry after an interrupted move: %s", exc)
+            return
+        self.guard.commit(position_mm - self.guard.accumulated_translation_mm, 0.0)
 
     def stop(self) -> bool:
         """Send STOP and wait briefly for its ACK; never raises."""
