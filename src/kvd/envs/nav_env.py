@@ -193,6 +193,14 @@ class GuidewireNavEnv(gym.Env):
     the new tip, and scores it. The episode ends on success (tip within delta of the target),
     when a move would leave the movement range (R_bp; nothing moves), or at the step limit.
 
+    Units in ``info``: ``tip_px``, ``target_px`` and ``tip_fullres_px`` differ on purpose.
+    ``tip_px`` and ``target_px`` are pixels of the frame the platform renders (e.g. 612x512);
+    every distance (``distance_to_target_px``, ``distance_to_path_px``,
+    ``path_remaining_px``, ``tip_boundary_px``) and ``tip_fullres_px`` are in pixels of the
+    full-resolution camera (``reference_width_px``, 2448 by default), the paper's units, so
+    delta = 40 px and the reward weights mean what they mean in the paper.
+    ``frame_to_fullres`` is the factor between the two.
+
     Args:
         config: Env configuration; None is ``NavEnvConfig()``.
         platform: Platform to drive; None builds a :class:`kvd.sim.SimPlatform` from config.
@@ -414,6 +422,8 @@ class GuidewireNavEnv(gym.Env):
         d_target = float(np.hypot(*(self._tip - self._target))) * self._to_full
         return {
             "tip_px": self._tip.copy(),
+            "tip_fullres_px": tip_full,
+            "frame_to_fullres": self._to_full,
             "tip_mm": cal.px_to_mm(self._tip),
             "tip_detected": self._tip_detected,
             "target_px": self._target.copy(),
