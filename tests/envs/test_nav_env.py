@@ -110,6 +110,19 @@ def test_boundary_penalty_terminates_without_moving():
     assert not term and info["translation_mm"] == pytest.approx(-4.0)
 
 
+def test_default_boundary_penalty_is_never_better_than_standing_still():
+    # Leaving the range earns the current step cost times the steps left: what standing
+    # still until truncation would earn (undiscounted), so retracting out of range never pays.
+    env = GuidewireNavEnv(platform=FakePlatform(), backward_range_mm=5.0, max_episode_steps=10)
+    env.reset(seed=0)
+    _, r_still, *_ = env.step(np.zeros(2, dtype=np.float32))  # step 1: stay
+    _, r_out, term, _, info = env.step(np.array([-1.0, 0.0], dtype=np.float32))  # step 2: out
+    assert term and info["out_of_range"]
+    assert r_still < 0.0
+    assert r_out == pytest.approx(9 * r_still)  # steps 2..10 of standing still
+    assert r_out == info["reward_boundary"]
+
+
 def test_truncation_at_the_step_limit_and_success():
     env = GuidewireNavEnv(platform=FakePlatform(), max_episode_steps=3)
     env.reset(seed=1)

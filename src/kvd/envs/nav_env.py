@@ -17,7 +17,12 @@ from kvd.envs.observations import (
     explicit_observation,
     resize_gray_to_rgb,
 )
-from kvd.envs.rewards import nearest_path_point, remaining_path_length, step_reward
+from kvd.envs.rewards import (
+    continuous_reward,
+    nearest_path_point,
+    remaining_path_length,
+    step_reward,
+)
 from kvd.knowledge import Knowledge
 from kvd.perception.tip import TrackerSmoothing
 from kvd.planning import PlannerConfig
@@ -61,7 +66,11 @@ class NavEnvConfig:
         backward_range_mm: d_b of the movement range.
         success_distance_px: delta, full-res px (paper: 40).
         success_reward: R_s (paper: 50).
-        boundary_penalty: R_bp (value not given in the paper).
+        boundary_penalty: R_bp (value not given in the paper). ``None`` (default): the
+            continuous reward of the current state times the steps left in the episode, i.e.
+            leaving the movement range earns what standing still until truncation would. A
+            fixed value is easily gamed: with the paper's weights one step costs ~10-20, so a
+            fixed R_bp = -50 made SAC retract out of range within ~4 steps (measured).
         w1: Path-deviation weight (paper: 0.005 per full-res px).
         w2: Remaining-path weight (paper: 0.01 per full-res px).
         euclidean_weight: Baseline reward per full-res px of tip-target distance.
@@ -95,7 +104,7 @@ class NavEnvConfig:
     backward_range_mm: float = 20.0
     success_distance_px: float = 40.0
     success_reward: float = 50.0
-    boundary_penalty: float = -50.0
+    boundary_penalty: float | None = None
     w1: float = 0.005
     w2: float = 0.01
     euclidean_weight: float = 0.01
@@ -147,9 +156,14 @@ class NavEnvConfig:
             v = getattr(self, name)
             if not (math.isfinite(v) and 0 <= v <= 1e3):
                 raise ValueError(f"NavEnvConfig.{name} must be in [0, 1000], got {v!r}")
-        for name in ("success_reward", "boundary_penalty"):
-            if not math.isfinite(getattr(self, name)):
-                raise ValueError(f"NavEnvConfig.{name} must be finite, got {getattr(self, name)!r}")
+        if not math.isfinite(self.success_reward):
+            raise ValueError(
+                f"NavEnvConfig.success_reward must be finite, got {self.success_reward!r}"
+            )
+        if self.boundary_penalty is not None and not math.isfinite(self.boundary_penalty):
+            raise ValueError(
+                f"NavEnvConfig.boundary_penalty must be finite or None, got {self.boundary_penalty!r}"
+            )
         if not (math.isfinite(self.initial_rotation_deg) and 0 <= self.initial_rotation_deg <= 180):
             raise ValueError(
                 f"NavEnvConfig.initial_rotation_deg must be in [0, 180], "
@@ -369,18 +383,25 @@ class GuidewireNavEnv(gym.Env):
         self._obs = self._observe(frame)
         info = self._measure()
         success = info["distance_to_target_px"] <= cfg.success_distance_px
-        reward, terms = step_reward(
-            cfg.reward,
-            success=success,
-            out_of_range=out_of_range,
-            success_reward=cfg.success_reward,
-            boundary_penalty=cfg.boundary_penalty,
+        shaping = dict(
             distance_to_path_px=info["distance_to_path_px"],
             remaining_px=info["path_remaining_px"],
             distance_to_target_px=info["distance_to_target_px"],
             w1=cfg.w1,
             w2=cfg.w2,
             euclidean_weight=cfg.euclidean_weight,
+        )
+        boundary_penalty = cfg.boundary_penalty
+        if boundary_penalty is None:
+            steps_left = cfg.max_episode_steps - self._steps + 1
+            boundary_penalty = steps_left * sum(continuous_reward(cfg.reward, **shaping).values())
+        reward, terms = step_reward(
+            cfg.reward,
+            success=success,
+            out_of_range=out_of_range,
+            success_reward=cfg.success_reward,
+            boundary_penalty=boundary_penalty,
+            **shaping,
         )
         terminated = bool(success or out_of_range)
         truncated = bool(not terminated and self._steps >= cfg.max_episode_steps)
