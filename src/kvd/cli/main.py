@@ -23,6 +23,7 @@ _COMMAND_MODULES: list[tuple[str, str | None, str]] = [
     ("kvd.cli.bench", "bench", "real bench: robot, camera, console, emulators"),
     ("kvd.cli.train", None, ""),
     ("kvd.cli.run", None, ""),
+    ("kvd.cli.evaluate", None, ""),
 ]
 
 

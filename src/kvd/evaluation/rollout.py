@@ -491,7 +491,10 @@ def make_run_env(policy: LoadedPolicy, platform: Platform, **env_overrides: Any)
     run_cfg = dataclasses.replace(cfg, target=target, env=env_fields)
     env = make_env(run_cfg, platform_factory=lambda: platform)
     want, got = policy.model.observation_space, env.observation_space
-    if want.shape != got.shape or want.dtype != got.dtype:
+    # SB3 stores image spaces channels-first (VecTransposeImage) and transposes in predict.
+    got_shape, want_shape = tuple(got.shape or ()), tuple(want.shape or ())
+    hwc_as_chw = len(got_shape) == 3 and want_shape == (got_shape[2], *got_shape[:2])
+    if (want_shape != got_shape and not hwc_as_chw) or want.dtype != got.dtype:
         env.close()
         raise ValueError(
             f"the env's observation {got} does not match the policy's {want}: "

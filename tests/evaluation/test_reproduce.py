@@ -1,0 +1,116 @@
+"""A tiny end-to-end reproduce run on the fake platform; skip on rerun; remaking from files."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from kvd.cli.main import main
+from kvd.envs.testing import FakePlatform
+from kvd.evaluation.reproduce import ReproduceConfig, SpeedProbe, reproduce, training_state
+
+TINY = dict(
+    batch_size=32,
+    learning_starts=50,
+    train_freq=4,
+    encoder="test-cnn",
+    obs_size_px=40,
+    net_arch=(32, 32),
+    buffer_size=1000,
+    checkpoint_every=0,
+    eval_every=0,
+    env={"max_episode_steps": 20},
+)
+
+
+def test_tiny_reproduce_writes_table_and_figures_then_skips(tmp_path, capsys):
+    cfg = ReproduceConfig(
+        targets=("LSA",),
+        variants=("baseline", "kvd"),
+        steps=200,
+        episodes=2,
+        train_overrides=TINY,
+        baseline_overrides={"batch_size": 16},
+        probe_steps=20,
+        progress=False,
+    )
+    res = reproduce(cfg, tmp_path, platform_factory=FakePlatform)
+    printed = capsys.readouterr().out
+    assert "estimated time for 2 training runs" in printed
+    assert "baseline: SB3 CnnPolicy (NatureCNN on raw frames)" in printed and "batch 16" in printed
+    assert res.trained == [("LSA", "baseline"), ("LSA", "kvd")] and not res.skipped_training
+    assert res.tested == res.trained and all(r > 0 for r in res.steps_per_s.values())
+    for v in ("baseline", "kvd"):
+        run = tmp_path / "LSA" / v
+        assert (run / "final_model.zip").is_file()
+        m = json.loads((run / "test" / "metrics.json").read_text())
+        assert m["n_episodes"] == 2 and m["meta"]["variant"] == v and m["meta"]["seeds"] == [0, 1]
+        assert len(list((run / "test" / "trajectories").glob("episode_*.json"))) == 2
+        assert (run / "test" / "background.png").is_file() and (
+            run / "test" / "metrics.md"
+        ).is_file()
+        lengths = [e["episode_length"] for e in m["episodes"]]
+        assert all(1 <= n <= 20 for n in lengths)
+        assert m["metrics"]["episode_length"]["mean"] == pytest.approx(sum(lengths) / 2)
+    table = (tmp_path / "table.md").read_text()
+    assert "| LSA | baseline (n=2) |" in table and "| LSA | kvd (n=2) |" in table
+    assert "SR % ↑" in table and "**" in table and "CnnPolicy" in table
+    for name in ("LSA_training_curves.png", "LSA_trajectories.png", "results.json"):
+        assert (tmp_path / name).stat().st_size > 1000
+
+    again = reproduce(cfg, tmp_path, platform_factory=FakePlatform)
+    assert again.trained == [] and again.tested == []
+    assert again.skipped_training == again.skipped_testing == [("LSA", "baseline"), ("LSA", "kvd")]
+    # A different config in the same folder is refused, not silently overwritten.
+    other = ReproduceConfig(
+        targets=("LSA",), variants=("kvd",), steps=300, train_overrides=TINY, progress=False
+    )
+    with pytest.raises(ValueError, match="another config"):
+        training_state(tmp_path / "LSA" / "kvd", other.train_config("LSA", "kvd"))
+
+    # The table and the figures are remade from the saved files alone.
+    (tmp_path / "table.md").unlink()
+    (tmp_path / "LSA_trajectories.png").unlink()
+    assert main(["table", str(tmp_path)]) == 0
+    assert main(["plot-trajectories", str(tmp_path), "--no-curves"]) == 0
+    assert (tmp_path / "table.md").read_text() == table
+    assert (tmp_path / "LSA_trajectories.png").is_file()
+    assert main(["table", str(tmp_path / "missing")]) == 2
+
+
+def test_speed_probe_estimate_and_config_validation():
+    p = SpeedProbe(env_step_s=0.1, train_step_s=0.5)
+    assert p.estimate_s(0, 1000, 100) == pytest.approx(100 * 0.1 + 900 * 0.5)
+    assert p.estimate_s(400, 1000, 100) == pytest.approx(600 * 0.5)
+    assert ReproduceConfig(steps_scale=0.1).total_steps("LCA") == 30_000
+    assert ReproduceConfig(steps=500).total_steps("LSA") == 500
+    with pytest.raises(ValueError, match="ReproduceConfig.variants"):
+        ReproduceConfig(variants=("pc+xx",))
+    with pytest.raises(ValueError, match="ReproduceConfig.steps_scale"):
+        ReproduceConfig(steps_scale=0.0)
+
+
+def test_training_state_done_resume_fresh(tmp_path, capsys):
+    from kvd.agents.sac import train
+
+    cfg = ReproduceConfig(
+        targets=("LSA",),
+        variants=("kvd",),
+        steps=200,
+        episodes=1,
+        train_overrides={**TINY, "checkpoint_every": 100},
+        probe_steps=0,
+        progress=False,
+    )
+    run = tmp_path / "LSA" / "kvd"
+    assert training_state(run, cfg.train_config("LSA", "kvd")) == "fresh"
+    train(cfg.train_config("LSA", "kvd"), run, platform_factory=FakePlatform)
+    assert training_state(run, cfg.train_config("LSA", "kvd")) == "done"
+    longer = ReproduceConfig(**{**cfg.__dict__, "steps": 300})
+    assert training_state(run, longer.train_config("LSA", "kvd")) == "resume"
+    res = reproduce(longer, tmp_path, platform_factory=FakePlatform)
+    assert res.trained == [("LSA", "kvd")] and res.tested == [("LSA", "kvd")]
+    assert "resuming from 200" in capsys.readouterr().out
+    assert (run / "checkpoints" / "sac_300_steps.zip").is_file()
+    assert json.loads((run / "config.json").read_text())["total_steps"] == 300
