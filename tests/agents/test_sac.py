@@ -6,21 +6,9 @@ import pytest
 
 from kvd.agents.sac import VARIANTS, TrainConfig, latest_checkpoint, train
 from kvd.envs.testing import FakePlatform
+from tests.helpers import TINY_TRAIN
 
-TINY = dict(
-    total_steps=300,
-    batch_size=32,
-    learning_starts=50,
-    train_freq=4,
-    encoder="test-cnn",
-    obs_size_px=40,
-    net_arch=(32, 32),
-    buffer_size=1000,
-    checkpoint_every=0,
-    eval_every=0,
-    progress=False,
-    env={"max_episode_steps": 20},
-)
+TINY = {**TINY_TRAIN, "total_steps": 300, "progress": False}
 
 
 @pytest.mark.parametrize("variant", sorted(VARIANTS))

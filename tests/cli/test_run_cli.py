@@ -8,10 +8,10 @@ import cv2
 import pytest
 
 from kvd.cli.main import main
-from kvd.envs.testing import FakePlatform
 from kvd.hardware import emulators
 from kvd.hardware.config import bench_config_from_dict, load_bench_config, save_bench_config
 from kvd.robot import MotorConfig, rotation_time_ms, translation_time_ms
+from tests.helpers import train_tiny_policy
 
 pytest.importorskip("serial")
 
@@ -21,16 +21,7 @@ SMALL = ["--width-px", "1224", "--height-px", "1024", "--video-width-px", "306"]
 
 @pytest.fixture(scope="module")
 def policy_dir(tmp_path_factory):
-    from kvd.agents.sac import TrainConfig, train
-
-    out = tmp_path_factory.mktemp("policy")
-    cfg = TrainConfig(
-        total_steps=40, batch_size=8, learning_starts=20, train_freq=4, encoder="test-cnn",
-        obs_size_px=40, net_arch=(8, 8), buffer_size=100, checkpoint_every=0, eval_every=0,
-        progress=False, env={"max_episode_steps": 20},
-    )  # fmt: skip
-    train(cfg, out, platform_factory=FakePlatform)
-    return out
+    return train_tiny_policy(tmp_path_factory.mktemp("policy"), max_episode_steps=20)
 
 
 @pytest.fixture

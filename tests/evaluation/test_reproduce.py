@@ -9,19 +9,7 @@ import pytest
 from kvd.cli.main import main
 from kvd.envs.testing import FakePlatform
 from kvd.evaluation.reproduce import ReproduceConfig, SpeedProbe, reproduce, training_state
-
-TINY = dict(
-    batch_size=32,
-    learning_starts=50,
-    train_freq=4,
-    encoder="test-cnn",
-    obs_size_px=40,
-    net_arch=(32, 32),
-    buffer_size=1000,
-    checkpoint_every=0,
-    eval_every=0,
-    env={"max_episode_steps": 20},
-)
+from tests.helpers import TINY_TRAIN as TINY
 
 
 def test_tiny_reproduce_writes_table_and_figures_then_skips(tmp_path, capsys):

@@ -22,6 +22,7 @@ from kvd.evaluation import (
     run_episode,
 )
 from kvd.robot import ActionLimits, MotorConfig, translation_time_ms
+from tests.helpers import train_tiny_policy
 
 
 class LineEnv(gym.Env):
@@ -161,16 +162,7 @@ def test_retract_reports_a_platform_that_does_not_move():
 
 @pytest.fixture(scope="module")
 def run_dir(tmp_path_factory):
-    from kvd.agents.sac import TrainConfig, train
-
-    out = tmp_path_factory.mktemp("run")
-    cfg = TrainConfig(
-        total_steps=40, batch_size=8, learning_starts=20, train_freq=4, encoder="test-cnn",
-        obs_size_px=40, net_arch=(8, 8), buffer_size=100, checkpoint_every=0, eval_every=0,
-        progress=False, env={"max_episode_steps": 10},
-    )  # fmt: skip
-    train(cfg, out, platform_factory=FakePlatform)
-    return out
+    return train_tiny_policy(tmp_path_factory.mktemp("run"), max_episode_steps=10)
 
 
 def test_load_policy_from_a_run_folder_or_zip(run_dir, tmp_path):
