@@ -20,7 +20,7 @@ TINY_TRAIN: dict[str, Any] = dict(
 )
 
 
-def train_tiny_policy(out: Path, max_episode_steps: int = 20) -> Path:
+def train_tiny_policy(out: Path, max_episode_steps: int = 20, variant: str = "kvd") -> Path:
     """A 40-step SAC run folder on the fake platform (enough to load and run a policy)."""
     from kvd.agents.sac import TrainConfig, train
     from kvd.envs.testing import FakePlatform
@@ -28,6 +28,7 @@ def train_tiny_policy(out: Path, max_episode_steps: int = 20) -> Path:
     cfg = TrainConfig(
         **{
             **TINY_TRAIN,
+            "variant": variant,
             "total_steps": 40,
             "batch_size": 8,
             "learning_starts": 20,

@@ -55,3 +55,18 @@ def test_resnet18_loads_a_local_weights_file(tmp_path):
     torch.save(torchvision.models.resnet18(weights=None).state_dict(), path)
     enc = FrozenEncoder("resnet18", weights=path)
     assert enc.encode(np.zeros((64, 64, 3), np.uint8)).shape == (512,)
+
+
+def test_wrapper_appends_the_knowledge_state_to_the_features():
+    from kvd.envs import STATE_FEATURES
+
+    base = GuidewireNavEnv(
+        platform=FakePlatform(), obs_width_px=48, obs_height_px=48, knowledge_state=True
+    )
+    env = EncoderWrapper(base, "test-cnn")
+    n = len(STATE_FEATURES)
+    assert env.observation_space.shape == (16 + n,)
+    obs, _ = env.reset(seed=0)
+    raw, _ = base.reset(seed=0)
+    np.testing.assert_array_equal(obs[16:], raw["state"])
+    np.testing.assert_allclose(obs[:16], env.encoder.encode(raw["image"]), rtol=1e-6)

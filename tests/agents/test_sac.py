@@ -62,3 +62,39 @@ def test_resume_continues_step_count_and_replay(tmp_path):
         train(
             TrainConfig(variant="pc", **TINY), tmp_path, resume=True, platform_factory=FakePlatform
         )
+
+
+def test_feature_normalization_learns_the_statistics_and_holds_them_in_test_mode(tmp_path):
+    import numpy as np
+    import torch
+    from stable_baselines3 import SAC
+
+    from kvd.agents.sac import NormalizedFeatures
+
+    cfg = TrainConfig(variant="kvd+state", **TINY)
+    res = train(cfg, tmp_path, platform_factory=FakePlatform)
+    m = SAC.load(res.final_model)
+    ext = m.policy.actor.features_extractor
+    assert isinstance(ext, NormalizedFeatures)
+    # The running mean moved from 0 towards the mean of the observations.
+    from kvd.agents.sac import make_env
+
+    env = make_env(cfg, platform_factory=FakePlatform)
+    env.action_space.seed(0)
+    obs = [env.reset(seed=0)[0]]
+    for _ in range(100):
+        o, _, te, tr, _ = env.step(env.action_space.sample())
+        obs.append(o if not (te or tr) else env.reset()[0])
+    obs = np.asarray(obs, dtype=np.float32)
+    mean = torch.as_tensor(obs.mean(0))
+    start_gap = mean.norm()
+    assert (ext.norm.running_mean - mean).norm() < 0.5 * start_gap
+    # Test mode: an action does not depend on what else is in the batch.
+    m.policy.set_training_mode(False)
+    x = torch.as_tensor(obs[:4])
+    with torch.no_grad():
+        alone = m.policy.actor(x[:1], deterministic=True)
+        batch = m.policy.actor(x, deterministic=True)[:1]
+    np.testing.assert_allclose(alone.numpy(), batch.numpy(), atol=1e-6)
+    # Old runs (no such field in config.json) did not normalize.
+    assert TrainConfig.from_json('{"net_arch": [8], "env": {}}').normalize_features is False

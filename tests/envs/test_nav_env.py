@@ -176,3 +176,34 @@ def test_phantom_drawn_per_episode():
         seen.add(env.platform.phantom.name)
         assert env.observation_space.contains(obs) and np.isfinite(info["distance_to_path_px"])
     assert len(seen) >= 2
+
+
+def test_knowledge_state_vector_matches_the_step(sim_platform):
+    from kvd.envs import STATE_FEATURES
+
+    env = GuidewireNavEnv(platform=sim_platform, target="LSA", knowledge_state=True)
+    obs, info0 = env.reset(seed=5)
+    assert set(obs) == {"image", "state"} and obs["state"].shape == (len(STATE_FEATURES),)
+    s0 = dict(zip(STATE_FEATURES, obs["state"], strict=True))
+    assert s0["tip_dx"] == s0["tip_dy"] == s0["last_translation"] == s0["time"] == 0.0
+    assert s0["path_remaining"] == pytest.approx(1.0, abs=0.02)
+    obs, _, _, _, info = env.step(np.array([0.5, -0.25], dtype=np.float32))
+    s = dict(zip(STATE_FEATURES, obs["state"], strict=True))
+    cal = sim_platform.calibration
+    cfg = env.config
+    moved_mm = (info["tip_px"] - info0["tip_px"]) * cal.mm_per_px / cfg.max_translation_mm
+    assert (s["tip_dx"], s["tip_dy"]) == pytest.approx(tuple(moved_mm), abs=1e-5)
+    to_target = (info["target_px"] - info["tip_px"]) * cal.mm_per_px / 100.0
+    assert (s["to_target_x"], s["to_target_y"]) == pytest.approx(tuple(to_target), abs=1e-5)
+    span = cfg.forward_range_mm + cfg.backward_range_mm
+    inserted = 2 * (info["accumulated_translation_mm"] + cfg.backward_range_mm) / span - 1
+    assert s["inserted"] == pytest.approx(inserted, abs=1e-5)
+    assert (s["last_translation"], s["last_rotation"]) == pytest.approx((0.5, -0.25))
+    assert s["time"] == pytest.approx(1 / cfg.max_episode_steps)
+    assert np.hypot(s["path_dir_x"], s["path_dir_y"]) == pytest.approx(1.0, abs=1e-5)
+    assert s["path_remaining"] < s0["path_remaining"]  # a push up the descending aorta
+    # Only the image goes to the image channel: the same frame as without the state.
+    plain = GuidewireNavEnv(platform=sim_platform, target="LSA")
+    img, _ = plain.reset(seed=5)
+    obs2, _ = env.reset(seed=5)
+    np.testing.assert_array_equal(obs2["image"], img)

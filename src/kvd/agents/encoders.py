@@ -6,6 +6,7 @@ import os
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -212,8 +213,12 @@ class EncoderWrapper(gym.ObservationWrapper):
     """Replace image observations by the frozen encoder's pooled features (once per step), so
     the replay buffer stores feature vectors and SB3 sees a plain Box.
 
+    A ``Dict(image=..., state=...)`` observation (``NavEnvConfig.knowledge_state``) becomes
+    the features followed by the state vector.
+
     Args:
-        env: Env with (H, W, 3) uint8 image observations.
+        env: Env with (H, W, 3) uint8 image observations, or a Dict with such an ``image``
+            and a flat float ``state``.
         encoder: A :class:`FrozenEncoder` or a registry name.
         weights: Weights file when ``encoder`` is a name.
     """
@@ -226,6 +231,13 @@ class EncoderWrapper(gym.ObservationWrapper):
     ) -> None:
         super().__init__(env)
         space = env.observation_space
+        self._state_dim = 0
+        if isinstance(space, gym.spaces.Dict) and set(space.spaces) == {"image", "state"}:
+            state = space["state"]
+            if not (isinstance(state, gym.spaces.Box) and len(state.shape) == 1):
+                raise ValueError(f"EncoderWrapper needs a flat Box 'state', got {state}")
+            self._state_dim = int(state.shape[0])
+            space = space["image"]
         if not (
             isinstance(space, gym.spaces.Box)
             and space.dtype == np.uint8
@@ -235,8 +247,11 @@ class EncoderWrapper(gym.ObservationWrapper):
         self.encoder = (
             encoder if isinstance(encoder, FrozenEncoder) else FrozenEncoder(encoder, weights)
         )
-        d = self.encoder.feature_dim
+        d = self.encoder.feature_dim + self._state_dim
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, (d,), dtype=np.float32)
 
-    def observation(self, observation: np.ndarray) -> np.ndarray:
+    def observation(self, observation: Any) -> np.ndarray:
+        if self._state_dim:
+            features = self.encoder.encode(observation["image"])
+            return np.concatenate([features, np.asarray(observation["state"], np.float32)])
         return self.encoder.encode(observation)

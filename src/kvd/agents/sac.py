@@ -13,9 +13,12 @@ from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
+import torch
+from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
+from torch import nn
 
 from kvd.agents.encoders import DEFAULT_ENCODER, ENCODERS, EncoderWrapper, FrozenEncoder
-from kvd.agents.variants import VARIANT_NAMES
+from kvd.agents.variants import EXTRA_VARIANT_NAMES, VARIANT_NAMES
 from kvd.envs import TARGETS, GuidewireNavEnv, NavEnvConfig
 
 
@@ -29,6 +32,10 @@ class Variant:
         explicit_observation: EO: the explicit observation; else raw frames.
         path_reward: PNR: the path navigation reward; else the Euclidean baseline reward.
         obs_size_px: Default side of the (square) observation image.
+        knowledge_state: Also feed the policy the knowledge state vector
+            (``NavEnvConfig.knowledge_state``).
+        image: The policy sees the image (through the CNN); ``False`` with
+            ``knowledge_state``: the state vector alone (MlpPolicy).
     """
 
     name: str
@@ -36,6 +43,8 @@ class Variant:
     explicit_observation: bool
     path_reward: bool
     obs_size_px: int
+    knowledge_state: bool = False
+    image: bool = True
 
     @property
     def observation(self) -> str:
@@ -47,7 +56,7 @@ class Variant:
 
     @property
     def policy(self) -> str:
-        return "MlpPolicy" if self.pretrained_cnn else "CnnPolicy"
+        return "MlpPolicy" if self.pretrained_cnn or not self.image else "CnnPolicy"
 
 
 VARIANTS: dict[str, Variant] = {
@@ -59,9 +68,18 @@ VARIANTS: dict[str, Variant] = {
         Variant("pc+eo", True, True, False, 128),
         Variant("pc+pnr", True, False, True, 128),
         Variant("kvd", True, True, True, 128),
+        # Not in the paper: kvd plus the knowledge state vector beside the CNN features.
+        # Measured here, kvd's policy stays open-loop (the same pushes and turns whatever
+        # the image shows: 50% SR on LSA after 25k steps), because pooled features of a
+        # 128 px frame keep the marks' positions only coarsely; the state gives them exactly.
+        Variant("kvd+state", True, True, True, 128, knowledge_state=True),
+        # Not in the paper: the knowledge state vector alone (no image, no CNN), with PNR.
+        # The same knowledge stage (segmentation, tip detection, BDA-star) feeds it; it
+        # learns ~4x faster per step here and its steps cost ~4x less (no encoder).
+        Variant("state", False, False, True, 128, knowledge_state=True, image=False),
     )
 }
-assert tuple(VARIANTS) == VARIANT_NAMES
+assert tuple(VARIANTS) == VARIANT_NAMES + EXTRA_VARIANT_NAMES
 
 
 @dataclass(frozen=True)
@@ -84,6 +102,8 @@ class TrainConfig:
         learning_rate: Adam learning rate.
         net_arch: Hidden layers of actor and critics.
         gamma: Discount.
+        normalize_features: Standardize the policy's input entries (BatchNorm1d without
+            affine, running statistics in test mode); pre-trained-CNN variants only.
         checkpoint_every: Steps between checkpoints (model + replay buffer); 0 disables.
         eval_every: Steps between evaluations; 0 disables.
         eval_episodes: Episodes per evaluation.
@@ -107,6 +127,7 @@ class TrainConfig:
     learning_rate: float = 3e-4
     net_arch: tuple[int, ...] = (256, 256)
     gamma: float = 0.99
+    normalize_features: bool = True
     checkpoint_every: int = 5000
     eval_every: int = 10_000
     eval_episodes: int = 5
@@ -162,6 +183,7 @@ class TrainConfig:
                 "reward": v.reward,
                 "obs_width_px": side,
                 "obs_height_px": side,
+                "knowledge_state": v.knowledge_state,
                 **self.env,
             }
         )
@@ -173,6 +195,7 @@ class TrainConfig:
     def from_json(cls, text: str) -> TrainConfig:
         d = json.loads(text)
         d["net_arch"] = tuple(d["net_arch"])
+        d.setdefault("normalize_features", False)  # runs from before the option: none
         for k, v in d[
             "env"
         ].items():  # JSON has no tuples; the config compares equal only with them
@@ -182,6 +205,46 @@ class TrainConfig:
 
 
 PlatformFactory = Callable[[], Any]
+
+
+class StateOnlyWrapper(gym.ObservationWrapper):
+    """Keep only the ``state`` entry of a ``Dict(image=..., state=...)`` observation."""
+
+    def __init__(self, env: gym.Env) -> None:
+        super().__init__(env)
+        space = env.observation_space
+        if not (isinstance(space, gym.spaces.Dict) and "state" in space.spaces):
+            raise ValueError(f"StateOnlyWrapper needs a Dict observation with 'state', got {space}")
+        self.observation_space = space["state"]
+
+    def observation(self, observation: Any) -> Any:
+        return observation["state"]
+
+
+class NormalizedFeatures(BaseFeaturesExtractor):
+    """SB3 features extractor that standardizes each input entry (BatchNorm1d, no affine).
+
+    The frozen encoder's pooled features carry a large constant part (norm ~46 against ~4
+    for what changes between frames, measured on efficientnet-lite0 EO features) that
+    swamps the first layer. SB3's SAC keeps BatchNorm running statistics in step with the
+    target critic, and test mode uses the running statistics.
+    """
+
+    def __init__(self, observation_space: gym.spaces.Box) -> None:
+        n = int(observation_space.shape[0])
+        super().__init__(observation_space, features_dim=n)
+        self.norm = nn.BatchNorm1d(n, affine=False, momentum=0.01)
+
+    def forward(self, observations: torch.Tensor) -> torch.Tensor:
+        return self.norm(observations.float())
+
+
+def policy_kwargs(config: TrainConfig) -> dict[str, Any]:
+    """The SB3 ``policy_kwargs`` of a run (net sizes; feature normalization)."""
+    kwargs: dict[str, Any] = {"net_arch": list(config.net_arch)}
+    if config.normalize_features and VARIANTS[config.variant].pretrained_cnn:
+        kwargs["features_extractor_class"] = NormalizedFeatures
+    return kwargs
 
 
 def make_env(
@@ -205,7 +268,10 @@ def make_env(
     torch.set_num_threads(1)  # one thread per process: two OpenMP threads thrash here
     platform = None if platform_factory is None else platform_factory()
     env: gym.Env = GuidewireNavEnv(config.env_config(), platform=platform)
-    if VARIANTS[config.variant].pretrained_cnn:
+    variant = VARIANTS[config.variant]
+    if not variant.image:
+        env = StateOnlyWrapper(env)
+    elif variant.pretrained_cnn:
         env = EncoderWrapper(env, FrozenEncoder(config.encoder, config.encoder_weights))
     return Monitor(
         env,
@@ -247,7 +313,7 @@ def make_model(config: TrainConfig, env: Any, out_dir: Path) -> Any:
         gamma=config.gamma,
         train_freq=config.train_freq,
         gradient_steps=config.gradient_steps,
-        policy_kwargs={"net_arch": list(config.net_arch)},
+        policy_kwargs=policy_kwargs(config),
         tensorboard_log=str(out_dir / "tb"),
         seed=config.seed,
         device="cpu",

@@ -17,7 +17,7 @@ _BASELINE_TRAIN_FREQ = 4
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add the top-level ``kvd eval``, ``kvd reproduce``, ``kvd table``, ``kvd plot-trajectories``."""
-    from kvd.agents.variants import VARIANT_NAMES
+    from kvd.agents.variants import ALL_VARIANT_NAMES, VARIANT_NAMES
 
     p = subparsers.add_parser(
         "eval",
@@ -44,7 +44,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "TARGET_training_curves.png and TARGET_trajectories.png under --out.",
     )
     p.add_argument("--targets", nargs="+", choices=_TARGETS, default=list(_TARGETS))
-    p.add_argument("--variants", nargs="+", choices=VARIANT_NAMES, default=list(VARIANT_NAMES))
+    p.add_argument("--variants", nargs="+", choices=ALL_VARIANT_NAMES, default=list(VARIANT_NAMES))
     p.add_argument("--steps-scale", type=float, default=1.0)
     p.add_argument("--steps", type=int, default=None, help="steps of every run (overrides scale)")
     p.add_argument("--episodes", type=int, default=20, help="test episodes per run")

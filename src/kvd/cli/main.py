@@ -24,6 +24,7 @@ _COMMAND_MODULES: list[tuple[str, str | None, str]] = [
     ("kvd.cli.train", None, ""),
     ("kvd.cli.run", None, ""),
     ("kvd.cli.evaluate", None, ""),
+    ("kvd.cli.demo", None, ""),
 ]
 
 

@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import dataclasses
-import os
 import sys
 from pathlib import Path
 from typing import Any
@@ -16,8 +15,6 @@ import numpy as np
 # hundreds of ms on a loaded machine): give the host link more patience than a real robot needs.
 _EMULATED_ROBOT_TIMEOUTS_MS = {"reply_timeout_ms": 2000.0, "done_margin_ms": 10_000.0}
 _EMULATED_WATCHDOG_MS = 10_000.0
-# Mark radii (px of the viewing frames, ~612 px wide): the encoder's 3 px are too small to see.
-_TIP_RADIUS_PX, _TARGET_RADIUS_PX, _PATH_RADIUS_PX = 6.0, 8.0, 2.0
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -251,96 +248,6 @@ def _bench_platform(
     return bench, config
 
 
-# ----------------------------------------------------------------------------- frames
-
-
-class _FrameRecorder:
-    """Draws the explicit observation with the tip trail at viewing size; PNGs, MP4, live view."""
-
-    def __init__(self, out: Path | None, width_px: int, show: bool) -> None:
-        from kvd.envs.observations import ExplicitMarks
-
-        self.out = out
-        self.width_px = width_px
-        self.marks = ExplicitMarks(
-            tip_radius_px=_TIP_RADIUS_PX,
-            target_radius_px=_TARGET_RADIUS_PX,
-            path_radius_px=_PATH_RADIUS_PX,
-        )
-        self.frames: list[np.ndarray] = []
-        self.trail: list[np.ndarray] = []
-        self.show = show and _gui_available()
-        if show and not self.show:
-            print("--show: no display or no GUI OpenCV here; writing frames only")
-        if out is not None:
-            (out / "frames").mkdir(parents=True, exist_ok=True)
-
-    def add(self, frame: np.ndarray | None, info: dict, path_px: np.ndarray, label: str) -> None:
-        if frame is None or (self.out is None and not self.show):
-            return
-        import cv2
-
-        from kvd.envs.observations import explicit_observation, resize_gray_to_rgb
-
-        h, w = frame.shape[:2]
-        s = min(1.0, self.width_px / w)
-        vw, vh = max(16, round(w * s)), max(16, round(h * s))
-        scale = np.array([vw / w, vh / h])
-        tip = np.asarray(info["tip_px"], dtype=np.float64)
-        self.trail.append(tip)
-        img = explicit_observation(
-            resize_gray_to_rgb(frame, vw, vh),
-            tip * scale,
-            np.asarray(info["target_px"], dtype=np.float64) * scale,
-            np.asarray(path_px, dtype=np.float64) * scale,
-            self.marks,
-        )
-        trail = np.round(np.array(self.trail) * scale).astype(np.int32).reshape(-1, 1, 2)
-        cv2.polylines(img, [trail], False, (255, 220, 0), 1, cv2.LINE_AA)
-        cv2.putText(img, label, (8, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1)
-        bgr = cv2.cvtColor(img, cv2.COLOR_RGB2BGR)
-        if self.out is not None:
-            cv2.imwrite(str(self.out / "frames" / f"step_{len(self.frames):03d}.png"), bgr)
-            self.frames.append(bgr)
-        if self.show:
-            cv2.imshow("kvd run", bgr)
-            cv2.waitKey(1)
-
-    def finish(self) -> Path | None:
-        if self.show:
-            import cv2
-
-            cv2.destroyAllWindows()
-        if self.out is None or not self.frames:
-            return None
-        import cv2
-
-        path = self.out / "run.mp4"
-        h, w = self.frames[0].shape[:2]
-        writer = cv2.VideoWriter(str(path), cv2.VideoWriter.fourcc(*"mp4v"), 2.0, (w, h))
-        if not writer.isOpened():
-            print(f"warning: OpenCV could not open a video writer for {path}", file=sys.stderr)
-            return None
-        try:
-            for f in self.frames:
-                writer.write(f)
-        finally:
-            writer.release()
-        return path
-
-
-def _gui_available() -> bool:
-    if not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
-        return False
-    import cv2
-
-    try:  # the headless OpenCV build raises here
-        cv2.namedWindow("kvd run")
-        return True
-    except cv2.error:
-        return False
-
-
 # ----------------------------------------------------------------------------- the command
 
 
@@ -419,6 +326,7 @@ def _retract_at_end(platform: Any, odometry0_mm: float | None, step_mm: float) -
 
 def _run_checked(args: argparse.Namespace) -> int:
     from kvd.evaluation.rollout import PlatformTap, load_policy, make_run_env, run_episode
+    from kvd.evaluation.video import FrameRecorder
 
     if args.emulate and args.platform != "bench":
         raise _SetupError("--emulate belongs to --platform bench")
@@ -456,7 +364,7 @@ def _run_checked(args: argparse.Namespace) -> int:
             raise _SetupError(str(exc)) from exc
         stack.callback(env.close)
         unwrapped = env.unwrapped
-        rec = _FrameRecorder(None if args.no_frames else out, args.video_width_px, args.show)
+        rec = FrameRecorder(None if args.no_frames else out, args.video_width_px, args.show)
         state: dict[str, Any] = {"trajectory": None, "odometry0_mm": None}
         s_mm = float(env_cfg.max_translation_mm)
 

@@ -3,20 +3,23 @@
 from __future__ import annotations
 
 import argparse
+import json
+import sys
+from pathlib import Path
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add the top-level ``kvd train`` command."""
-    from kvd.agents.variants import VARIANT_NAMES
+    from kvd.agents.variants import ALL_VARIANT_NAMES
 
     p = subparsers.add_parser(
         "train",
-        help="train SAC (variants: baseline, pc, pc+eo, pc+pnr, kvd)",
+        help="train SAC (variants: baseline, pc, pc+eo, pc+pnr, kvd, kvd+state, state)",
         description="Train SAC on the simulated bench. Writes config.json, monitor CSV, "
         "TensorBoard logs, evaluations and checkpoints (model + replay buffer) under --out.",
     )
     p.add_argument("--target", default="LSA", choices=["LSA", "LCA", "BCA", "random"])
-    p.add_argument("--variant", default="kvd", choices=VARIANT_NAMES)
+    p.add_argument("--variant", default="kvd", choices=ALL_VARIANT_NAMES)
     p.add_argument("--steps", type=int, default=150_000, help="total env steps of the run")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", required=True, help="run folder")
@@ -45,6 +48,20 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=_train)
+
+    x = subparsers.add_parser(
+        "export-policy",
+        help="write a trained policy's actor as a small .pt file (what kvd demo ships)",
+        description="Export the actor of a `kvd train` run (or SB3 .zip with its config.json) "
+        "with the run's config as one .pt file (float16), for `kvd run/eval/demo --policy`.",
+    )
+    x.add_argument("policy", type=Path, help="`kvd train` run folder or SB3 .zip")
+    x.add_argument("--out", type=Path, required=True, help="output .pt file")
+    x.add_argument(
+        "--metrics", type=Path, default=None, help="a `kvd eval` metrics.json to store with it"
+    )
+    x.add_argument("--float32", action="store_true", help="keep float32 weights")
+    x.set_defaults(func=_export)
 
 
 def _train(args: argparse.Namespace) -> int:
@@ -78,4 +95,36 @@ def _train(args: argparse.Namespace) -> int:
     print(
         f"trained {res.num_timesteps} steps{start}; wrote {res.out_dir} (final: {res.final_model})"
     )
+    return 0
+
+
+def _export(args: argparse.Namespace) -> int:
+    from kvd.agents.export import export_policy
+    from kvd.evaluation.rollout import load_policy
+
+    if args.out.suffix != ".pt":
+        print(f"kvd export-policy: --out must end in .pt, got {args.out}", file=sys.stderr)
+        return 2
+    try:
+        loaded = load_policy(args.policy)
+    except (FileNotFoundError, ValueError) as exc:
+        print(f"kvd export-policy: {exc}", file=sys.stderr)
+        return 2
+    evaluation = {}
+    if args.metrics is not None:
+        data = json.loads(args.metrics.read_text(encoding="utf-8"))
+        evaluation = {"metrics": data.get("metrics", {}), "meta": data.get("meta", {})}
+    try:
+        out = export_policy(
+            loaded.model,
+            loaded.config.to_json(),
+            args.out,
+            source=str(loaded.model_path),
+            evaluation=evaluation,
+            half=not args.float32,
+        )
+    except ValueError as exc:
+        print(f"kvd export-policy: {exc}", file=sys.stderr)
+        return 2
+    print(f"wrote {out} ({out.stat().st_size / 1e6:.2f} MB) from {loaded.model_path}")
     return 0

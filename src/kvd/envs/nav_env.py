@@ -32,6 +32,28 @@ from kvd.robot import ActionLimits
 TARGETS = ("LSA", "LCA", "BCA")
 REWARD_MODELS = ("pnr", "euclidean")
 TIP_SOURCES = ("oracle", "detector")
+#: Entries of the knowledge state vector (``NavEnvConfig.knowledge_state``), each scaled to
+#: roughly [-1, 1]: positions over the frame, displacements over S or 10 mm, ranges over
+#: their bounds.
+STATE_FEATURES = (
+    "tip_x",  # tip position, frame width -> [-1, 1]
+    "tip_y",
+    "tip_dx",  # tip displacement of the last step, mm / S
+    "tip_dy",
+    "to_path_x",  # tip -> nearest path point, mm / 10 (clipped to +-3)
+    "to_path_y",
+    "path_dir_x",  # unit direction from the nearest path point to the look-ahead point
+    "path_dir_y",
+    "to_target_x",  # tip -> target, mm / 100
+    "to_target_y",
+    "path_remaining",  # remaining path length / path length
+    "inserted",  # accumulated translation, [-d_b, d_f] -> [-1, 1]
+    "last_translation",  # last action, [-1, 1]
+    "last_rotation",
+    "time",  # step / max_episode_steps
+)
+#: Every state entry is clipped to +-this (all stay well inside on the phantoms).
+STATE_BOUND = 5.0
 
 
 @dataclass(frozen=True)
@@ -80,6 +102,13 @@ class NavEnvConfig:
             (the paper's P_g, "the initial guidewire tip position").
         marks: Colours, radii (obs px) and blending factors of the explicit observation.
         planner: BDA-star settings (paper: w = 2).
+        knowledge_state: Also observe the knowledge state vector (:data:`STATE_FEATURES`):
+            the numbers the explicit observation draws (tip, path, target) plus the robot's
+            own state (accumulated translation, last action) and the tip's last displacement.
+            The observation becomes ``Dict(image=..., state=...)``. Not in the paper: the
+            frozen CNN's pooled features of a 128 px image keep the marks' positions only
+            coarsely and the tip's bend not at all (see ``kvd.agents.sac.VARIANTS``).
+        state_lookahead_mm: How far along the path the state's path direction looks.
         platform_cache_size: Sim platforms kept when phantoms are drawn per episode.
     """
 
@@ -113,6 +142,8 @@ class NavEnvConfig:
     mark_tip: str = "current"
     marks: ExplicitMarks = field(default_factory=ExplicitMarks)
     planner: PlannerConfig = field(default_factory=PlannerConfig)
+    knowledge_state: bool = False
+    state_lookahead_mm: float = 10.0
     platform_cache_size: int = 4
 
     def __post_init__(self) -> None:
@@ -142,6 +173,7 @@ class NavEnvConfig:
             if not (isinstance(v, int) and lo <= v <= hi):
                 raise ValueError(f"NavEnvConfig.{name} must be an int in [{lo}, {hi}], got {v!r}")
         positive = (
+            "state_lookahead_mm",
             "max_translation_mm",
             "max_rotation_deg",
             "forward_range_mm",
@@ -250,12 +282,23 @@ class GuidewireNavEnv(gym.Env):
         else:
             seeds = config.phantom_seeds
             self._world = self._sim_world(None if seeds is None else seeds[0])
-        self.observation_space = gym.spaces.Box(
+        image_space = gym.spaces.Box(
             0, 255, (config.obs_height_px, config.obs_width_px, 3), dtype=np.uint8
         )
+        self.observation_space: gym.spaces.Space = image_space
+        if config.knowledge_state:
+            n = len(STATE_FEATURES)
+            self.observation_space = gym.spaces.Dict(
+                {
+                    "image": image_space,
+                    "state": gym.spaces.Box(-STATE_BOUND, STATE_BOUND, (n,), dtype=np.float32),
+                }
+            )
         self.action_space = gym.spaces.Box(-1.0, 1.0, (2,), dtype=np.float32)
         self._obs: np.ndarray | None = None
         self._steps = 0
+        self._last_action = np.zeros(2)
+        self._tip_delta_px = np.zeros(2)
 
     # ------------------------------------------------------------------ building
     @property
@@ -353,11 +396,13 @@ class GuidewireNavEnv(gym.Env):
         self._tip_detected = True
         self._accumulated_mm = 0.0
         self._steps = 0
+        self._last_action = np.zeros(2)
+        self._tip_delta_px = np.zeros(2)
         self._obs = self._observe(frame)
         info = self._measure()
         info.update(initial_rotation_deg=rotation, platform_seed=platform_seed)
         info.update(target=self.target_name, path_length_px=self._path.length_px * self._to_full)
-        return self._obs, info
+        return self._observation(info), info
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         if self._obs is None:
@@ -378,8 +423,11 @@ class GuidewireNavEnv(gym.Env):
         frame = self.platform.capture()
         det = self.knowledge.update(frame)
         self._tip_detected = det is not None
+        previous_tip = self._tip
         if det is not None:
             self._tip = det.tip_px
+        self._tip_delta_px = np.asarray(self._tip - previous_tip, dtype=np.float64)
+        self._last_action = a
         self._obs = self._observe(frame)
         info = self._measure()
         success = info["distance_to_target_px"] <= cfg.success_distance_px
@@ -420,7 +468,49 @@ class GuidewireNavEnv(gym.Env):
             step=self._steps,
             is_success=bool(success),
         )
-        return self._obs, reward, terminated, truncated, info
+        return self._observation(info), reward, terminated, truncated, info
+
+    def _observation(self, info: dict[str, Any]) -> Any:
+        assert self._obs is not None
+        if not self.config.knowledge_state:
+            return self._obs
+        return {"image": self._obs, "state": self.knowledge_state(info)}
+
+    def knowledge_state(self, info: dict[str, Any]) -> np.ndarray:
+        """The knowledge state vector (:data:`STATE_FEATURES`) of the current step.
+
+        Args:
+            info: This step's ``info`` (uses ``path_index``).
+        """
+        cfg = self.config
+        cal = self.platform.calibration
+        size = np.array([cal.width_px, cal.height_px], dtype=np.float64)
+        mm = cal.mm_per_px
+        path = self._path.points_px.astype(np.float64)
+        j = int(info["path_index"])
+        ahead = max(int(round(cfg.state_lookahead_mm / mm)), 1)
+        # points_px are 8-connected pixel steps: index distance ~ px distance along the path.
+        k = min(j + ahead, len(path) - 1)
+        direction = path[k] - path[j]
+        norm = float(np.hypot(*direction))
+        direction = direction / norm if norm > 0 else np.zeros(2)
+        total = max(float(self._path.length_px) * self._to_full, 1e-9)
+        limits = cfg.limits
+        span = limits.forward_range_mm + limits.backward_range_mm
+        inserted = 2.0 * (self._accumulated_mm + limits.backward_range_mm) / span - 1.0
+        state = np.concatenate(
+            [
+                2.0 * self._tip / size - 1.0,
+                self._tip_delta_px * mm / cfg.max_translation_mm,
+                np.clip((path[j] - self._tip) * mm / 10.0, -3.0, 3.0),
+                direction,
+                (self._target - self._tip) * mm / 100.0,
+                [info["path_remaining_px"] / total, inserted],
+                self._last_action,
+                [self._steps / cfg.max_episode_steps],
+            ]
+        )
+        return np.clip(state, -STATE_BOUND, STATE_BOUND).astype(np.float32)
 
     def _observe(self, frame: np.ndarray) -> np.ndarray:
         cfg = self.config

@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from kvd.agents.variants import VARIANT_NAMES
+from kvd.agents.variants import ALL_VARIANT_NAMES, VARIANT_NAMES
 from kvd.evaluation.metrics import episode_metrics, summarize
 from kvd.evaluation.plots import load_monitor, plot_training_curves, plot_trajectories
 from kvd.evaluation.rollout import PlatformTap, Trajectory, to_jsonable
@@ -37,12 +37,20 @@ def _log(msg: str) -> None:
 # ----------------------------------------------------------------------------- evaluation
 
 
-def _sim_platform(env_cfg: Any) -> Any:
-    """The sim platform a policy trained on: the env config's phantom, camera and range."""
+#: The shipped tip detector was trained on 1224x1024 frames and misses the tip below ~800 px.
+DETECTOR_FRAME_PX = (1224, 1024)
+
+
+def _sim_platform(env_cfg: Any, tip: str = "oracle") -> Any:
+    """The sim platform a policy trained on: the env config's phantom, camera and range
+    (rendered at least at the detector's frame size when the detector finds the tip)."""
     from kvd.phantom import Phantom
     from kvd.sim import CameraConfig, SimPlatform
 
-    camera = CameraConfig(width_px=env_cfg.render_width_px, height_px=env_cfg.render_height_px)
+    w, h = env_cfg.render_width_px, env_cfg.render_height_px
+    if tip == "detector" and w < DETECTOR_FRAME_PX[0]:
+        w, h = DETECTOR_FRAME_PX
+    camera = CameraConfig(width_px=w, height_px=h)
     return SimPlatform(Phantom.named(env_cfg.phantom), camera=camera, limits=env_cfg.limits)
 
 
@@ -96,7 +104,7 @@ def evaluate_policy(
     if target not in TARGETS:
         raise ValueError(f"evaluate_policy: target must be one of {TARGETS}, got {target!r}")
     env_cfg = tc.env_config()
-    platform = platform_factory() if platform_factory is not None else _sim_platform(env_cfg)
+    platform = platform_factory() if platform_factory is not None else _sim_platform(env_cfg, tip)
     tap = PlatformTap(platform)
     env = make_run_env(policy, tap, target=target, tip_source=tip)
     out = Path(out_dir)
@@ -184,9 +192,11 @@ class ReproduceConfig:
         bad = [t for t in self.targets if t not in TARGETS]
         if not self.targets or bad:
             raise ValueError(f"ReproduceConfig.targets must be some of {TARGETS}, got {bad}")
-        bad = [v for v in self.variants if v not in VARIANT_NAMES]
+        bad = [v for v in self.variants if v not in ALL_VARIANT_NAMES]
         if not self.variants or bad:
-            raise ValueError(f"ReproduceConfig.variants must be some of {VARIANT_NAMES}, got {bad}")
+            raise ValueError(
+                f"ReproduceConfig.variants must be some of {ALL_VARIANT_NAMES}, got {bad}"
+            )
         if not (math.isfinite(self.steps_scale) and 0 < self.steps_scale <= 10):
             raise ValueError(
                 f"ReproduceConfig.steps_scale must be in (0, 10], got {self.steps_scale!r}"
@@ -517,7 +527,8 @@ def collect_results(out_dir: str | Path) -> dict[str, dict[str, dict[str, Any]]]
         return sorted(names, key=lambda n: (pref.index(n) if n in pref else len(pref), n))
 
     return {
-        t: {v: found[t][v] for v in order(found[t], VARIANT_NAMES)} for t in order(found, TARGETS)
+        t: {v: found[t][v] for v in order(found[t], ALL_VARIANT_NAMES)}
+        for t in order(found, TARGETS)
     }
 
 

@@ -385,7 +385,8 @@ class LoadedPolicy:
     """A trained SAC policy with the training configuration that says how to observe.
 
     Attributes:
-        model: The stable-baselines3 SAC model (CPU).
+        model: The stable-baselines3 SAC model (CPU), or the
+            :class:`kvd.agents.export.ExportedPolicy` of an exported ``.pt`` file.
         config: The run's :class:`kvd.agents.sac.TrainConfig` (variant, encoder, observation).
         model_path: The ``.zip`` loaded.
         run_dir: Folder holding ``config.json``.
@@ -448,14 +449,21 @@ def resolve_policy_files(path: str | Path) -> tuple[Path, Path]:
 
 
 def load_policy(path: str | Path) -> LoadedPolicy:
-    """Load a trained policy (run folder or ``.zip`` with its ``config.json``) on the CPU.
+    """Load a trained policy on the CPU: a run folder, an SB3 ``.zip`` with its
+    ``config.json``, or an exported policy file (``.pt``, :mod:`kvd.agents.export`).
 
     Raises:
         FileNotFoundError: See :func:`resolve_policy_files`.
         ValueError: ``config.json`` is not a valid training config, or the zip is no SAC model.
     """
-    model_path, cfg_path = resolve_policy_files(path)
+    from kvd.agents.export import is_exported_policy, load_exported
     from kvd.agents.sac import TrainConfig
+
+    if is_exported_policy(path):
+        exported, cfg_text = load_exported(path)
+        p = Path(path)
+        return LoadedPolicy(exported, TrainConfig.from_json(cfg_text), p, p.parent)
+    model_path, cfg_path = resolve_policy_files(path)
 
     try:
         config = TrainConfig.from_json(cfg_path.read_text(encoding="utf-8"))

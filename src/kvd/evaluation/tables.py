@@ -51,6 +51,8 @@ VARIANT_FLAGS: dict[str, tuple[bool, bool, bool]] = {
     "pc+eo": (True, True, False),
     "pc+pnr": (True, False, True),
     "kvd": (True, True, True),
+    "kvd+state": (True, True, True),  # kvd plus the knowledge state vector (not in the paper)
+    "state": (False, False, True),  # the knowledge state vector alone (not in the paper)
 }
 
 

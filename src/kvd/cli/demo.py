@@ -1,0 +1,330 @@
+"""``kvd demo``: the whole KVD pipeline with the shipped models, on the simulated bench.
+
+Per target: FR-UNet segments the first frame, BDA-star plans the path, the YOLOv8 detector
+(with the tracker) finds the tip in every frame, and the shipped SAC policy acts (test mode,
+deterministic) until the tip is within delta of the target or the step limit. Writes the
+explicit-observation video with the tip trail, the trajectory figure, the metrics table and
+the recorded trajectories.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+TARGETS = ("LSA", "LCA", "BCA")
+MODELS_DIR = Path(__file__).resolve().parents[1] / "assets" / "models"
+#: The detector was trained on >= 1224 px wide frames; below ~800 px it misses the tip.
+DEMO_WIDTH_PX, DEMO_HEIGHT_PX = 1224, 1024
+
+
+def shipped_policy_path(target: str, folder: Path | None = None) -> Path:
+    """Where the navigation policy of ``target`` lives (shipped: ``kvd/assets/models``)."""
+    return (folder or MODELS_DIR) / f"nav_{target}.pt"
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add the top-level ``kvd demo`` command."""
+    p = subparsers.add_parser(
+        "demo",
+        help="the whole KVD pipeline with the shipped models: navigate to LSA, LCA and BCA",
+        description=(
+            "Run KVD in test mode on the simulated bench with the shipped models: FR-UNet "
+            "segmentation of the first frame, BDA-star planning, YOLOv8 tip detection on "
+            "every frame and the trained SAC policy acting. Writes demo.mp4 (or .gif), "
+            "trajectories.png, metrics.md/.json and trajectories/ under --out."
+        ),
+    )
+    p.add_argument("--target", choices=(*TARGETS, "all"), default="all")
+    p.add_argument("--phantom", default="arch-I", help="arch-I (default) or random:SEED ...")
+    p.add_argument("--out", type=Path, default=Path("kvd_out/demo"), help="output folder")
+    p.add_argument(
+        "--policy-dir",
+        type=Path,
+        default=None,
+        help="folder with nav_LSA.pt, nav_LCA.pt, nav_BCA.pt (default: the shipped ones)",
+    )
+    p.add_argument("--max-steps", type=int, default=None, help="default: the policy's (50)")
+    p.add_argument("--seed", type=int, default=0, help="episode seed (start rotation, jitter)")
+    p.add_argument("--tip", choices=("yolo", "oracle"), default="yolo")
+    p.add_argument("--segmenter", choices=("frunet", "oracle"), default="frunet")
+    p.add_argument("--width-px", type=int, default=DEMO_WIDTH_PX, help="camera width")
+    p.add_argument("--height-px", type=int, default=DEMO_HEIGHT_PX, help="camera height")
+    p.add_argument("--video-width-px", type=int, default=612, help="width of the video frames")
+    p.add_argument("--gif", action="store_true", help="write demo.gif instead of demo.mp4")
+    p.add_argument("--quiet", action="store_true", help="no progress line per step")
+    p.set_defaults(func=_demo)
+
+
+@dataclass
+class DemoConfig:
+    """One ``kvd demo`` run (the command's options)."""
+
+    targets: tuple[str, ...] = TARGETS
+    phantom: str = "arch-I"
+    out: Path = Path("kvd_out/demo")
+    policy_dir: Path | None = None
+    max_steps: int | None = None
+    seed: int = 0
+    tip: str = "yolo"
+    segmenter: str = "frunet"
+    width_px: int = DEMO_WIDTH_PX
+    height_px: int = DEMO_HEIGHT_PX
+    video_width_px: int = 612
+    gif: bool = False
+    verbose: bool = True
+
+
+@dataclass
+class DemoResult:
+    """What a demo did: per-target outcome, files, and seconds per stage.
+
+    ``seconds`` keys: ``setup`` (phantom, simulator, numba compile), ``models`` (loading the
+    policies, encoder, detector, segmenter), ``knowledge`` (per episode start: segmentation,
+    first detection, planning), ``perception`` (per step: detection, observation, encoding),
+    ``policy``, ``physics`` (sim moves and rendering), ``outputs`` (video, figure, tables),
+    ``total``.
+    """
+
+    success: dict[str, bool] = field(default_factory=dict)
+    steps: dict[str, int] = field(default_factory=dict)
+    files: dict[str, Path] = field(default_factory=dict)
+    seconds: dict[str, float] = field(default_factory=dict)
+    trajectories: dict[str, Any] = field(default_factory=dict)
+
+
+class DemoError(Exception):
+    """A missing model or bad option, found before anything moved."""
+
+
+def _log(cfg: DemoConfig, text: str) -> None:
+    if cfg.verbose:
+        print(text, flush=True)
+
+
+def run_demo(cfg: DemoConfig) -> DemoResult:
+    """Run the demo; see the module docstring. Raises :class:`DemoError` on setup problems."""
+    from kvd.cli.run import _progress_line
+    from kvd.cli.sim import load_phantom
+    from kvd.evaluation.metrics import episode_metrics, summarize
+    from kvd.evaluation.plots import plot_trajectories
+    from kvd.evaluation.rollout import PlatformTap, load_policy, make_run_env, run_episode
+    from kvd.evaluation.tables import ablation_table
+    from kvd.evaluation.video import FrameRecorder, write_video
+    from kvd.sim import CameraConfig, SimPlatform
+
+    t_start = time.perf_counter()
+    res = DemoResult()
+    sec = dict.fromkeys(
+        ("setup", "models", "knowledge", "perception", "policy", "physics", "outputs"), 0.0
+    )
+    if cfg.width_px < 800 and cfg.tip == "yolo":
+        raise DemoError(
+            f"--width-px {cfg.width_px}: the shipped tip detector needs frames >= 800 px wide "
+            f"(default {DEMO_WIDTH_PX})"
+        )
+    paths = {t: shipped_policy_path(t, cfg.policy_dir) for t in cfg.targets}
+    missing = [str(p) for p in paths.values() if not p.is_file()]
+    if missing:
+        raise DemoError(
+            "navigation policy not found: "
+            + ", ".join(missing)
+            + " (train one with `kvd train --variant kvd+state --target T --out runs/T` and "
+            "`kvd export-policy runs/T --out nav_T.pt`, then pass --policy-dir)"
+        )
+    t0 = time.perf_counter()
+    policies = {}
+    for t, p in paths.items():
+        try:
+            policies[t] = load_policy(p)
+        except (FileNotFoundError, ValueError) as exc:
+            raise DemoError(str(exc)) from exc
+    sec["models"] += time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    try:
+        phantom = load_phantom(cfg.phantom)
+    except (KeyError, ValueError) as exc:
+        raise DemoError(f"--phantom {cfg.phantom!r}: {exc}") from exc
+    first = policies[cfg.targets[0]].config.env_config()
+    camera = CameraConfig(width_px=cfg.width_px, height_px=cfg.height_px)
+    tap = PlatformTap(SimPlatform(phantom, camera=camera, limits=first.limits))
+    sec["setup"] += time.perf_counter() - t0
+    _log(cfg, f"kvd demo: phantom {phantom.name}, camera {cfg.width_px}x{cfg.height_px} px")
+
+    out = cfg.out
+    (out / "trajectories").mkdir(parents=True, exist_ok=True)
+    rec = FrameRecorder(None, cfg.video_width_px, keep=True)
+    summaries: dict[str, dict[str, Any]] = {}
+    ends: list[int] = []  # index of each episode's last video frame
+    for target in cfg.targets:
+        policy = policies[target]
+        env_cfg = policy.config.env_config()
+        overrides: dict[str, Any] = {
+            "target": target,
+            "tip_source": "detector" if cfg.tip == "yolo" else "oracle",
+            "segmenter_weights": None,
+        }
+        if cfg.max_steps is not None:
+            overrides["max_episode_steps"] = cfg.max_steps
+        if cfg.segmenter == "frunet":
+            from kvd.perception.segmentation.infer import DEFAULT_WEIGHTS
+
+            overrides["segmenter_weights"] = str(DEFAULT_WEIGHTS)
+        t0 = time.perf_counter()
+        env = make_run_env(policy, tap, **overrides)
+        sec["models"] += time.perf_counter() - t0
+        max_steps = cfg.max_steps or env_cfg.max_episode_steps
+        rec.trail = []
+        unwrapped = env.unwrapped
+        _log(
+            cfg,
+            f"{target}: policy {policy.model_path.name} ({policy.config.variant}, "
+            f"{policy.model.num_timesteps} training steps)",
+        )
+
+        def on_reset(traj: Any, frame: Any, target: str = target, un: Any = unwrapped) -> None:
+            info = traj.reset_info
+            _log(
+                cfg,
+                f"{target}: segmented, tip found, BDA-star path {un.path.length_px:.0f} px "
+                f"({info.get('compute_ms', info['reset_ms']) / 1000:.1f} s)",
+            )
+            rec.add(frame, info, un.path.resampled_px, f"{target}: start")
+
+        def on_step(event: Any, target: str = target, un: Any = unwrapped, n: int = max_steps):
+            if cfg.verbose:
+                print(f"{target} {_progress_line(event, n)}", flush=True)
+            d = event.record["distance_to_target_px"]
+            rec.add(
+                event.frame,
+                event.record,
+                un.path.resampled_px,
+                f"{target}: step {event.step}, {d:.0f} px",
+            )
+
+        try:
+            traj = run_episode(
+                env,
+                policy,
+                deterministic=True,
+                on_step=on_step,
+                on_reset=on_reset,
+                seed=cfg.seed,
+                meta={
+                    "policy": str(policy.model_path),
+                    "variant": policy.config.variant,
+                    "target": target,
+                    "demo": True,
+                },
+            )
+        finally:
+            env.close()
+        ends.append(len(rec.frames) - 1)
+        ri = traj.reset_info
+        sec["knowledge"] += ri.get("compute_ms", 0.0) / 1000
+        sec["physics"] += ri.get("platform_ms", 0.0) / 1000
+        for s in traj.steps:
+            sec["perception"] += s.get("compute_ms", 0.0) / 1000
+            sec["policy"] += s.get("policy_ms", 0.0) / 1000
+            sec["physics"] += s.get("platform_ms", 0.0) / 1000
+        res.success[target] = bool(traj.success)
+        res.steps[target] = traj.n_steps
+        res.trajectories[target] = traj
+        traj.save(out / "trajectories" / f"{target}.json")
+        summaries[target] = summarize([episode_metrics(traj)])
+        _log(
+            cfg,
+            f"{target}: {'reached' if traj.success else 'NOT reached'} in {traj.n_steps} steps, "
+            f"{traj.steps[-1]['distance_to_target_px']:.0f} px from the target"
+            if traj.steps
+            else f"{target}: no step made",
+        )
+
+    t0 = time.perf_counter()
+    tap.reset(seed=cfg.seed)
+    background = tap.capture()
+    variant = policies[cfg.targets[0]].config.variant
+    table = ablation_table({t: {variant: summaries[t]} for t in cfg.targets})
+    (out / "metrics.md").write_text(
+        f"# kvd demo on {phantom.name} ({cfg.tip} tip, {cfg.segmenter} segmentation)\n\n" + table,
+        encoding="utf-8",
+    )
+    (out / "metrics.json").write_text(
+        json.dumps({t: summaries[t] for t in cfg.targets}, indent=2), encoding="utf-8"
+    )
+    res.files["metrics"] = out / "metrics.md"
+    res.files["trajectories"] = plot_trajectories(
+        {t: [res.trajectories[t]] for t in cfg.targets},
+        background,
+        out / "trajectories.png",
+        title=f"kvd demo on {phantom.name}",
+    )
+    video = write_video(rec.frames, out / ("demo.gif" if cfg.gif else "demo.mp4"))
+    if video is not None:
+        res.files["video"] = video
+    last = [rec.frames[i] for i in ends if i >= 0]
+    if last:
+        import cv2
+
+        still = out / "demo.png"
+        cv2.imwrite(str(still), np.concatenate(last, axis=1))
+        res.files["still"] = still
+    sec["outputs"] += time.perf_counter() - t0
+    sec["total"] = time.perf_counter() - t_start
+    sec["setup"] = max(
+        sec["total"] - sum(v for k, v in sec.items() if k not in ("setup", "total")), 0.0
+    )  # what is left: building the sim, numba compile, env construction
+    res.seconds = sec
+    return res
+
+
+def _demo(args: argparse.Namespace) -> int:
+    targets = TARGETS if args.target == "all" else (args.target,)
+    if args.max_steps is not None and not 1 <= args.max_steps <= 100_000:
+        print(
+            f"kvd demo: --max-steps must be in [1, 100000], got {args.max_steps}", file=sys.stderr
+        )
+        return 2
+    cfg = DemoConfig(
+        targets=targets,
+        phantom=args.phantom,
+        out=args.out,
+        policy_dir=args.policy_dir,
+        max_steps=args.max_steps,
+        seed=args.seed,
+        tip=args.tip,
+        segmenter=args.segmenter,
+        width_px=args.width_px,
+        height_px=args.height_px,
+        video_width_px=args.video_width_px,
+        gif=args.gif,
+        verbose=not args.quiet,
+    )
+    try:
+        res = run_demo(cfg)
+    except DemoError as exc:
+        print(f"kvd demo: {exc}", file=sys.stderr)
+        return 2
+    print()
+    print(res.files["metrics"].read_text(encoding="utf-8"))
+    reached = sum(res.success.values())
+    print(
+        f"reached {reached}/{len(targets)} targets in {res.seconds['total']:.0f} s "
+        f"(setup {res.seconds['setup']:.1f} s, segmentation+planning "
+        f"{res.seconds['knowledge']:.1f} s, detection+encoding {res.seconds['perception']:.1f} s, "
+        f"policy {res.seconds['policy']:.1f} s, physics {res.seconds['physics']:.1f} s)"
+    )
+    print(f"wrote under {cfg.out}:")
+    for name in ("video", "trajectories", "metrics", "still"):
+        if name in res.files:
+            print(f"  {name}: {res.files[name]}")
+    print(f"  trajectories/: {', '.join(f'{t}.json' for t in targets)}, metrics.json")
+    return 0 if reached == len(targets) else 1

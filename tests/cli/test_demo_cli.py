@@ -1,0 +1,55 @@
+"""`kvd demo`: the pipeline with a (tiny) exported policy writes its video, figure and table."""
+
+import json
+
+import pytest
+
+from kvd.cli.main import main
+from tests.helpers import train_tiny_policy
+
+
+@pytest.fixture(scope="module")
+def policy_dir(tmp_path_factory):
+    run = train_tiny_policy(tmp_path_factory.mktemp("run"), variant="kvd+state")
+    out = tmp_path_factory.mktemp("policies")
+    assert main(["export-policy", str(run), "--out", str(out / "nav_LCA.pt")]) == 0
+    return out
+
+
+def test_demo_writes_video_figure_and_table(policy_dir, tmp_path, capsys):
+    out = tmp_path / "demo"
+    rc = main(
+        [
+            "demo",
+            "--target",
+            "LCA",
+            "--max-steps",
+            "3",
+            "--policy-dir",
+            str(policy_dir),
+            "--out",
+            str(out),
+            "--seed",
+            "1",
+        ]
+    )
+    assert rc in (0, 1)  # 1: the target was not reached (a 40-step policy, 3 steps)
+    text = capsys.readouterr().out
+    assert "LCA step 1/3" in text and "LCA step 3/3" in text  # a progress line per step
+    for name in ("demo.mp4", "trajectories.png", "metrics.md", "metrics.json", "demo.png"):
+        assert (out / name).stat().st_size > 0, name
+        if name != "metrics.json":
+            assert str(out / name) in text  # the end says where the files are
+    traj = json.loads((out / "trajectories" / "LCA.json").read_text())
+    assert len(traj["steps"]) == 3
+    assert all(s["tip_detected"] for s in traj["steps"])  # the YOLO detector found the tip
+    table = (out / "metrics.md").read_text()
+    assert "| LCA | kvd+state (n=1) |" in table and "Procedure time" in table
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["LCA"]["n_episodes"] == 1
+
+
+def test_demo_names_the_missing_policy(tmp_path, capsys):
+    rc = main(["demo", "--policy-dir", str(tmp_path), "--out", str(tmp_path / "o")])
+    assert rc == 2
+    assert "nav_LSA.pt" in capsys.readouterr().err
