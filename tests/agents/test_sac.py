@@ -98,3 +98,25 @@ def test_feature_normalization_learns_the_statistics_and_holds_them_in_test_mode
     np.testing.assert_allclose(alone.numpy(), batch.numpy(), atol=1e-6)
     # Old runs (no such field in config.json) did not normalize.
     assert TrainConfig.from_json('{"net_arch": [8], "env": {}}').normalize_features is False
+
+
+def test_best_checkpoint_prefers_success_then_reward(tmp_path):
+    import numpy as np
+
+    from kvd.agents.sac import best_checkpoint
+
+    assert best_checkpoint(tmp_path) is None
+    (tmp_path / "eval").mkdir()
+    (tmp_path / "checkpoints").mkdir()
+    np.savez(
+        tmp_path / "eval" / "evaluations.npz",
+        timesteps=np.array([100, 200, 300, 400]),
+        results=np.array([[-5.0, -5.0], [-50.0, -40.0], [-10.0, -20.0], [-1.0, -1.0]]),
+        successes=np.array([[1, 0], [1, 1], [1, 1], [0, 0]], dtype=bool),
+        ep_lengths=np.ones((4, 2)),
+    )
+    for n in (100, 200, 300):  # no checkpoint at 400: not a candidate
+        (tmp_path / "checkpoints" / f"sac_{n}_steps.zip").write_bytes(b"")
+    steps, path, sr, reward = best_checkpoint(tmp_path)
+    assert (steps, sr, reward) == (300, 1.0, -15.0)  # 200 and 300 both 100%: 300 has more reward
+    assert path.name == "sac_300_steps.zip"

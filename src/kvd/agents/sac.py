@@ -335,6 +335,36 @@ def latest_checkpoint(out_dir: str | Path) -> tuple[int, Path, Path] | None:
     return max(found) if found else None
 
 
+def best_checkpoint(out_dir: str | Path) -> tuple[int, Path, float, float] | None:
+    """The checkpoint with the highest evaluation success rate of a run (ties: higher mean
+    reward, then the later one): ``(steps, model zip, success rate, mean reward)``.
+
+    Uses the periodic evaluations (``eval/evaluations.npz``, episodes seeded apart from the
+    training and test ones) at the steps where a checkpoint was saved; None without both.
+    SB3's own ``eval/best_model.zip`` is the best by mean reward, which can prefer a policy
+    that fails fewer steps' worth of reward over one that reaches the target more often.
+    """
+    import numpy as np
+
+    out = Path(out_dir)
+    f = out / "eval" / "evaluations.npz"
+    if not f.is_file():
+        return None
+    with np.load(f) as d:
+        if "successes" not in d:
+            return None
+        steps, rewards, succ = d["timesteps"], d["results"], d["successes"]
+        rows = []
+        for n, r, s in zip(steps, rewards, succ, strict=True):
+            z = out / "checkpoints" / f"sac_{int(n)}_steps.zip"
+            if z.is_file():
+                rows.append((float(np.mean(s)), float(np.mean(r)), int(n), z))
+    if not rows:
+        return None
+    sr, reward, n, z = max(rows, key=lambda t: (t[0], t[1], t[2]))
+    return n, z, sr, reward
+
+
 @dataclass(frozen=True)
 class TrainResult:
     """What a run left behind.

@@ -21,8 +21,10 @@ import numpy as np
 
 TARGETS = ("LSA", "LCA", "BCA")
 MODELS_DIR = Path(__file__).resolve().parents[1] / "assets" / "models"
-#: The detector was trained on >= 1224 px wide frames; below ~800 px it misses the tip.
-DEMO_WIDTH_PX, DEMO_HEIGHT_PX = 1224, 1024
+#: The paper's 5 MP camera. The shipped detector was trained on crops of such frames: at
+#: 2448 px its error stays ~1 px, at 1224 px it jumps to other wire features now and then
+#: (measured: 6 of 35 steps > 40 px off on LCA), below ~800 px it misses the tip.
+DEMO_WIDTH_PX, DEMO_HEIGHT_PX = 2448, 2048
 
 
 def shipped_policy_path(target: str, folder: Path | None = None) -> Path:

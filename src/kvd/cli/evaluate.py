@@ -26,7 +26,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "FIRST_SEED..FIRST_SEED+N-1, deterministic actions) and write metrics.json, metrics.md "
         "and the trajectories (JSON) under --out.",
     )
-    p.add_argument("--policy", required=True, type=Path, help="`kvd train` run folder or .zip")
+    p.add_argument(
+        "--policy",
+        required=True,
+        type=Path,
+        help="`kvd train` run folder, SB3 .zip, or exported .pt",
+    )
     p.add_argument("--target", choices=_TARGETS, default=None, help="default: the policy's")
     p.add_argument("--episodes", type=int, default=20)
     p.add_argument("--first-seed", type=int, default=0)

@@ -34,7 +34,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--platform", choices=("sim", "bench"), default="sim")
     p.add_argument(
-        "--policy", required=True, type=Path, help="`kvd train` run folder, or an SB3 .zip"
+        "--policy",
+        required=True,
+        type=Path,
+        help="`kvd train` run folder, SB3 .zip, or exported .pt",
     )
     p.add_argument(
         "--target", choices=("LSA", "LCA", "BCA"), default=None, help="default: the policy's"

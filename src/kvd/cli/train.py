@@ -61,6 +61,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--metrics", type=Path, default=None, help="a `kvd eval` metrics.json to store with it"
     )
     x.add_argument("--float32", action="store_true", help="keep float32 weights")
+    x.add_argument(
+        "--best",
+        action="store_true",
+        help="run folder: the checkpoint with the highest evaluation success rate "
+        "(eval/evaluations.npz), not the final model",
+    )
     x.set_defaults(func=_export)
 
 
@@ -105,15 +111,30 @@ def _export(args: argparse.Namespace) -> int:
     if args.out.suffix != ".pt":
         print(f"kvd export-policy: --out must end in .pt, got {args.out}", file=sys.stderr)
         return 2
+    source = args.policy
+    evaluation: dict = {}
+    if args.best:
+        from kvd.agents.sac import best_checkpoint
+
+        best = best_checkpoint(args.policy) if args.policy.is_dir() else None
+        if best is None:
+            print(
+                f"kvd export-policy: --best needs a run folder with eval/evaluations.npz and "
+                f"checkpoints at the evaluated steps: {args.policy}",
+                file=sys.stderr,
+            )
+            return 2
+        steps, source, sr, reward = best
+        evaluation["selection"] = {"steps": steps, "eval_success_rate": sr, "eval_reward": reward}
+        print(f"best checkpoint: {source} (eval success {100 * sr:.0f}%, reward {reward:.1f})")
     try:
-        loaded = load_policy(args.policy)
+        loaded = load_policy(source)
     except (FileNotFoundError, ValueError) as exc:
         print(f"kvd export-policy: {exc}", file=sys.stderr)
         return 2
-    evaluation = {}
     if args.metrics is not None:
         data = json.loads(args.metrics.read_text(encoding="utf-8"))
-        evaluation = {"metrics": data.get("metrics", {}), "meta": data.get("meta", {})}
+        evaluation.update(metrics=data.get("metrics", {}), meta=data.get("meta", {}))
     try:
         out = export_policy(
             loaded.model,

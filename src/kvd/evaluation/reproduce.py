@@ -37,8 +37,9 @@ def _log(msg: str) -> None:
 # ----------------------------------------------------------------------------- evaluation
 
 
-#: The shipped tip detector was trained on 1224x1024 frames and misses the tip below ~800 px.
-DETECTOR_FRAME_PX = (1224, 1024)
+#: The shipped tip detector is accurate (~1 px) on full-resolution 2448x2048 frames; on
+#: 1224 px frames it now and then jumps to other wire features, below ~800 px it misses.
+DETECTOR_FRAME_PX = (2448, 2048)
 
 
 def _sim_platform(env_cfg: Any, tip: str = "oracle") -> Any:
