@@ -35,8 +35,8 @@ def main() -> None:
     print(f"total_s: {res.seconds['total']:.1f}")
     for stage in ("setup", "models", "knowledge", "perception", "policy", "physics", "outputs"):
         print(f"{stage}_s: {res.seconds[stage]:.2f}")
-    for target, ok in res.success.items():
-        print(f"steps_{target}: {res.steps[target]}")
+    for target, steps in res.steps.items():
+        print(f"steps_{target}: {steps}")
     for target, ok in res.success.items():
         print(f"success_{target}: {int(ok)}")
 

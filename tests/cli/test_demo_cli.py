@@ -44,7 +44,7 @@ def test_demo_writes_video_figure_and_table(policy_dir, tmp_path, capsys):
     assert len(traj["steps"]) == 3
     assert all(s["tip_detected"] for s in traj["steps"])  # the YOLO detector found the tip
     table = (out / "metrics.md").read_text()
-    assert "| LCA | kvd+state (n=1) |" in table and "Procedure time" in table
+    assert "| LCA | kvd+state | " in table and "Procedure time" in table
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["LCA"]["n_episodes"] == 1
 

@@ -118,7 +118,6 @@ def run_demo(cfg: DemoConfig) -> DemoResult:
     from kvd.evaluation.metrics import episode_metrics, summarize
     from kvd.evaluation.plots import plot_trajectories
     from kvd.evaluation.rollout import PlatformTap, load_policy, make_run_env, run_episode
-    from kvd.evaluation.tables import ablation_table
     from kvd.evaluation.video import FrameRecorder, write_video
     from kvd.sim import CameraConfig, SimPlatform
 
@@ -253,8 +252,7 @@ def run_demo(cfg: DemoConfig) -> DemoResult:
     t0 = time.perf_counter()
     tap.reset(seed=cfg.seed)
     background = tap.capture()
-    variant = policies[cfg.targets[0]].config.variant
-    table = ablation_table({t: {variant: summaries[t]} for t in cfg.targets})
+    table = demo_table(res, summaries, {t: policies[t].config.variant for t in cfg.targets})
     (out / "metrics.md").write_text(
         f"# kvd demo on {phantom.name} ({cfg.tip} tip, {cfg.segmenter} segmentation)\n\n" + table,
         encoding="utf-8",
@@ -286,6 +284,35 @@ def run_demo(cfg: DemoConfig) -> DemoResult:
     )  # what is left: building the sim, numba compile, env construction
     res.seconds = sec
     return res
+
+
+def demo_table(
+    res: DemoResult, summaries: dict[str, dict[str, Any]], variants: dict[str, str]
+) -> str:
+    """One row per target: reached, steps and the Table I metrics of its single episode."""
+    cols = (
+        ("Episode reward", "episode_reward", 1),
+        ("Movement (mm)", "movement_distance_mm", 1),
+        ("Boundary (mm)", "boundary_distance_mm", 2),
+        ("Boundary (NDT)", "boundary_distance_ndt", 2),
+        ("Retracement (mm)", "retracement_distance_mm", 1),
+        ("Procedure time (s)", "procedure_time_s", 1),
+    )
+    head = ["Target", "Policy", "Reached", "Steps", *(c[0] for c in cols)]
+    lines = ["| " + " | ".join(head) + " |", "|" + "|".join(["---"] * len(head)) + "|"]
+    for t, summary in summaries.items():
+        m = summary["metrics"]
+        cells = [t, variants[t], "yes" if res.success[t] else "no", str(res.steps[t])]
+        cells += [f"{m[key]['mean']:.{d}f}" for _, key, d in cols]
+        lines.append("| " + " | ".join(cells) + " |")
+    lines.append("")
+    lines.append(
+        "One test episode per target (deterministic policy). Boundary: mean distance of the "
+        "tip to the vessel wall; NDT: normalized by the local vessel size (1 on the centre "
+        "line). Procedure time: motor times T_P + T_R of the executed moves plus perception, "
+        "planning and policy time."
+    )
+    return "\n".join(lines) + "\n"
 
 
 def _demo(args: argparse.Namespace) -> int:

@@ -247,10 +247,19 @@ def describe_training(config: Any) -> str:
 
     v = VARIANTS[config.variant]
     side = config.obs_size_px or v.obs_size_px
-    net = "NatureCNN on raw frames" if not v.pretrained_cnn else f"frozen {config.encoder}"
+    from kvd.envs import STATE_FEATURES
+
+    state = f" + {len(STATE_FEATURES)}-entry knowledge state" if v.knowledge_state else ""
+    if not v.image:
+        net, inputs = "knowledge state vector, no image", f"{len(STATE_FEATURES)} entries"
+    elif v.pretrained_cnn:
+        norm = ", inputs standardized" if config.normalize_features else ""
+        net, inputs = f"frozen {config.encoder}{norm}", f"{side}x{side}x3{state}"
+    else:
+        net, inputs = "NatureCNN on raw frames", f"{side}x{side}x3"
     return (
         f"{config.variant}: SB3 {v.policy} ({net}), {config.total_steps} steps on "
-        f"{config.target}, input {side}x{side}x3, batch {config.batch_size}, "
+        f"{config.target}, input {inputs}, batch {config.batch_size}, "
         f"{config.gradient_steps} gradient step(s) per {config.train_freq} env step(s), "
         f"buffer {config.buffer_size}, learning starts {config.learning_starts}, "
         f"net {list(config.net_arch)}"
