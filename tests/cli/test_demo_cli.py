@@ -53,3 +53,14 @@ def test_demo_names_the_missing_policy(tmp_path, capsys):
     rc = main(["demo", "--policy-dir", str(tmp_path), "--out", str(tmp_path / "o")])
     assert rc == 2
     assert "nav_LSA.pt" in capsys.readouterr().err
+
+
+def test_shipped_models_reach_the_lsa(tmp_path, capsys):
+    # The shipped FR-UNet, YOLOv8 detector and LSA policy, as a new user runs them.
+    out = tmp_path / "demo"
+    rc = main(["demo", "--target", "LSA", "--out", str(out), "--quiet"])
+    text = capsys.readouterr().out
+    assert rc == 0, text
+    assert "reached 1/1 targets" in text
+    traj = json.loads((out / "trajectories" / "LSA.json").read_text())
+    assert traj["summary"]["success"] and traj["summary"]["final_distance_to_target_px"] <= 40
