@@ -71,7 +71,7 @@ def test_feature_normalization_learns_the_statistics_and_holds_them_in_test_mode
 
     from kvd.agents.sac import NormalizedFeatures
 
-    cfg = TrainConfig(variant="kvd+state", **TINY)
+    cfg = TrainConfig(variant="kvd+state", normalize_features=True, **TINY)
     res = train(cfg, tmp_path, platform_factory=FakePlatform)
     m = SAC.load(res.final_model)
     ext = m.policy.actor.features_extractor

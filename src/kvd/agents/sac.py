@@ -103,7 +103,10 @@ class TrainConfig:
         net_arch: Hidden layers of actor and critics.
         gamma: Discount.
         normalize_features: Standardize the policy's input entries (BatchNorm1d without
-            affine, running statistics in test mode); pre-trained-CNN variants only.
+            affine, running statistics in test mode); pre-trained-CNN variants only. Off by
+            default: measured on LSA, every image variant trained with it stayed at 0% SR
+            after 8k steps (it blows the near-constant feature entries up to unit variance),
+            while kvd without it had 40-70% evaluation SR at 5k-10k steps.
         checkpoint_every: Steps between checkpoints (model + replay buffer); 0 disables.
         eval_every: Steps between evaluations; 0 disables.
         eval_episodes: Episodes per evaluation.
@@ -127,7 +130,7 @@ class TrainConfig:
     learning_rate: float = 3e-4
     net_arch: tuple[int, ...] = (256, 256)
     gamma: float = 0.99
-    normalize_features: bool = True
+    normalize_features: bool = False
     checkpoint_every: int = 5000
     eval_every: int = 10_000
     eval_episodes: int = 5

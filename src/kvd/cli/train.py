@@ -46,6 +46,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         metavar=("LOW", "HIGH"),
         help="draw a random phantom per episode from seeds [LOW, HIGH)",
     )
+    p.add_argument(
+        "--normalize-features",
+        action="store_true",
+        help="standardize the policy inputs (BatchNorm, pre-trained-CNN variants)",
+    )
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=_train)
 
@@ -93,6 +98,7 @@ def _train(args: argparse.Namespace) -> int:
         eval_every=args.eval_every,
         eval_episodes=args.eval_episodes,
         n_envs=args.n_envs,
+        normalize_features=args.normalize_features,
         env=env,
         progress=not args.no_progress,
     )
