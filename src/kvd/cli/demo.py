@@ -149,7 +149,6 @@ def run_demo(cfg: DemoConfig) -> DemoResult:
             raise DemoError(str(exc)) from exc
     sec["models"] += time.perf_counter() - t0
 
-    t0 = time.perf_counter()
     try:
         phantom = load_phantom(cfg.phantom)
     except (KeyError, ValueError) as exc:
@@ -157,7 +156,6 @@ def run_demo(cfg: DemoConfig) -> DemoResult:
     first = policies[cfg.targets[0]].config.env_config()
     camera = CameraConfig(width_px=cfg.width_px, height_px=cfg.height_px)
     tap = PlatformTap(SimPlatform(phantom, camera=camera, limits=first.limits))
-    sec["setup"] += time.perf_counter() - t0
     _log(cfg, f"kvd demo: phantom {phantom.name}, camera {cfg.width_px}x{cfg.height_px} px")
 
     out = cfg.out

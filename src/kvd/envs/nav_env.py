@@ -391,7 +391,8 @@ class GuidewireNavEnv(gym.Env):
         result = self.knowledge.reset(frame, self._target, key=self._world.key)
         assert result.tip is not None and result.path is not None
         self._path = result.path
-        self._path_full = result.path.points_px.astype(np.float64) * self._to_full
+        self._path_px = result.path.points_px.astype(np.float64)
+        self._path_full = self._path_px * self._to_full
         self._tip = result.tip.tip_px
         self._tip_detected = True
         self._accumulated_mm = 0.0
@@ -486,7 +487,7 @@ class GuidewireNavEnv(gym.Env):
         cal = self.platform.calibration
         size = np.array([cal.width_px, cal.height_px], dtype=np.float64)
         mm = cal.mm_per_px
-        path = self._path.points_px.astype(np.float64)
+        path = self._path_px
         j = int(info["path_index"])
         ahead = max(int(round(cfg.state_lookahead_mm / mm)), 1)
         # points_px are 8-connected pixel steps: index distance ~ px distance along the path.
