@@ -120,3 +120,55 @@ def test_best_checkpoint_prefers_success_then_reward(tmp_path):
     steps, path, sr, reward = best_checkpoint(tmp_path)
     assert (steps, sr, reward) == (300, 1.0, -15.0)  # 200 and 300 both 100%: 300 has more reward
     assert path.name == "sac_300_steps.zip"
+
+
+def test_projected_features_fit_pca_of_the_data():
+    import numpy as np
+    import torch
+    from gymnasium import spaces
+
+    from kvd.agents.sac import ProjectedFeatures
+
+    rng = np.random.default_rng(0)
+    # Data in a 2-d subspace of R^6 around an offset: two components keep all of it.
+    basis = np.linalg.qr(rng.normal(size=(6, 2)))[0].T
+    x = 10.0 + rng.normal(size=(500, 2)) * [3.0, 1.0] @ basis
+    ext = ProjectedFeatures(spaces.Box(-np.inf, np.inf, (6,), np.float32), k=2)
+    assert not ext.fitted
+    ext.fit(x)
+    assert ext.fitted
+    y = ext(torch.as_tensor(x, dtype=torch.float32)).numpy()
+    assert y.shape == (500, 2)
+    np.testing.assert_allclose(y.mean(0), 0.0, atol=1e-4)
+    np.testing.assert_allclose(y.var(0, ddof=1).mean(), 1.0, rtol=1e-3)
+    assert y.var(0)[0] / y.var(0)[1] == pytest.approx(9.0, rel=0.2)  # not whitened
+    # The projection loses nothing of data in the fitted subspace: it inverts linearly.
+    back = y * float(ext.proj_scale) @ ext.proj_components.numpy() + ext.proj_mean.numpy()
+    np.testing.assert_allclose(back, x, atol=1e-3)
+    with pytest.raises(ValueError, match="k must be"):
+        ProjectedFeatures(spaces.Box(-1, 1, (6,), np.float32), k=7)
+
+
+def test_feature_projection_is_fitted_when_learning_starts_and_survives_resume(tmp_path):
+    from stable_baselines3 import SAC
+
+    from kvd.agents.sac import ProjectedFeatures
+
+    cfg = TrainConfig(variant="kvd", feature_projection=4, **{**TINY, "checkpoint_every": 150})
+    res = train(cfg, tmp_path, platform_factory=FakePlatform)
+    m = SAC.load(res.final_model)
+    exts = [x for x in m.policy.modules() if isinstance(x, ProjectedFeatures)]
+    assert len(exts) == 3 and all(e.fitted for e in exts)  # actor, critic, target critic
+    assert m.policy.actor.features_dim == 4
+    for e in exts[1:]:
+        assert e.proj_components.equal(exts[0].proj_components)
+    # It was fitted on the random-action steps only: later steps did not refit it.
+    fitted = exts[0].proj_mean.clone()
+    more = TrainConfig(
+        variant="kvd", feature_projection=4, **{**TINY, "checkpoint_every": 150, "total_steps": 450}
+    )
+    res2 = train(more, tmp_path, resume=True, platform_factory=FakePlatform)
+    m2 = SAC.load(res2.final_model)
+    assert m2.policy.actor.features_extractor.proj_mean.equal(fitted)
+    with pytest.raises(ValueError, match="normalize_features or feature_projection"):
+        TrainConfig(variant="kvd", feature_projection=4, normalize_features=True)

@@ -95,3 +95,33 @@ class ReplayCheckpointCallback(BaseCallback):
         )
         self.model.save(self.folder / f"sac_{n}_steps.zip")
         self._next = (n // self.save_every + 1) * self.save_every
+
+
+class FitProjectionCallback(BaseCallback):
+    """Fit the policy's :class:`~kvd.agents.sac.ProjectedFeatures` once, when learning starts.
+
+    It runs at the end of the rollout in which the step count reaches SAC's
+    ``learning_starts`` (the buffer then holds the random-action observations and no
+    gradient step has been taken). A resumed run restores the fitted map with the weights
+    and skips it.
+    """
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.fitted_on = 0
+
+    def _on_step(self) -> bool:
+        return True
+
+    def _projections(self) -> list:
+        from kvd.agents.sac import ProjectedFeatures
+
+        return [m for m in self.model.policy.modules() if isinstance(m, ProjectedFeatures)]
+
+    def _on_rollout_end(self) -> None:
+        todo = [m for m in self._projections() if not m.fitted]
+        if not todo or self.num_timesteps < max(self.model.learning_starts, 2):  # type: ignore[attr-defined]
+            return
+        from kvd.agents.sac import fit_projections
+
+        self.fitted_on = fit_projections(self.model)

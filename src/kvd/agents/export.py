@@ -74,9 +74,10 @@ def export_policy(
             f"this one observes {model.observation_space}"
         )
     actor = model.policy.actor.state_dict()
-    # Weights in float16; normalization statistics stay float32 (variances can be < 1e-5).
+    # Weights in float16; normalization statistics and the fitted input projection stay
+    # float32 (variances can be < 1e-5; the projection subtracts a mean of norm ~46).
     weights = {
-        k: (v.half() if half and v.is_floating_point() and "running_" not in k else v)
+        k: (v.half() if half and v.is_floating_point() and not _keep_float32(k) else v)
         for k, v in actor.items()
     }
     obs_space, act_space = model.observation_space, model.action_space
@@ -95,6 +96,10 @@ def export_policy(
     out.parent.mkdir(parents=True, exist_ok=True)
     torch.save(payload, out)
     return out
+
+
+def _keep_float32(key: str) -> bool:
+    return "running_" in key or ".proj_" in key
 
 
 def is_exported_policy(path: str | Path) -> bool:

@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
+import numpy as np
 import torch
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from torch import nn
@@ -107,6 +108,10 @@ class TrainConfig:
             default: measured on LSA, every image variant trained with it stayed at 0% SR
             after 8k steps (it blows the near-constant feature entries up to unit variance),
             while kvd without it had 40-70% evaluation SR at 5k-10k steps.
+        feature_projection: Project the policy's input onto its first ``k`` principal
+            components (``k`` = this; 0: off), pre-trained-CNN variants only: a fixed linear
+            map (:class:`ProjectedFeatures`) fitted once on the replay buffer's random-action
+            observations when learning starts, then frozen and saved with the policy.
         checkpoint_every: Steps between checkpoints (model + replay buffer); 0 disables.
         eval_every: Steps between evaluations; 0 disables.
         eval_episodes: Episodes per evaluation.
@@ -131,6 +136,7 @@ class TrainConfig:
     net_arch: tuple[int, ...] = (256, 256)
     gamma: float = 0.99
     normalize_features: bool = False
+    feature_projection: int = 0
     checkpoint_every: int = 5000
     eval_every: int = 10_000
     eval_episodes: int = 5
@@ -162,6 +168,7 @@ class TrainConfig:
             "eval_every": 0,
             "eval_episodes": 1,
             "n_envs": 1,
+            "feature_projection": 0,
         }
         for name, lo in ints.items():
             v = getattr(self, name)
@@ -171,6 +178,8 @@ class TrainConfig:
             raise ValueError(
                 f"TrainConfig.obs_size_px must be in [16, 1024], got {self.obs_size_px!r}"
             )
+        if self.normalize_features and self.feature_projection:
+            raise ValueError("TrainConfig: choose normalize_features or feature_projection")
         if not (0 < self.learning_rate < 1 and 0 < self.gamma <= 1):
             raise ValueError("TrainConfig.learning_rate must be in (0, 1) and gamma in (0, 1]")
         NavEnvConfig(**self.env)  # unknown or invalid env fields fail here, not mid-run
@@ -198,7 +207,8 @@ class TrainConfig:
     def from_json(cls, text: str) -> TrainConfig:
         d = json.loads(text)
         d["net_arch"] = tuple(d["net_arch"])
-        d.setdefault("normalize_features", False)  # runs from before the option: none
+        d.setdefault("normalize_features", False)  # runs from before the options: none
+        d.setdefault("feature_projection", 0)
         for k, v in d[
             "env"
         ].items():  # JSON has no tuples; the config compares equal only with them
@@ -242,11 +252,86 @@ class NormalizedFeatures(BaseFeaturesExtractor):
         return self.norm(observations.float())
 
 
+class ProjectedFeatures(BaseFeaturesExtractor):
+    """SB3 features extractor: a fixed (untrained) projection onto ``k`` principal components.
+
+    ``(x - mean) @ components.T / scale``: centred, projected onto the top-``k`` principal
+    directions of the observations it was fitted on, and divided by one common scale so the
+    mean variance of the outputs is 1 (per-entry whitening would blow low-variance directions
+    up to unit variance, as :class:`NormalizedFeatures` does). The statistics are buffers: they
+    are saved and loaded with the policy, and gradients never change them. Until
+    :meth:`fit` the map keeps the first ``k`` input entries.
+
+    Why: the frozen encoder's 1280 pooled features vary along few directions (the first 128
+    principal components hold 99% of the variance of explicit observations, and predict the
+    tip, path and target offsets as well as all 1280 entries; measured with
+    ``python -m benchmarks.encoder_probe``), and a 128-d input makes each SAC gradient step
+    several times cheaper.
+    """
+
+    def __init__(self, observation_space: gym.spaces.Box, k: int = 128) -> None:
+        n = int(observation_space.shape[0])
+        if not 0 < k <= n:
+            raise ValueError(f"ProjectedFeatures: k must be in [1, {n}], got {k}")
+        super().__init__(observation_space, features_dim=k)
+        self.proj_mean: torch.Tensor
+        self.proj_components: torch.Tensor
+        self.proj_scale: torch.Tensor
+        self.proj_fitted: torch.Tensor
+        self.register_buffer("proj_mean", torch.zeros(n))
+        self.register_buffer("proj_components", torch.eye(k, n))
+        self.register_buffer("proj_scale", torch.ones(()))
+        self.register_buffer("proj_fitted", torch.zeros((), dtype=torch.bool))
+
+    @property
+    def fitted(self) -> bool:
+        return bool(self.proj_fitted)
+
+    def fit(self, observations: np.ndarray) -> None:
+        """Fit mean, components and scale to ``(N, n)`` observations (N >= 2)."""
+        x = np.asarray(observations, np.float64).reshape(-1, self.proj_mean.shape[0])
+        if len(x) < 2:
+            raise ValueError("ProjectedFeatures.fit needs at least 2 observations")
+        mean = x.mean(0)
+        _, sv, vt = np.linalg.svd(x - mean, full_matrices=False)
+        k = self.features_dim
+        comps = np.zeros((k, x.shape[1]))
+        comps[: min(k, len(vt))] = vt[:k]
+        var = (sv[:k] ** 2).sum() / (len(x) - 1) / k
+        with torch.no_grad():
+            self.proj_mean.copy_(torch.from_numpy(mean))
+            self.proj_components.copy_(torch.from_numpy(comps))
+            self.proj_scale.fill_(float(np.sqrt(max(var, 1e-12))))
+            self.proj_fitted.fill_(True)
+
+    def forward(self, observations: torch.Tensor) -> torch.Tensor:
+        x = observations.float() - self.proj_mean
+        return (x @ self.proj_components.T) / self.proj_scale
+
+
+def fit_projections(model: Any) -> int:
+    """Fit every :class:`ProjectedFeatures` of an SB3 model on its replay buffer so far.
+
+    Actor, critic and target critic get the same map. Returns the observations used.
+    """
+    buf = model.replay_buffer
+    n = buf.buffer_size if buf.full else buf.pos
+    obs = buf.observations[:n].reshape(-1, buf.observations.shape[-1])
+    for m in model.policy.modules():
+        if isinstance(m, ProjectedFeatures):
+            m.fit(obs)
+    return len(obs)
+
+
 def policy_kwargs(config: TrainConfig) -> dict[str, Any]:
-    """The SB3 ``policy_kwargs`` of a run (net sizes; feature normalization)."""
+    """The SB3 ``policy_kwargs`` of a run (net sizes; feature normalization or projection)."""
     kwargs: dict[str, Any] = {"net_arch": list(config.net_arch)}
-    if config.normalize_features and VARIANTS[config.variant].pretrained_cnn:
-        kwargs["features_extractor_class"] = NormalizedFeatures
+    if VARIANTS[config.variant].pretrained_cnn:
+        if config.normalize_features:
+            kwargs["features_extractor_class"] = NormalizedFeatures
+        elif config.feature_projection:
+            kwargs["features_extractor_class"] = ProjectedFeatures
+            kwargs["features_extractor_kwargs"] = {"k": config.feature_projection}
     return kwargs
 
 
@@ -440,9 +525,15 @@ def train(
     else:
         model = make_model(config, env, out)
     callbacks: list[Any] = []
-    from kvd.agents.callbacks import ProgressCallback, ReplayCheckpointCallback
+    from kvd.agents.callbacks import (
+        FitProjectionCallback,
+        ProgressCallback,
+        ReplayCheckpointCallback,
+    )
 
     callbacks.append(ProgressCallback(config.total_steps, disable=not config.progress))
+    if "features_extractor_class" in policy_kwargs(config) and config.feature_projection:
+        callbacks.append(FitProjectionCallback())
     if config.checkpoint_every:
         callbacks.append(ReplayCheckpointCallback(config.checkpoint_every, out / "checkpoints"))
     if config.eval_every:

@@ -51,6 +51,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         action="store_true",
         help="standardize the policy inputs (BatchNorm, pre-trained-CNN variants)",
     )
+    p.add_argument(
+        "--project-features",
+        type=int,
+        default=0,
+        metavar="K",
+        help="feed the policy the first K principal components of the encoder features, "
+        "fitted when learning starts (pre-trained-CNN variants; 0: off)",
+    )
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=_train)
 
@@ -99,6 +107,7 @@ def _train(args: argparse.Namespace) -> int:
         eval_episodes=args.eval_episodes,
         n_envs=args.n_envs,
         normalize_features=args.normalize_features,
+        feature_projection=args.project_features,
         env=env,
         progress=not args.no_progress,
     )

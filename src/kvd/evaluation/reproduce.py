@@ -254,6 +254,8 @@ def describe_training(config: Any) -> str:
         net, inputs = "knowledge state vector, no image", f"{len(STATE_FEATURES)} entries"
     elif v.pretrained_cnn:
         norm = ", inputs standardized" if config.normalize_features else ""
+        if config.feature_projection:
+            norm = f", first {config.feature_projection} principal components"
         net, inputs = f"frozen {config.encoder}{norm}", f"{side}x{side}x3{state}"
     else:
         net, inputs = "NatureCNN on raw frames", f"{side}x{side}x3"
