@@ -67,6 +67,32 @@ def test_tiny_reproduce_writes_table_and_figures_then_skips(tmp_path, capsys):
     assert main(["table", str(tmp_path / "missing")]) == 2
 
 
+def test_reproduce_with_two_jobs_runs_both_variants_in_parallel(tmp_path, capsys):
+    from kvd.evaluation.reproduce import makespan
+
+    assert makespan([3.0, 2.0, 2.0, 1.0], 2) == 4.0 and makespan([3.0, 2.0], 1) == 5.0
+    cfg = ReproduceConfig(
+        targets=("LSA",),
+        variants=("pc", "kvd"),
+        steps=120,
+        episodes=1,
+        train_overrides=TINY,
+        probe_steps=0,
+        progress=False,
+        jobs=2,
+        poll_s=0.5,
+    )
+    res = reproduce(cfg, tmp_path, platform_factory=FakePlatform)
+    printed = capsys.readouterr().out
+    assert sorted(res.trained) == sorted(res.tested) == [("LSA", "kvd"), ("LSA", "pc")]
+    for v in ("pc", "kvd"):
+        assert (tmp_path / "LSA" / v / "test" / "metrics.json").is_file()
+        assert f"LSA {v}: trained in" in printed
+    assert "| LSA | kvd (n=1) |" in (tmp_path / "table.md").read_text()
+    with pytest.raises(ValueError, match="jobs"):
+        ReproduceConfig(jobs=0)
+
+
 def test_speed_probe_estimate_and_config_validation():
     p = SpeedProbe(env_step_s=0.1, train_step_s=0.5)
     assert p.estimate_s(0, 1000, 100) == pytest.approx(100 * 0.1 + 900 * 0.5)

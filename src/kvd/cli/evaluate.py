@@ -68,6 +68,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--baseline-obs-size", type=int, default=None, help="default: 80 (CathSim)")
     p.add_argument("--probe-steps", type=int, default=40, help="speed probe; 0: none")
     p.add_argument(
+        "--jobs",
+        type=int,
+        default=1,
+        help="runs trained at once, one process and thread each (2 on a 2-core machine)",
+    )
+    p.add_argument(
         "--estimate-only", action="store_true", help="print the plan and time estimate, stop"
     )
     p.add_argument("--no-progress", action="store_true")
@@ -138,6 +144,7 @@ def _reproduce(args: argparse.Namespace) -> int:
             baseline_overrides=baseline,
             probe_steps=args.probe_steps,
             progress=not args.no_progress,
+            jobs=args.jobs,
         )
         res = reproduce(cfg, args.out, estimate_only=args.estimate_only)
         if args.estimate_only:

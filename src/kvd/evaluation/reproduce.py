@@ -174,7 +174,11 @@ class ReproduceConfig:
             frames costs far more per gradient step: batch, train_freq, obs size ...).
         probe_steps: Env steps of the speed probe per variant before the up-front estimate
             (half without, half with gradient updates); 0 skips the probe.
-        progress: Show tqdm bars while training and testing.
+        progress: Show tqdm bars while training and testing (one run at a time only).
+        jobs: Runs trained and tested at once, each in its own process with one thread
+            (on this 2-core machine: 2). With more than one, the tqdm bars are replaced by a
+            progress line per running run every ``poll_s`` seconds.
+        poll_s: Seconds between those progress lines.
     """
 
     targets: tuple[str, ...] = TARGETS
@@ -188,6 +192,8 @@ class ReproduceConfig:
     baseline_overrides: dict[str, Any] = field(default_factory=dict)
     probe_steps: int = 40
     progress: bool = True
+    jobs: int = 1
+    poll_s: float = 60.0
 
     def __post_init__(self) -> None:
         bad = [t for t in self.targets if t not in TARGETS]
@@ -216,6 +222,10 @@ class ReproduceConfig:
             raise ValueError(
                 f"ReproduceConfig.probe_steps must be an int in [0, 10000], got {self.probe_steps!r}"
             )
+        if not (isinstance(self.jobs, int) and 1 <= self.jobs <= 64):
+            raise ValueError(f"ReproduceConfig.jobs must be an int in [1, 64], got {self.jobs!r}")
+        if not (math.isfinite(self.poll_s) and self.poll_s > 0):
+            raise ValueError(f"ReproduceConfig.poll_s must be > 0, got {self.poll_s!r}")
         for name in ("target", "variant", "total_steps"):
             if name in self.train_overrides or name in self.baseline_overrides:
                 raise ValueError(f"ReproduceConfig overrides must not set {name!r}")
@@ -236,7 +246,7 @@ class ReproduceConfig:
             variant=variant,
             total_steps=self.total_steps(target),
             seed=self.seed,
-            progress=self.progress,
+            progress=self.progress and self.jobs == 1,
             **{**self.train_overrides, **extra},
         )
 
@@ -390,6 +400,121 @@ class ReproduceResult:
     steps_per_s: dict[tuple[str, str], float] = field(default_factory=dict)
 
 
+def makespan(seconds: list[float], jobs: int) -> float:
+    """Wall time of runs of these durations on ``jobs`` workers, longest first to the least
+    loaded worker (what :func:`reproduce` does, in its order, is close to this)."""
+    load = [0.0] * max(jobs, 1)
+    for d in sorted(seconds, reverse=True):
+        load[load.index(min(load))] += d
+    return max(load)
+
+
+@dataclass
+class _Job:
+    """Train (unless done) and test (unless tested) one (target, variant); picklable."""
+
+    tag: str
+    target: str
+    config: Any
+    state: str
+    run_dir: Path
+    episodes: int
+    tip: str
+    progress: bool
+    platform_factory: PlatformFactory | None
+
+    def __call__(self) -> dict[str, Any]:
+        from kvd.agents.sac import latest_checkpoint, train
+
+        cfg, run_dir = self.config, self.run_dir
+        r: dict[str, Any] = {"trained": False, "rate": 0.0, "dt": 0.0, "done": 0, "summary": None}
+        if self.state == "done":
+            _log(f"{self.tag}: trained ({cfg.total_steps} steps), skipping training")
+        else:
+            ck = latest_checkpoint(run_dir) if self.state == "resume" else None
+            done = ck[0] if ck else 0
+            _log(
+                f"{self.tag}: training {cfg.total_steps} steps"
+                + (f" (resuming from {done})" if ck else "")
+                + f" -> {run_dir}"
+            )
+            t0 = time.perf_counter()
+            train(cfg, run_dir, resume=ck is not None, platform_factory=self.platform_factory)
+            dt = time.perf_counter() - t0
+            rate = (cfg.total_steps - done) / max(dt, 1e-9)
+            r.update(trained=True, rate=rate, dt=dt, done=done)
+        test_dir = run_dir / TEST_DIR
+        if _tested(test_dir, run_dir, self.episodes, self.tip):
+            _log(f"{self.tag}: tested ({self.episodes} episodes), skipping testing")
+            return r
+        _log(f"{self.tag}: testing {self.episodes} episodes ({self.tip} tip) -> {test_dir}")
+        r["summary"] = evaluate_policy(
+            run_dir / "final_model.zip",
+            test_dir,
+            target=self.target,
+            episodes=self.episodes,
+            tip=self.tip,
+            platform_factory=self.platform_factory,
+            progress=self.progress,
+        )
+        return r
+
+
+def _worker_init() -> None:
+    import os
+
+    # One thread per worker, set before torch or numba start their pools (FINDINGS.md).
+    for k, v in (("OMP_NUM_THREADS", "1"), ("OMP_WAIT_POLICY", "PASSIVE")):
+        os.environ.setdefault(k, v)
+    os.environ.setdefault("NUMBA_NUM_THREADS", "1")
+
+
+def _steps_logged(run_dir: Path) -> int:
+    """Env steps of the finished training episodes in a run's monitor CSVs (progress lines)."""
+    total = 0
+    for f in (run_dir / "monitor").glob("*.monitor.csv"):
+        try:
+            lines = f.read_text(encoding="utf-8").splitlines()[2:]
+            total += sum(int(line.split(",")[1]) for line in lines if line)
+        except (OSError, ValueError, IndexError):
+            continue
+    return total
+
+
+def _run_parallel(
+    jobs: list[_Job], n: int, poll_s: float, record: Callable[[str, str, str, dict], None]
+) -> None:
+    """Run the jobs ``n`` at a time in spawned processes; log progress every ``poll_s``."""
+    import concurrent.futures as cf
+    import multiprocessing as mp
+
+    t0 = time.perf_counter()
+    with cf.ProcessPoolExecutor(
+        n, mp_context=mp.get_context("spawn"), initializer=_worker_init
+    ) as ex:
+        futures = {ex.submit(job): job for job in jobs}
+        pending = set(futures)
+        try:
+            while pending:
+                finished, pending = cf.wait(pending, timeout=poll_s, return_when="FIRST_COMPLETED")
+                for f in finished:
+                    job = futures[f]
+                    record(job.target, job.config.variant, job.tag, f.result())
+                running = [futures[f] for f in pending if f.running()]
+                line = ", ".join(
+                    f"{j.target} {j.config.variant} "
+                    f"{_steps_logged(j.run_dir)}/{j.config.total_steps}"
+                    for j in running
+                    if j.state != "done" and (j.run_dir / "config.json").is_file()
+                )
+                if pending and line:
+                    _log(f"[{_fmt_s(time.perf_counter() - t0)}] training: {line}")
+        except BaseException:
+            for f in pending:
+                f.cancel()
+            raise
+
+
 def reproduce(
     config: ReproduceConfig,
     out_dir: str | Path,
@@ -412,7 +537,7 @@ def reproduce(
         platform_factory: Platform builder for training and testing (tests); None: the sim.
         estimate_only: Print the plan and the time estimate, then return without training.
     """
-    from kvd.agents.sac import latest_checkpoint, train
+    from kvd.agents.sac import latest_checkpoint
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -440,20 +565,21 @@ def reproduce(
                 )
 
     def remaining_estimate() -> float:
-        total = 0.0
+        per_run = []
         for (t, v), (cfg, state) in plan.items():
             if state == "done" or v not in probes:
                 continue
             ck = latest_checkpoint(out / t / v) if state == "resume" else None
             done = ck[0] if ck else 0
-            total += probes[v].estimate_s(done, cfg.total_steps, cfg.learning_starts)
+            est = probes[v].estimate_s(done, cfg.total_steps, cfg.learning_starts)
             steps = config.episodes * cfg.env_config().max_episode_steps
-            total += steps * probes[v].env_step_s  # testing, an upper bound (full episodes)
-        return total
+            per_run.append(est + steps * probes[v].env_step_s)  # testing: full episodes, a bound
+        return makespan(per_run, config.jobs)
 
     if probes:
+        par = f" with {config.jobs} jobs at once" if config.jobs > 1 else ""
         _log(
-            f"estimated time for {len(todo)} training runs and their tests: "
+            f"estimated time for {len(todo)} training runs and their tests{par}: "
             f"{_fmt_s(remaining_estimate())} (from the speed probe)"
         )
     elif todo:
@@ -461,64 +587,59 @@ def reproduce(
     if estimate_only:
         return res
 
-    for i, (t, v) in enumerate(runs, 1):
-        cfg, state = plan[(t, v)]
-        run_dir = out / t / v
-        tag = f"[{i}/{len(runs)}] {t} {v}"
-        if state == "done":
-            _log(f"{tag}: trained ({cfg.total_steps} steps), skipping training")
-            res.skipped_training.append((t, v))
-        else:
-            ck = latest_checkpoint(run_dir) if state == "resume" else None
-            done = ck[0] if ck else 0
-            _log(
-                f"{tag}: training {cfg.total_steps} steps"
-                + (f" (resuming from {done})" if ck else "")
-                + f" -> {run_dir}"
-            )
-            t0 = time.perf_counter()
-            train(cfg, run_dir, resume=ck is not None, platform_factory=platform_factory)
-            dt = time.perf_counter() - t0
-            rate = (cfg.total_steps - done) / max(dt, 1e-9)
-            res.steps_per_s[(t, v)] = rate
+    def record(t: str, v: str, tag: str, r: dict[str, Any]) -> None:
+        cfg = plan[(t, v)][0]
+        if r["trained"]:
+            res.steps_per_s[(t, v)] = r["rate"]
             res.trained.append((t, v))
             plan[(t, v)] = (cfg, "done")
             # The measured rate of this run replaces the probe for the variant's next runs.
             prior = probes.get(v)
-            env_s = prior.env_step_s if prior else 1.0 / rate
+            env_s = prior.env_step_s if prior else 1.0 / r["rate"]
             ls = cfg.learning_starts
-            collect = max(min(ls, cfg.total_steps) - done, 0)
-            learn = max(cfg.total_steps - max(done, ls), 0)
+            collect = max(min(ls, cfg.total_steps) - r["done"], 0)
+            learn = max(cfg.total_steps - max(r["done"], ls), 0)
             if learn:  # a run that never learned says nothing about the learning speed
-                learn_s = max((dt - collect * env_s) / learn, env_s)
+                learn_s = max((r["dt"] - collect * env_s) / learn, env_s)
                 probes[v] = SpeedProbe(env_s, learn_s)
             elif prior is None:
                 probes[v] = SpeedProbe(env_s, float("nan"))
             _log(
-                f"{tag}: trained in {_fmt_s(dt)} ({rate:.1f} steps/s); "
+                f"{tag}: trained in {_fmt_s(r['dt'])} ({r['rate']:.1f} steps/s); "
                 f"remaining estimate {_fmt_s(remaining_estimate())}"
             )
-        test_dir = run_dir / TEST_DIR
-        if _tested(test_dir, run_dir, config.episodes, config.tip):
-            _log(f"{tag}: tested ({config.episodes} episodes), skipping testing")
+        else:
+            res.skipped_training.append((t, v))
+        if r["summary"] is None:
             res.skipped_testing.append((t, v))
-            continue
-        _log(f"{tag}: testing {config.episodes} episodes ({config.tip} tip) -> {test_dir}")
-        s = evaluate_policy(
-            run_dir / "final_model.zip",
-            test_dir,
-            target=t,
-            episodes=config.episodes,
-            tip=config.tip,
-            platform_factory=platform_factory,
-            progress=config.progress,
-        )
+            return
         res.tested.append((t, v))
-        m = s["metrics"]
+        m = r["summary"]["metrics"]
         _log(
             f"{tag}: SR {m['sr_pct']['mean']:.0f} %, length {m['episode_length']['mean']:.1f}, "
             f"movement {m['movement_distance_mm']['mean']:.0f} mm"
         )
+
+    jobs = []
+    for i, (t, v) in enumerate(runs, 1):
+        cfg, state = plan[(t, v)]
+        job = _Job(
+            f"[{i}/{len(runs)}] {t} {v}",
+            t,
+            cfg,
+            state,
+            out / t / v,
+            config.episodes,
+            config.tip,
+            config.progress and config.jobs == 1,
+            platform_factory,
+        )
+        jobs.append(job)
+    if config.jobs == 1:
+        for job in jobs:
+            record(job.target, job.config.variant, job.tag, job())
+    else:
+        _run_parallel(jobs, config.jobs, config.poll_s, record)
     res.files = remake_table(out, quiet=False) + remake_figures(out)
     return res
 
