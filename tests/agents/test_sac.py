@@ -71,7 +71,7 @@ def test_feature_normalization_learns_the_statistics_and_holds_them_in_test_mode
 
     from kvd.agents.sac import NormalizedFeatures
 
-    cfg = TrainConfig(variant="kvd+state", normalize_features=True, **TINY)
+    cfg = TrainConfig(variant="kvd+state", normalize_features=True, feature_projection=0, **TINY)
     res = train(cfg, tmp_path, platform_factory=FakePlatform)
     m = SAC.load(res.final_model)
     ext = m.policy.actor.features_extractor
@@ -96,8 +96,9 @@ def test_feature_normalization_learns_the_statistics_and_holds_them_in_test_mode
         alone = m.policy.actor(x[:1], deterministic=True)
         batch = m.policy.actor(x, deterministic=True)[:1]
     np.testing.assert_allclose(alone.numpy(), batch.numpy(), atol=1e-6)
-    # Old runs (no such field in config.json) did not normalize.
-    assert TrainConfig.from_json('{"net_arch": [8], "env": {}}').normalize_features is False
+    # Old runs (no such fields in config.json) neither normalized nor projected.
+    old = TrainConfig.from_json('{"net_arch": [8], "env": {}}')
+    assert old.normalize_features is False and old.feature_projection == 0
 
 
 def test_best_checkpoint_prefers_success_then_reward(tmp_path):
@@ -145,8 +146,9 @@ def test_projected_features_fit_pca_of_the_data():
     # The projection loses nothing of data in the fitted subspace: it inverts linearly.
     back = y * float(ext.proj_scale) @ ext.proj_components.numpy() + ext.proj_mean.numpy()
     np.testing.assert_allclose(back, x, atol=1e-3)
+    assert ProjectedFeatures(spaces.Box(-1, 1, (6,), np.float32), k=7).features_dim == 6
     with pytest.raises(ValueError, match="k must be"):
-        ProjectedFeatures(spaces.Box(-1, 1, (6,), np.float32), k=7)
+        ProjectedFeatures(spaces.Box(-1, 1, (6,), np.float32), k=0)
 
 
 def test_feature_projection_is_fitted_when_learning_starts_and_survives_resume(tmp_path):

@@ -49,15 +49,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--normalize-features",
         action="store_true",
-        help="standardize the policy inputs (BatchNorm, pre-trained-CNN variants)",
+        help="standardize the policy inputs (BatchNorm, pre-trained-CNN variants) instead of "
+        "projecting them",
     )
     p.add_argument(
         "--project-features",
         type=int,
-        default=0,
+        default=None,
         metavar="K",
         help="feed the policy the first K principal components of the encoder features, "
-        "fitted when learning starts (pre-trained-CNN variants; 0: off)",
+        "fitted when learning starts (pre-trained-CNN variants; default 128; 0: off)",
     )
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=_train)
@@ -107,7 +108,11 @@ def _train(args: argparse.Namespace) -> int:
         eval_episodes=args.eval_episodes,
         n_envs=args.n_envs,
         normalize_features=args.normalize_features,
-        feature_projection=args.project_features,
+        feature_projection=(
+            (0 if args.normalize_features else TrainConfig.feature_projection)
+            if args.project_features is None
+            else args.project_features
+        ),
         env=env,
         progress=not args.no_progress,
     )
