@@ -35,6 +35,11 @@ def test_efficientnet_lite0_features_and_normalization():
     img = np.random.default_rng(0).integers(0, 256, (64, 64, 3), dtype=np.uint8)
     f1, f2 = enc.encode(img), enc.encode(np.zeros_like(img))
     assert f1.shape == (1280,) and np.isfinite(f1).all() and not np.allclose(f1, f2)
+    # encode() runs a traced copy per input shape: the same features as the eager module.
+    with torch.inference_mode():
+        eager = enc(torch.from_numpy(img)[None])[0].numpy()
+    np.testing.assert_allclose(f1, eager, atol=1e-4)
+    assert (64, 64) in {k[1:3] for k in enc._traced}
 
 
 def test_missing_weights_name_the_file(tmp_path, monkeypatch):

@@ -186,6 +186,7 @@ class FrozenEncoder(nn.Module):
         # channels_last: 20-35% faster convolutions on this CPU (FINDINGS.md).
         self.to(memory_format=torch.channels_last)
         self.eval()
+        self._traced: dict[tuple[int, ...], Callable[[torch.Tensor], torch.Tensor]] = {}
 
     @property
     def feature_dim(self) -> int:
@@ -206,7 +207,28 @@ class FrozenEncoder(nn.Module):
     def encode(self, image_uint8_hwc: np.ndarray) -> np.ndarray:
         """One (H, W, 3) uint8 image -> (feature_dim,) float32."""
         x = torch.from_numpy(np.ascontiguousarray(image_uint8_hwc))[None]
-        return self(x)[0].numpy().astype(np.float32)
+        return self._fast(x)(x)[0].numpy().astype(np.float32)
+
+    def _fast(self, x: torch.Tensor) -> Callable[[torch.Tensor], torch.Tensor]:
+        """A traced and frozen copy for inputs shaped like ``x`` (BatchNorm folded into the
+        convolutions, no Python per layer): measured 1.4-1.5x faster per frame than eager
+        here for efficientnet-lite0 at 128 px, same features to 1e-5. TorchScript is
+        deprecated in favour of torch.compile, which needs a C++ toolchain and a minute of
+        compiling per process; if tracing fails, the eager module is used."""
+        key = tuple(x.shape)
+        fast = self._traced.get(key)
+        if fast is None:
+            import warnings
+
+            try:
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore", FutureWarning)
+                    fast = torch.jit.freeze(torch.jit.trace(self, x))
+                fast(x)
+            except Exception:  # pragma: no cover - depends on the backbone and torch build
+                fast = self
+            self._traced[key] = fast
+        return fast
 
 
 class EncoderWrapper(gym.ObservationWrapper):
