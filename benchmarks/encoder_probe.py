@@ -10,6 +10,13 @@ path direction, offset to the target, remaining path). Prints the held-out R^2 o
 Feature sets: ``avg`` (the 1280 globally pooled features, what the PC variants feed SAC)
 and ``pcaK``, their first K principal components (``TrainConfig.feature_projection``).
 
+Then how far the features move (L2 norm, median over 4 wire poses) for what should not
+matter against what should: ``feature_change_step`` (one 12 mm / 25 deg step of the wire),
+``feature_change_noise`` (sensor noise sigma 3 against none, 612 px render),
+``feature_change_render`` (612x512 against 2448x2048 render, both sigma 3) and
+``feature_change_render_binned`` (612 px at sigma 0.75, i.e. the 5 MP sensor's sigma 3
+binned 4x4, against 2448 px at sigma 3).
+
     python -m benchmarks.encoder_probe [--episodes 14]
 """
 
@@ -111,6 +118,41 @@ def main() -> None:
         y = s[:, cols]
         for name, f in sets.items():
             print(f"r2_{entry}_{name}: {ridge_r2(f[tr], y[tr], f[~tr], y[~tr]):.2f}")
+    nuisance(encoder)
+
+
+def nuisance(encoder) -> None:
+    """Print the feature changes described in the module docstring."""
+    import numpy as np
+
+    from kvd.envs.observations import resize_gray_to_rgb
+    from kvd.phantom import Phantom
+    from kvd.sim import CameraConfig, SimPlatform
+    from kvd.sim.camera import Appearance, SimCamera
+
+    phantom = Phantom.default()
+    platform = SimPlatform(phantom, camera=CameraConfig(width_px=612, height_px=512))
+    platform.reset()
+    poses = []
+    for _ in range(5):
+        platform.move(12.0, 25.0)
+        poses.append(np.array(platform.rod.nodes_mm))
+
+    def feats(w: int, h: int, sigma: float) -> list:
+        cam = SimCamera(
+            phantom, CameraConfig(width_px=w, height_px=h), Appearance(noise_sigma=sigma)
+        )
+        return [encoder.encode(resize_gray_to_rgb(cam.render(n), 128, 128)) for n in poses]
+
+    def change(a: list, b: list) -> float:
+        return float(np.median([np.linalg.norm(x - y) for x, y in zip(a, b, strict=True)]))
+
+    low = feats(612, 512, 3.0)
+    print(f"feature_change_step: {change(low[:-1], low[1:]):.1f}")
+    print(f"feature_change_noise: {change(low, feats(612, 512, 0.0)):.1f}")
+    high = feats(2448, 2048, 3.0)
+    print(f"feature_change_render: {change(low, high):.1f}")
+    print(f"feature_change_render_binned: {change(feats(612, 512, 0.75), high):.1f}")
 
 
 if __name__ == "__main__":
