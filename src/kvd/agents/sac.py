@@ -70,9 +70,10 @@ VARIANTS: dict[str, Variant] = {
         Variant("pc+pnr", True, False, True, 128),
         Variant("kvd", True, True, True, 128),
         # Not in the paper: kvd plus the knowledge state vector beside the CNN features.
-        # Measured here, kvd's policy stays open-loop (the same pushes and turns whatever
-        # the image shows: 50% SR on LSA after 25k steps), because pooled features of a
-        # 128 px frame keep the marks' positions only coarsely; the state gives them exactly.
+        # Measured here without the feature projection, kvd's policy stayed open-loop (the
+        # same pushes and turns whatever the image showed: 50% SR on LSA after 25k steps);
+        # the state gives the tip, path and target offsets exactly. With the projection
+        # (TrainConfig.feature_projection) kvd itself learns closed-loop control.
         Variant("kvd+state", True, True, True, 128, knowledge_state=True),
         # Not in the paper: the knowledge state vector alone (no image, no CNN), with PNR.
         # The same knowledge stage (segmentation, tip detection, BDA-star) feeds it; it

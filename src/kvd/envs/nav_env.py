@@ -106,8 +106,10 @@ class NavEnvConfig:
             the numbers the explicit observation draws (tip, path, target) plus the robot's
             own state (accumulated translation, last action) and the tip's last displacement.
             The observation becomes ``Dict(image=..., state=...)``. Not in the paper: the
-            frozen CNN's pooled features of a 128 px image keep the marks' positions only
-            coarsely and the tip's bend not at all (see ``kvd.agents.sac.VARIANTS``).
+            frozen CNN's pooled features of a 128 px image predict the tip and target
+            offsets well but the offset to the path only partly (linear-probe R^2 0.97 and
+            0.75, ``python -m benchmarks.encoder_probe``), and they move more with sensor
+            noise than with one step of the wire; the state gives these numbers exactly.
         state_lookahead_mm: How far along the path the state's path direction looks.
         platform_cache_size: Sim platforms kept when phantoms are drawn per episode.
     """

@@ -101,6 +101,48 @@ def plot_training_curves(
     return path
 
 
+def load_evaluations(run_dir: str | Path) -> tuple[np.ndarray, np.ndarray]:
+    """``(steps, success rate)`` of a run's training-time evaluations (``eval/evaluations.npz``).
+
+    Raises:
+        FileNotFoundError: The run has no evaluations (trained with ``--eval-every 0``).
+    """
+    f = Path(run_dir) / "eval" / "evaluations.npz"
+    if not f.is_file():
+        raise FileNotFoundError(f"{run_dir} has no evaluations ({f}); train with --eval-every N")
+    with np.load(f) as d:
+        steps = np.asarray(d["timesteps"])
+        succ = np.asarray(d["successes"], dtype=float).mean(axis=1) if "successes" in d else None
+    if succ is None:
+        raise FileNotFoundError(f"{f} holds no success flags")
+    return steps, succ
+
+
+def plot_evaluations(runs: Mapping[str, str | Path], path: str | Path, *, title: str = "") -> Path:
+    """Evaluation success rate against training steps, one line per labelled run; a PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.5, 4), constrained_layout=True)
+    for label, run in runs.items():
+        steps, sr = load_evaluations(run)
+        ax.plot(steps, 100 * sr, marker="o", ms=3, lw=1.2, label=label)
+    ax.set_xlabel("training steps")
+    ax.set_ylabel("evaluation SR %")
+    ax.set_ylim(-3, 103)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    if title:
+        ax.set_title(title)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def tip_points_px(trajectory: Trajectory) -> np.ndarray:
     """(n + 1, 2) tip positions (frame px) of an episode: the start, then after each step."""
     pts = [trajectory.reset_info.get("tip_px")] + [s.get("tip_px") for s in trajectory.steps]
