@@ -66,7 +66,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="env steps per gradient step of the baseline (the others: 1)",
     )
     p.add_argument("--baseline-obs-size", type=int, default=None, help="default: 80 (CathSim)")
-    p.add_argument("--probe-steps", type=int, default=40, help="speed probe; 0: none")
+    p.add_argument("--probe-steps", type=int, default=200, help="speed probe; 0: none")
     p.add_argument(
         "--jobs",
         type=int,

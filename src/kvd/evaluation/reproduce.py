@@ -173,7 +173,9 @@ class ReproduceConfig:
         baseline_overrides: ``TrainConfig`` fields for the baseline only (its CnnPolicy on raw
             frames costs far more per gradient step: batch, train_freq, obs size ...).
         probe_steps: Env steps of the speed probe per variant before the up-front estimate
-            (half without, half with gradient updates); 0 skips the probe.
+            (half without, half with gradient updates); 0 skips the probe. The first steps
+            carry one-off costs (segmentation, encoder tracing): 40 steps estimated 5h40m
+            for what 200 put at 2h34m.
         progress: Show tqdm bars while training and testing (one run at a time only).
         jobs: Runs trained and tested at once, each in its own process with one thread
             (on this 2-core machine: 2). With more than one, the tqdm bars are replaced by a
@@ -190,7 +192,7 @@ class ReproduceConfig:
     tip: str = "oracle"
     train_overrides: dict[str, Any] = field(default_factory=dict)
     baseline_overrides: dict[str, Any] = field(default_factory=dict)
-    probe_steps: int = 40
+    probe_steps: int = 200
     progress: bool = True
     jobs: int = 1
     poll_s: float = 60.0
