@@ -47,6 +47,13 @@ def test_resume_continues_step_count_and_replay(tmp_path):
     train(cfg, tmp_path, platform_factory=FakePlatform)  # "killed" after its 200-step checkpoint
     steps, model_zip, buf = latest_checkpoint(tmp_path)
     assert steps == 200
+    # Every model zip stays; only the newest replay buffer (they are ~1 GB on real runs).
+    ckpts = tmp_path / "checkpoints"
+    assert {p.name for p in ckpts.glob("sac_*_steps.zip")} == {
+        "sac_100_steps.zip",
+        "sac_200_steps.zip",
+    }
+    assert [p.name for p in ckpts.glob("*.pkl")] == ["sac_replay_buffer_200_steps.pkl"]
     m = SAC.load(model_zip)
     m.load_replay_buffer(buf)
     assert m.num_timesteps == 200 and m.replay_buffer.size() == 200

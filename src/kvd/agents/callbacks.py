@@ -67,15 +67,24 @@ class ReplayCheckpointCallback(BaseCallback):
     SB3's ``CheckpointCallback`` saves inside ``on_step``, before the step's transition is
     stored, so its buffer misses one transition; at rollout end the buffer is complete.
 
+    Every model zip is kept (a few MB: ``export-policy --best`` chooses among them), but only
+    the newest ``keep_buffers`` replay buffers: SB3 pickles the whole allocated buffer
+    (~1 GB for 100k 1280-d feature vectors) and resuming needs only the newest. Keeping all
+    of them filled this machine's disk in one 80k-step run (16 GB).
+
     Args:
         save_every: Steps between checkpoints.
         folder: Where ``sac_<steps>_steps.zip`` and ``sac_replay_buffer_<steps>_steps.pkl`` go.
+        keep_buffers: Replay buffers kept (>= 1).
     """
 
-    def __init__(self, save_every: int, folder: str | Path) -> None:
+    def __init__(self, save_every: int, folder: str | Path, keep_buffers: int = 1) -> None:
         super().__init__()
+        if keep_buffers < 1:
+            raise ValueError(f"keep_buffers must be >= 1, got {keep_buffers}")
         self.save_every = int(save_every)
         self.folder = Path(folder)
+        self.keep_buffers = int(keep_buffers)
         self._next = 0
 
     def _on_training_start(self) -> None:
@@ -95,6 +104,13 @@ class ReplayCheckpointCallback(BaseCallback):
         )
         self.model.save(self.folder / f"sac_{n}_steps.zip")
         self._next = (n // self.save_every + 1) * self.save_every
+        # Older buffers go only once the new checkpoint is complete (zip written).
+        buffers = sorted(
+            self.folder.glob("sac_replay_buffer_*_steps.pkl"),
+            key=lambda p: int(p.name.split("_")[-2]),
+        )
+        for old in buffers[: -self.keep_buffers]:
+            old.unlink(missing_ok=True)
 
 
 class FitProjectionCallback(BaseCallback):
