@@ -88,6 +88,8 @@ def test_reproduce_with_two_jobs_runs_both_variants_in_parallel(tmp_path, capsys
     for v in ("pc", "kvd"):
         assert (tmp_path / "LSA" / v / "test" / "metrics.json").is_file()
         assert f"LSA {v}: trained in" in printed
+    progress = [line for line in printed.splitlines() if "] training: LSA" in line]
+    assert progress and all("/120" in line for line in progress)
     assert "| LSA | kvd (n=1) |" in (tmp_path / "table.md").read_text()
     with pytest.raises(ValueError, match="jobs"):
         ReproduceConfig(jobs=0)

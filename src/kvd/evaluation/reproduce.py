@@ -483,6 +483,11 @@ def _steps_logged(run_dir: Path) -> int:
     return total
 
 
+def _started_since(job: _Job, wall: float) -> bool:
+    f = job.run_dir / "config.json"
+    return job.state != "done" and f.is_file() and f.stat().st_mtime >= wall
+
+
 def _run_parallel(
     jobs: list[_Job], n: int, poll_s: float, record: Callable[[str, str, str, dict], None]
 ) -> None:
@@ -490,7 +495,7 @@ def _run_parallel(
     import concurrent.futures as cf
     import multiprocessing as mp
 
-    t0 = time.perf_counter()
+    t0, wall0 = time.perf_counter(), time.time()
     with cf.ProcessPoolExecutor(
         n, mp_context=mp.get_context("spawn"), initializer=_worker_init
     ) as ex:
@@ -502,12 +507,13 @@ def _run_parallel(
                 for f in finished:
                     job = futures[f]
                     record(job.target, job.config.variant, job.tag, f.result())
-                running = [futures[f] for f in pending if f.running()]
+                # Started here: train() wrote config.json after this call began (the
+                # executor marks one queued job "running" ahead of time).
+                running = [futures[f] for f in pending if _started_since(futures[f], wall0)]
                 line = ", ".join(
                     f"{j.target} {j.config.variant} "
                     f"{_steps_logged(j.run_dir)}/{j.config.total_steps}"
                     for j in running
-                    if j.state != "done" and (j.run_dir / "config.json").is_file()
                 )
                 if pending and line:
                     _log(f"[{_fmt_s(time.perf_counter() - t0)}] training: {line}")
