@@ -272,8 +272,8 @@ class ProjectedFeatures(BaseFeaturesExtractor):
     Why: the frozen encoder's 1280 pooled features vary along few directions (the first 128
     principal components hold 99% of the variance of explicit observations, and predict the
     tip, path and target offsets as well as all 1280 entries; measured with
-    ``python -m benchmarks.encoder_probe``), and a 128-d input makes each SAC gradient step
-    several times cheaper.
+    ``python -m benchmarks.encoder_probe``), and a 128-d input shrinks the first layer of
+    actor and critics tenfold.
     """
 
     def __init__(self, observation_space: gym.spaces.Box, k: int = 128) -> None:
@@ -540,7 +540,7 @@ def train(
     )
 
     callbacks.append(ProgressCallback(config.total_steps, disable=not config.progress))
-    if "features_extractor_class" in policy_kwargs(config) and config.feature_projection:
+    if policy_kwargs(config).get("features_extractor_class") is ProjectedFeatures:
         callbacks.append(FitProjectionCallback())
     if config.checkpoint_every:
         callbacks.append(ReplayCheckpointCallback(config.checkpoint_every, out / "checkpoints"))
