@@ -207,3 +207,13 @@ def test_knowledge_state_vector_matches_the_step(sim_platform):
     img, _ = plain.reset(seed=5)
     obs2, _ = env.reset(seed=5)
     np.testing.assert_array_equal(obs2["image"], img)
+
+
+def test_binned_noise_reaches_the_sim_camera():
+    cfg = NavEnvConfig(binned_noise=True)
+    assert cfg.camera().sensor_width_px == cfg.reference_width_px
+    assert cfg.camera(2448, 2048).binning == 1.0  # the detector's full-res frames
+    assert NavEnvConfig().camera().sensor_width_px is None
+    env = GuidewireNavEnv(binned_noise=True, render_width_px=306, render_height_px=256)
+    camera = env.platform.camera
+    assert camera.noise_sigma == pytest.approx(camera.appearance.noise_sigma * 306 / 2448)

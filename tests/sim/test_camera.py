@@ -137,12 +137,44 @@ def test_pose_jitter_moves_image_and_calibration_consistently(phantom):
     np.testing.assert_allclose(c1 - c0, shift_px[::-1], atol=0.5)
 
 
+def _noise_std(camera):
+    """Std of the sensor noise of one wire-free frame over the whole image."""
+    frame = camera.render(None, rng=np.random.default_rng(3)).astype(np.float64)
+    return float((frame - camera.background()).std())
+
+
+def test_binned_noise_matches_a_downsampled_sensor_frame(phantom):
+    import cv2
+
+    sigma = 6.0
+    look = Appearance(noise_sigma=sigma)
+    plain = SimCamera(phantom, CameraConfig(width_px=160, height_px=128), look)
+    binned = SimCamera(
+        phantom, CameraConfig(width_px=160, height_px=128, sensor_width_px=640), look
+    )
+    sensor = SimCamera(phantom, CameraConfig(width_px=640, height_px=512), look)
+    assert binned.config.binning == 4.0 and plain.config.binning == 1.0
+    assert binned.noise_sigma == pytest.approx(sigma / 4) and plain.noise_sigma == sigma
+    assert _noise_std(plain) == pytest.approx(sigma, rel=0.1)
+    assert _noise_std(binned) == pytest.approx(sigma / 4, abs=0.2)
+    # What the 640 px sensor's frame looks like at 160 px, area-averaged as the env does.
+    frame = sensor.render(None, rng=np.random.default_rng(3)).astype(np.float32)
+    small = cv2.resize(frame, (160, 128), interpolation=cv2.INTER_AREA)
+    clean = cv2.resize(
+        sensor.background().astype(np.float32), (160, 128), interpolation=cv2.INTER_AREA
+    )
+    assert float((small - clean).std()) == pytest.approx(_noise_std(binned), abs=0.2)
+    # Same background either way: only the noise changes.
+    np.testing.assert_array_equal(binned.background(), plain.background())
+
+
 @pytest.mark.parametrize(
     ("cls", "kwargs", "field"),
     [
         (CameraConfig, {"width_px": 8}, "width_px"),
         (CameraConfig, {"mm_per_px": -1.0}, "mm_per_px"),
         (CameraConfig, {"noise_bank_size": 0}, "noise_bank_size"),
+        (CameraConfig, {"width_px": 640, "sensor_width_px": 320}, "sensor_width_px"),
         (Appearance, {"contrast": 0.0}, "contrast"),
         (Appearance, {"wire_level": 1.5}, "wire_level"),
         (AppearanceConfig, {"noise_sigma": (5.0, 1.0)}, "noise_sigma"),

@@ -47,6 +47,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="draw a random phantom per episode from seeds [LOW, HIGH)",
     )
     p.add_argument(
+        "--binned-noise",
+        action="store_true",
+        help="sim camera noise per pixel of the 2448 px sensor, so the smaller training render "
+        "is a binned frame (what the image variants see on full-resolution frames)",
+    )
+    p.add_argument(
         "--normalize-features",
         action="store_true",
         help="standardize the policy inputs (BatchNorm, pre-trained-CNN variants) instead of "
@@ -90,6 +96,8 @@ def _train(args: argparse.Namespace) -> int:
     env: dict = {"tip_source": args.tip_source, "tip_noise_px": args.tip_noise_px}
     if args.phantom_seeds is not None:
         env["phantom_seeds"] = tuple(args.phantom_seeds)
+    if args.binned_noise:
+        env["binned_noise"] = True
     config = TrainConfig(
         target=args.target,
         variant=args.variant,

@@ -80,6 +80,13 @@ class NavEnvConfig:
         render_width_px: Sim camera width (same field of view as the 5 MP camera).
         render_height_px: Sim camera height.
         reference_width_px: Width of the full-resolution camera the pixel parameters refer to.
+        binned_noise: Sim camera noise per pixel of the ``reference_width_px`` sensor, so a
+            ``render_width_px`` frame is a binned readout of it and carries the noise divided
+            by the binning (``CameraConfig.sensor_width_px``). Not in the paper. Without it a
+            612 px frame, downsampled to the encoder's 128 px, carries 4x the noise of the
+            2448 px frame the detector sees, and the frozen features follow that noise
+            (``python -m benchmarks.encoder_probe``). Off by default: runs trained before the
+            option saw the unbinned noise.
         obs_width_px: Observation image width (the encoder input).
         obs_height_px: Observation image height.
         max_translation_mm: S (paper: 20 mm).
@@ -127,6 +134,7 @@ class NavEnvConfig:
     render_width_px: int = 612
     render_height_px: int = 512
     reference_width_px: int = 2448
+    binned_noise: bool = False
     obs_width_px: int = 128
     obs_height_px: int = 128
     max_translation_mm: float = 20.0
@@ -210,6 +218,16 @@ class NavEnvConfig:
                     f"NavEnvConfig.phantom_seeds must be (low, high) ints with 0 <= low < high, "
                     f"got {self.phantom_seeds!r}"
                 )
+
+    def camera(self, width_px: int | None = None, height_px: int | None = None) -> Any:
+        """The sim camera of this env: ``render_width_px`` x ``render_height_px`` unless given,
+        with the sensor noise binned from ``reference_width_px`` when ``binned_noise``."""
+        from kvd.sim import CameraConfig
+
+        w = self.render_width_px if width_px is None else width_px
+        h = self.render_height_px if height_px is None else height_px
+        sensor = max(w, self.reference_width_px) if self.binned_noise else None
+        return CameraConfig(width_px=w, height_px=h, sensor_width_px=sensor)
 
     @property
     def limits(self) -> ActionLimits:
@@ -352,12 +370,12 @@ class GuidewireNavEnv(gym.Env):
             self._worlds.move_to_end(seed)
             return self._worlds[seed]
         from kvd.phantom import Phantom
-        from kvd.sim import CameraConfig, SimPlatform
+        from kvd.sim import SimPlatform
 
         cfg = self.config
         phantom = Phantom.named(cfg.phantom) if seed is None else Phantom.random(seed)
-        camera = CameraConfig(width_px=cfg.render_width_px, height_px=cfg.render_height_px)
-        world = self._make_world(SimPlatform(phantom, camera=camera, limits=cfg.limits), None)
+        platform = SimPlatform(phantom, camera=cfg.camera(), limits=cfg.limits)
+        world = self._make_world(platform, None)
         self._worlds[seed] = world
         while len(self._worlds) > cfg.platform_cache_size:
             self._worlds.popitem(last=False)

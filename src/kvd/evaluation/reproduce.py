@@ -46,12 +46,12 @@ def _sim_platform(env_cfg: Any, tip: str = "oracle") -> Any:
     """The sim platform a policy trained on: the env config's phantom, camera and range
     (rendered at least at the detector's frame size when the detector finds the tip)."""
     from kvd.phantom import Phantom
-    from kvd.sim import CameraConfig, SimPlatform
+    from kvd.sim import SimPlatform
 
     w, h = env_cfg.render_width_px, env_cfg.render_height_px
     if tip == "detector" and w < DETECTOR_FRAME_PX[0]:
         w, h = DETECTOR_FRAME_PX
-    camera = CameraConfig(width_px=w, height_px=h)
+    camera = env_cfg.camera(w, h)
     return SimPlatform(Phantom.named(env_cfg.phantom), camera=camera, limits=env_cfg.limits)
 
 

@@ -42,6 +42,14 @@ class CameraConfig:
         tip_length_mm: Distal length drawn darker (the radiopaque/hydrophilic tip).
         noise_bank_size: Number of pre-generated noisy backgrounds a frame is drawn from.
         seed: Seed of the noise bank and of ``render(rng=None)``.
+        sensor_width_px: Width of the sensor the frame is read from. ``None``: the frame is
+            the sensor, and ``Appearance.noise_sigma`` is per frame pixel. A larger value (at
+            least ``width_px``) makes the frame a binned readout of that sensor: the noise
+            sigma is per sensor pixel, and averaging b x b sensor pixels (b = sensor_width_px
+            / width_px) divides it by b, so a 612 px frame of the 2448 px camera carries
+            sigma / 4. This is what a smaller render of the real camera looks like; without
+            it, a 612 px frame downsampled to the encoder's 128 px input carries 4x the noise
+            of the 2448 px frame (``python -m benchmarks.encoder_probe``).
     """
 
     width_px: int = 2448
@@ -52,6 +60,7 @@ class CameraConfig:
     tip_length_mm: float = 6.0
     noise_bank_size: int = 4
     seed: int = 0
+    sensor_width_px: int | None = None
 
     def __post_init__(self) -> None:
         for name in ("width_px", "height_px"):
@@ -78,6 +87,18 @@ class CameraConfig:
             raise ValueError(
                 f"CameraConfig.noise_bank_size must be an int in [1, 64], got {self.noise_bank_size!r}"
             )
+        if self.sensor_width_px is not None and not (
+            isinstance(self.sensor_width_px, int) and self.width_px <= self.sensor_width_px <= 65536
+        ):
+            raise ValueError(
+                "CameraConfig.sensor_width_px must be None or an int in [width_px, 65536] "
+                f"(width_px = {self.width_px}), got {self.sensor_width_px!r}"
+            )
+
+    @property
+    def binning(self) -> float:
+        """Sensor pixels per frame pixel along a row (1.0 without ``sensor_width_px``)."""
+        return 1.0 if self.sensor_width_px is None else self.sensor_width_px / self.width_px
 
 
 @dataclass(frozen=True)
@@ -313,12 +334,17 @@ class SimCamera:
         self._tip_gray = self._gray(a.tip_level)
         self._halo_gray = int(round(0.5 * (self._wire_gray + lumen)))
         # The wire noise is stored offset by +3 sigma; draw the stroke that much darker.
-        self._noise_offset = int(min(80, round(3 * a.noise_sigma)))
+        self._noise_offset = int(min(80, round(3 * self.noise_sigma)))
         self._wire_gray = max(0, self._wire_gray - self._noise_offset)
         self._tip_gray = max(0, self._tip_gray - self._noise_offset)
         self._halo_gray = max(0, self._halo_gray - self._noise_offset)
         self._wire_px = max(1, int(round(self.config.wire_diameter_mm / self._cal.mm_per_px)))
         self._blur_px = a.blur_sigma_mm / self._cal.mm_per_px
+
+    @property
+    def noise_sigma(self) -> float:
+        """Sensor noise of a frame pixel: ``Appearance.noise_sigma`` / ``CameraConfig.binning``."""
+        return self.appearance.noise_sigma / self.config.binning
 
     def _gray(self, level: float) -> int:
         a = self.appearance
@@ -411,7 +437,7 @@ class SimCamera:
         Per-frame noise comes from this bank instead of a fresh 5 MP randn (~60 ms) per frame.
         """
         rng = np.random.default_rng(self.config.seed + 7919)
-        sigma = self.appearance.noise_sigma
+        sigma = self.noise_sigma
         offset = int(min(80, round(3 * sigma)))
         shape = (self.config.noise_bank_size, *clean.shape)
         bank = np.empty(shape, np.uint8)
