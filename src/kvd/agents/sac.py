@@ -431,34 +431,46 @@ def latest_checkpoint(out_dir: str | Path) -> tuple[int, Path, Path] | None:
     return max(found) if found else None
 
 
-def best_checkpoint(out_dir: str | Path) -> tuple[int, Path, float, float] | None:
-    """The checkpoint with the highest evaluation success rate of a run (ties: higher mean
-    reward, then the later one): ``(steps, model zip, success rate, mean reward)``.
+def evaluated_checkpoints(out_dir: str | Path) -> list[tuple[int, Path, float, float]]:
+    """Every checkpoint of a run with a periodic evaluation at its step:
+    ``(steps, model zip, success rate, mean reward)``, in step order.
 
-    Uses the periodic evaluations (``eval/evaluations.npz``, episodes seeded apart from the
-    training and test ones) at the steps where a checkpoint was saved; None without both.
-    SB3's own ``eval/best_model.zip`` is the best by mean reward, which can prefer a policy
-    that fails fewer steps' worth of reward over one that reaches the target more often.
+    The evaluations are ``eval/evaluations.npz`` (episodes seeded apart from the training and
+    test ones); empty without it or without SB3's ``successes``.
     """
     import numpy as np
 
     out = Path(out_dir)
     f = out / "eval" / "evaluations.npz"
     if not f.is_file():
-        return None
+        return []
     with np.load(f) as d:
         if "successes" not in d:
-            return None
+            return []
         steps, rewards, succ = d["timesteps"], d["results"], d["successes"]
         rows = []
         for n, r, s in zip(steps, rewards, succ, strict=True):
             z = out / "checkpoints" / f"sac_{int(n)}_steps.zip"
             if z.is_file():
-                rows.append((float(np.mean(s)), float(np.mean(r)), int(n), z))
+                rows.append((int(n), z, float(np.mean(s)), float(np.mean(r))))
+    return sorted(rows, key=lambda t: t[0])
+
+
+def best_checkpoint(out_dir: str | Path) -> tuple[int, Path, float, float] | None:
+    """The checkpoint with the highest evaluation success rate of a run (ties: higher mean
+    reward, then the later one): ``(steps, model zip, success rate, mean reward)``.
+
+    Uses the periodic evaluations at the steps where a checkpoint was saved
+    (:func:`evaluated_checkpoints`); None without both. SB3's own ``eval/best_model.zip`` is
+    the best by mean reward, which can prefer a policy that fails fewer steps' worth of
+    reward over one that reaches the target more often. Several checkpoints often tie at
+    100% on a few evaluation episodes; :func:`kvd.evaluation.selection.select_checkpoint`
+    separates them on more episodes.
+    """
+    rows = evaluated_checkpoints(out_dir)
     if not rows:
         return None
-    sr, reward, n, z = max(rows, key=lambda t: (t[0], t[1], t[2]))
-    return n, z, sr, reward
+    return max(rows, key=lambda t: (t[2], t[3], t[0]))
 
 
 @dataclass(frozen=True)

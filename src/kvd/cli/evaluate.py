@@ -80,6 +80,23 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_reproduce)
 
     p = subparsers.add_parser(
+        "select-checkpoint",
+        help="choose a run's checkpoint on validation episodes (seeds apart from the test)",
+        description="Validate the TOP checkpoints of a `kvd train` run (ranked by the periodic "
+        "evaluation) on EPISODES episodes from FIRST_SEED on, and choose the highest success "
+        "rate (then reward, then the later step). Writes RUN/validation/selection.json; "
+        "finished validations are reused.",
+    )
+    p.add_argument("run_dir", type=Path, help="`kvd train` run folder")
+    p.add_argument("--top", type=int, default=5, help="candidates validated")
+    p.add_argument("--episodes", type=int, default=100, help="validation episodes each")
+    p.add_argument("--first-seed", type=int, default=None, help="default: 20000")
+    p.add_argument("--target", choices=_TARGETS, default=None, help="default: the policy's")
+    p.add_argument("--tip", choices=("oracle", "detector"), default="oracle")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=_select)
+
+    p = subparsers.add_parser(
         "table",
         help="remake Table I (table.md) from a `kvd reproduce` folder, or print a `kvd eval`",
     )
@@ -119,6 +136,35 @@ def _eval(args: argparse.Namespace) -> int:
         return 2
     print(metrics_table(s))
     print(f"wrote {out / 'metrics.json'}, {out / 'metrics.md'} and {out / 'trajectories'}/")
+    return 0
+
+
+def _select(args: argparse.Namespace) -> int:
+    from kvd.evaluation.selection import VALIDATION_FIRST_SEED, select_checkpoint, selection_table
+
+    first = VALIDATION_FIRST_SEED if args.first_seed is None else args.first_seed
+    if first < 20:  # `kvd eval` tests on seeds 0..19 by default
+        print(
+            f"kvd select-checkpoint: warning: seeds {first}..{first + args.episodes - 1} overlap "
+            "the default test seeds 0..19 of `kvd eval`: choosing on them biases the test",
+            file=sys.stderr,
+        )
+    try:
+        chosen, scores = select_checkpoint(
+            args.run_dir,
+            top=args.top,
+            episodes=args.episodes,
+            first_seed=first,
+            target=args.target,
+            tip=args.tip,
+            progress=not args.no_progress,
+        )
+    except (FileNotFoundError, ValueError) as exc:
+        print(f"kvd select-checkpoint: {exc}", file=sys.stderr)
+        return 2
+    print(selection_table(chosen, scores), end="")
+    print(f"chosen: {chosen.path} (validation success {100 * chosen.val_sr:.0f}%)")
+    print(f"wrote {args.run_dir / 'validation' / 'selection.json'}")
     return 0
 
 

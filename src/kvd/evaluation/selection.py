@@ -1,0 +1,185 @@
+"""Choose a run's checkpoint on validation episodes, kept apart from the test seeds.
+
+The periodic evaluations during training use few episodes (5-20), so several checkpoints of
+a good run tie at 100% and the tie-break (mean reward) is noise: on LSA the checkpoint it chose
+tested at 90% where a later one tested at 100%. Choosing among the top checkpoints on many more
+episodes, seeded apart from the training evaluations (10000+) and the test (0..N-1), takes
+the choice off that noise without looking at the test.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+#: First reset seed of the validation episodes: apart from the test (0..) and the periodic
+#: training evaluations (10000..).
+VALIDATION_FIRST_SEED = 20_000
+
+
+@dataclass(frozen=True)
+class CheckpointScore:
+    """One candidate checkpoint and its scores.
+
+    Attributes:
+        steps: Env steps of the checkpoint.
+        path: Model zip.
+        eval_sr: Success rate of the periodic evaluation at that step (0..1).
+        eval_reward: Mean episode reward of that evaluation.
+        val_sr: Success rate over the validation episodes (0..1).
+        val_reward: Mean episode reward over them.
+        val_length: Mean episode length (steps) over them.
+    """
+
+    steps: int
+    path: Path
+    eval_sr: float
+    eval_reward: float
+    val_sr: float
+    val_reward: float
+    val_length: float
+
+    def to_dict(self) -> dict[str, Any]:
+        return {**asdict(self), "path": str(self.path)}
+
+
+def _validate(
+    zip_path: Path,
+    out: Path,
+    *,
+    episodes: int,
+    first_seed: int,
+    target: str | None,
+    tip: str,
+    platform_factory: Any,
+    progress: bool,
+) -> dict[str, Any]:
+    """The validation summary of one checkpoint, reusing a finished one with the same seeds."""
+    from kvd.evaluation.reproduce import evaluate_policy
+
+    done = out / "metrics.json"
+    if done.is_file():
+        summary = json.loads(done.read_text("utf-8"))
+        meta = summary.get("meta", {})
+        want = [first_seed, first_seed + episodes - 1]
+        if meta.get("seeds") == want and meta.get("tip") == tip:
+            if target is None or meta.get("target") == target:
+                return summary
+    return evaluate_policy(
+        zip_path,
+        out,
+        target=target,
+        episodes=episodes,
+        tip=tip,
+        first_seed=first_seed,
+        platform_factory=platform_factory,
+        progress=progress,
+    )
+
+
+def select_checkpoint(
+    run_dir: str | Path,
+    *,
+    top: int = 5,
+    episodes: int = 100,
+    first_seed: int = VALIDATION_FIRST_SEED,
+    target: str | None = None,
+    tip: str = "oracle",
+    platform_factory: Any = None,
+    progress: bool = True,
+) -> tuple[CheckpointScore, list[CheckpointScore]]:
+    """Validate the ``top`` checkpoints of a run (by periodic evaluation) and choose one.
+
+    Candidates are the checkpoints with a periodic evaluation, ranked by its success rate, then
+    mean reward, then step (:func:`kvd.agents.sac.evaluated_checkpoints`). Each runs
+    ``episodes`` deterministic episodes with reset seeds ``first_seed ..`` (as ``kvd eval``),
+    written to ``RUN/validation/sac_N_steps/``; a finished validation with the same seeds is
+    reused, so an interrupted selection loses only the checkpoint it was on. The choice is
+    the highest validation success rate, then mean reward, then the later step; it is written
+    with every score to ``RUN/validation/selection.json``.
+
+    Args:
+        run_dir: ``kvd train`` run folder (``checkpoints/`` and ``eval/evaluations.npz``).
+        top: Candidates validated.
+        episodes: Validation episodes per candidate.
+        first_seed: Reset seed of the first validation episode; keep it apart from the test
+            seeds (``kvd eval`` starts at 0).
+        target: None: the policy's training target.
+        tip: ``"oracle"`` or ``"detector"``.
+        platform_factory: Builds the platform (tests: a fake); None: the policy's sim.
+        progress: tqdm bars over the episodes.
+
+    Returns:
+        ``(chosen, candidates)``; candidates in the order validated.
+
+    Raises:
+        ValueError: Bad ``top``/``episodes``, or a run without evaluated checkpoints.
+    """
+    from kvd.agents.sac import evaluated_checkpoints
+
+    if not (isinstance(top, int) and top >= 1):
+        raise ValueError(f"select_checkpoint: top must be an int >= 1, got {top!r}")
+    if not (isinstance(episodes, int) and episodes >= 1):
+        raise ValueError(f"select_checkpoint: episodes must be an int >= 1, got {episodes!r}")
+    run = Path(run_dir)
+    rows = evaluated_checkpoints(run)
+    if not rows:
+        raise ValueError(
+            f"select_checkpoint: {run} has no checkpoint with a periodic evaluation "
+            "(checkpoints/sac_N_steps.zip and eval/evaluations.npz; train with --eval-every "
+            "a multiple of --checkpoint-every)"
+        )
+    ranked = sorted(rows, key=lambda t: (t[2], t[3], t[0]), reverse=True)[:top]
+    scores = []
+    for steps, zip_path, sr, reward in ranked:
+        summary = _validate(
+            zip_path,
+            run / "validation" / zip_path.stem,
+            episodes=episodes,
+            first_seed=first_seed,
+            target=target,
+            tip=tip,
+            platform_factory=platform_factory,
+            progress=progress,
+        )
+        m = summary["metrics"]
+        scores.append(
+            CheckpointScore(
+                steps=steps,
+                path=zip_path,
+                eval_sr=sr,
+                eval_reward=reward,
+                val_sr=m["sr_pct"]["mean"] / 100.0,
+                val_reward=m["episode_reward"]["mean"],
+                val_length=m["episode_length"]["mean"],
+            )
+        )
+    chosen = max(scores, key=lambda c: (c.val_sr, c.val_reward, c.steps))
+    record = {
+        "rule": "highest validation success rate, then mean reward, then the later step",
+        "episodes": episodes,
+        "seeds": [first_seed, first_seed + episodes - 1],
+        "tip": tip,
+        "chosen": chosen.to_dict(),
+        "candidates": [c.to_dict() for c in scores],
+    }
+    (run / "validation").mkdir(parents=True, exist_ok=True)
+    (run / "validation" / "selection.json").write_text(json.dumps(record, indent=1), "utf-8")
+    return chosen, scores
+
+
+def selection_table(chosen: CheckpointScore, scores: list[CheckpointScore]) -> str:
+    """The candidates as a markdown table, the chosen one marked."""
+    lines = [
+        "| checkpoint | eval SR % | validation SR % | validation reward | validation length |",
+        "|---|---|---|---|---|",
+    ]
+    for c in sorted(scores, key=lambda c: c.steps):
+        mark = " (chosen)" if c is chosen else ""
+        lines.append(
+            f"| {c.steps}{mark} | {100 * c.eval_sr:.0f} | {100 * c.val_sr:.0f} | "
+            f"{c.val_reward:.1f} | {c.val_length:.1f} |"
+        )
+    return "\n".join(lines) + "\n"

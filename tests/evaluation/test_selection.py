@@ -1,0 +1,70 @@
+"""Checkpoint selection on validation episodes."""
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from kvd.envs.testing import FakePlatform
+from kvd.evaluation.selection import select_checkpoint, selection_table
+from tests.helpers import train_tiny_policy
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    """A tiny run with three checkpoints (copies of the final model) and evaluations."""
+    out = train_tiny_policy(tmp_path_factory.mktemp("select") / "run")
+    (out / "checkpoints").mkdir(exist_ok=True)
+    for n in (10, 20, 30):
+        shutil.copy(out / "final_model.zip", out / "checkpoints" / f"sac_{n}_steps.zip")
+    (out / "eval").mkdir(exist_ok=True)
+    np.savez(
+        out / "eval" / "evaluations.npz",
+        timesteps=np.array([10, 20, 30]),
+        results=np.array([[-1.0, -1.0], [-9.0, -9.0], [-5.0, -5.0]]),
+        successes=np.array([[1, 1], [0, 0], [1, 0]], dtype=bool),
+        ep_lengths=np.ones((3, 2)),
+    )
+    return out
+
+
+def test_validates_the_top_checkpoints_and_records_the_choice(run):
+    chosen, scores = select_checkpoint(
+        run, top=2, episodes=2, first_seed=500, platform_factory=FakePlatform, progress=False
+    )
+    # Ranked by the periodic evaluation: 10 (100%), then 30 (50%); 20 (0%) is left out.
+    assert [c.steps for c in scores] == [10, 30]
+    # The same model twice: equal validation scores, so the later step wins the tie.
+    assert scores[0].val_sr == scores[1].val_sr and scores[0].val_reward == scores[1].val_reward
+    assert chosen.steps == 30 and chosen.path.name == "sac_30_steps.zip"
+    record = json.loads((run / "validation" / "selection.json").read_text())
+    assert record["chosen"]["steps"] == 30 and record["seeds"] == [500, 501]
+    summary = json.loads((run / "validation" / "sac_10_steps" / "metrics.json").read_text())
+    assert summary["meta"]["seeds"] == [500, 501] and summary["n_episodes"] == 2
+    assert "30 (chosen)" in selection_table(chosen, scores)
+
+
+def test_finished_validations_are_reused_and_other_seeds_rerun(run):
+    kw = dict(top=1, episodes=2, platform_factory=FakePlatform, progress=False)
+    select_checkpoint(run, first_seed=700, **kw)
+    f = run / "validation" / "sac_10_steps" / "metrics.json"
+    stamp = f.stat().st_mtime_ns
+    select_checkpoint(run, first_seed=700, **kw)
+    assert f.stat().st_mtime_ns == stamp
+    select_checkpoint(run, first_seed=800, **kw)
+    assert json.loads(f.read_text())["meta"]["seeds"] == [800, 801]
+
+
+def test_a_run_without_evaluations_is_a_clear_error(tmp_path):
+    with pytest.raises(ValueError, match="no checkpoint with a periodic evaluation"):
+        select_checkpoint(tmp_path)
+    with pytest.raises(ValueError, match="top"):
+        select_checkpoint(tmp_path, top=0)
+
+
+def test_cli_reports_a_run_without_evaluations(tmp_path, capsys):
+    from kvd.cli.main import main
+
+    assert main(["select-checkpoint", str(tmp_path)]) == 2
+    assert "no checkpoint with a periodic evaluation" in capsys.readouterr().err
