@@ -68,3 +68,18 @@ def test_cli_reports_a_run_without_evaluations(tmp_path, capsys):
 
     assert main(["select-checkpoint", str(tmp_path)]) == 2
     assert "no checkpoint with a periodic evaluation" in capsys.readouterr().err
+
+
+def test_export_policy_takes_the_validated_checkpoint(run, tmp_path):
+    import torch
+
+    from kvd.cli.main import main
+
+    out = tmp_path / "nav.pt"
+    select_checkpoint(run, top=2, episodes=1, platform_factory=FakePlatform, progress=False)
+    assert main(["export-policy", str(run), "--validated", "--out", str(out)]) == 0
+    payload = torch.load(out, weights_only=False)
+    assert payload["evaluation"]["selection"]["steps"] == 30
+    assert payload["source"].endswith("sac_30_steps.zip")
+    assert main(["export-policy", str(run), "--validated", "--best", "--out", str(out)]) == 2
+    assert main(["export-policy", str(tmp_path), "--validated", "--out", str(out)]) == 2

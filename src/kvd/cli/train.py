@@ -87,6 +87,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="run folder: the checkpoint with the highest evaluation success rate "
         "(eval/evaluations.npz), not the final model",
     )
+    x.add_argument(
+        "--validated",
+        action="store_true",
+        help="run folder: the checkpoint `kvd select-checkpoint` chose (validation/selection.json)",
+    )
     x.set_defaults(func=_export)
 
 
@@ -141,6 +146,30 @@ def _export(args: argparse.Namespace) -> int:
         return 2
     source = args.policy
     evaluation: dict = {}
+    if args.best and args.validated:
+        print("kvd export-policy: give --best or --validated, not both", file=sys.stderr)
+        return 2
+    if args.validated:
+        record = args.policy / "validation" / "selection.json"
+        if not record.is_file():
+            print(
+                f"kvd export-policy: --validated needs {record}: run "
+                f"`kvd select-checkpoint {args.policy}` first",
+                file=sys.stderr,
+            )
+            return 2
+        sel = json.loads(record.read_text(encoding="utf-8"))
+        steps = int(sel["chosen"]["steps"])
+        source = args.policy / "checkpoints" / f"sac_{steps}_steps.zip"
+        evaluation["selection"] = {
+            "steps": steps,
+            "validation_success_rate": sel["chosen"]["val_sr"],
+            "validation_seeds": sel["seeds"],
+            "rule": sel["rule"],
+        }
+        print(
+            f"validated checkpoint: {source} (validation success {100 * sel['chosen']['val_sr']:.0f}%)"
+        )
     if args.best:
         from kvd.agents.sac import best_checkpoint
 
