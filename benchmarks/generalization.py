@@ -33,13 +33,13 @@ def main() -> None:
     from kvd.cli.demo import shipped_policy_path
     from kvd.evaluation.rollout import PlatformTap, load_policy, make_run_env, run_episode
     from kvd.phantom import Phantom
-    from kvd.sim import CameraConfig, SimPlatform
+    from kvd.sim import SimPlatform
 
     results = {}
     for target in args.targets:
         policy = load_policy(shipped_policy_path(target, args.policy_dir))
         env_cfg = policy.config.env_config()
-        camera = CameraConfig(width_px=env_cfg.render_width_px, height_px=env_cfg.render_height_px)
+        camera = env_cfg.camera()
         seeds = range(args.first_seed, args.first_seed + args.phantoms)
         failed = []
         for seed in tqdm(seeds, desc=target, leave=False):

@@ -217,3 +217,9 @@ def test_binned_noise_reaches_the_sim_camera():
     env = GuidewireNavEnv(binned_noise=True, render_width_px=306, render_height_px=256)
     camera = env.platform.camera
     assert camera.noise_sigma == pytest.approx(camera.appearance.noise_sigma * 306 / 2448)
+    from kvd.evaluation.reproduce import _sim_platform
+
+    small = NavEnvConfig(binned_noise=True, render_width_px=306, render_height_px=256)
+    assert _sim_platform(small).camera.config.sensor_width_px == 2448  # `kvd eval`'s platform
+    with pytest.raises(ValueError, match="binned_noise"):
+        NavEnvConfig(binned_noise="yes")

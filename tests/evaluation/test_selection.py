@@ -45,15 +45,35 @@ def test_validates_the_top_checkpoints_and_records_the_choice(run):
     assert "30 (chosen)" in selection_table(chosen, scores)
 
 
-def test_finished_validations_are_reused_and_other_seeds_rerun(run):
+def test_finished_validations_are_reused_and_other_seeds_rerun(run, monkeypatch):
+    import os
+
+    import kvd.evaluation.reproduce as reproduce
+
     kw = dict(top=1, episodes=2, platform_factory=FakePlatform, progress=False)
     select_checkpoint(run, first_seed=700, **kw)
     f = run / "validation" / "sac_10_steps" / "metrics.json"
-    stamp = f.stat().st_mtime_ns
+    real = reproduce.evaluate_policy
+    calls = []
+
+    def counting(*args, **kwargs):
+        calls.append(kwargs["first_seed"])
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(reproduce, "evaluate_policy", counting)
     select_checkpoint(run, first_seed=700, **kw)
-    assert f.stat().st_mtime_ns == stamp
-    select_checkpoint(run, first_seed=800, **kw)
-    assert json.loads(f.read_text())["meta"]["seeds"] == [800, 801]
+    assert calls == []  # reused
+    select_checkpoint(run, first_seed=800, episodes=1, top=1, platform_factory=FakePlatform)
+    assert calls == [800]
+    assert json.loads(f.read_text())["meta"]["seeds"] == [800, 800]
+    assert sorted(p.name for p in (f.parent / "trajectories").iterdir()) == ["episode_000.json"]
+    # A checkpoint rewritten after its validation (the run trained again) is validated again.
+    zip_path = run / "checkpoints" / "sac_10_steps.zip"
+    later = f.stat().st_mtime + 10
+    os.utime(zip_path, (later, later))
+    select_checkpoint(run, first_seed=800, episodes=1, top=1, platform_factory=FakePlatform)
+    assert calls == [800, 800]
+    assert json.loads((run / "validation" / "selection.json").read_text())["target"] == "LSA"
 
 
 def test_a_run_without_evaluations_is_a_clear_error(tmp_path):

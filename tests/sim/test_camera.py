@@ -164,8 +164,17 @@ def test_binned_noise_matches_a_downsampled_sensor_frame(phantom):
         sensor.background().astype(np.float32), (160, 128), interpolation=cv2.INTER_AREA
     )
     assert float((small - clean).std()) == pytest.approx(_noise_std(binned), abs=0.2)
-    # Same background either way: only the noise changes.
-    np.testing.assert_array_equal(binned.background(), plain.background())
+    # The wire keeps its gray level: its stroke is drawn darker by the binned noise's offset.
+    big = CameraConfig(width_px=W, height_px=H)
+    wire_plain = SimCamera(phantom, big, look).render(_wire(), rng=np.random.default_rng(4))
+    cam_binned = SimCamera(
+        phantom, CameraConfig(width_px=W, height_px=H, sensor_width_px=4 * W), look
+    )
+    wire_binned = cam_binned.render(_wire(), rng=np.random.default_rng(4))
+    on_wire = wire_plain.astype(int) < cam_binned.background().astype(int) - 60
+    assert on_wire.sum() > 50
+    assert abs(wire_binned[on_wire].mean() - wire_plain[on_wire].mean()) < 3
+    assert wire_binned[on_wire].std() < wire_plain[on_wire].std()
 
 
 @pytest.mark.parametrize(

@@ -37,6 +37,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--first-seed", type=int, default=0)
     p.add_argument("--tip", choices=("oracle", "detector"), default="oracle")
     p.add_argument("--out", type=Path, default=None, help="default: POLICY_RUN/test")
+    p.add_argument(
+        "--binned-noise",
+        choices=("on", "off"),
+        default=None,
+        help="sim camera noise binned from the 2448 px sensor or not (default: as trained)",
+    )
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=_eval)
 
@@ -130,6 +136,7 @@ def _eval(args: argparse.Namespace) -> int:
             tip=args.tip,
             first_seed=args.first_seed,
             progress=not args.no_progress,
+            binned_noise=None if args.binned_noise is None else args.binned_noise == "on",
         )
     except (FileNotFoundError, ValueError) as exc:
         print(f"kvd eval: {exc}", file=sys.stderr)

@@ -151,6 +151,12 @@ def _export(args: argparse.Namespace) -> int:
         return 2
     if args.validated:
         record = args.policy / "validation" / "selection.json"
+        if not args.policy.is_dir():
+            print(
+                f"kvd export-policy: --validated needs a `kvd train` run folder, got {args.policy}",
+                file=sys.stderr,
+            )
+            return 2
         if not record.is_file():
             print(
                 f"kvd export-policy: --validated needs {record}: run "
@@ -161,10 +167,18 @@ def _export(args: argparse.Namespace) -> int:
         sel = json.loads(record.read_text(encoding="utf-8"))
         steps = int(sel["chosen"]["steps"])
         source = args.policy / "checkpoints" / f"sac_{steps}_steps.zip"
+        if not source.is_file() or source.stat().st_mtime > record.stat().st_mtime:
+            print(
+                f"kvd export-policy: {source} is missing or newer than {record}: run "
+                f"`kvd select-checkpoint {args.policy}` again",
+                file=sys.stderr,
+            )
+            return 2
         evaluation["selection"] = {
             "steps": steps,
             "validation_success_rate": sel["chosen"]["val_sr"],
             "validation_seeds": sel["seeds"],
+            "validation_target": sel.get("target"),
             "rule": sel["rule"],
         }
         print(

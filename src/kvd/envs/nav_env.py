@@ -211,6 +211,8 @@ class NavEnvConfig:
                 f"NavEnvConfig.initial_rotation_deg must be in [0, 180], "
                 f"got {self.initial_rotation_deg!r}"
             )
+        if not isinstance(self.binned_noise, bool):
+            raise ValueError(f"NavEnvConfig.binned_noise must be a bool, got {self.binned_noise!r}")
         if self.phantom_seeds is not None:
             lo, hi = self.phantom_seeds
             if not (isinstance(lo, int) and isinstance(hi, int) and 0 <= lo < hi):

@@ -65,6 +65,7 @@ def evaluate_policy(
     first_seed: int = 0,
     platform_factory: PlatformFactory | None = None,
     progress: bool = True,
+    binned_noise: bool | None = None,
 ) -> dict[str, Any]:
     """Test a trained policy: ``episodes`` deterministic episodes with reset seeds
     ``first_seed .. first_seed + episodes - 1`` on the platform it trained on.
@@ -83,6 +84,8 @@ def evaluate_policy(
         platform_factory: Builds the platform (tests: a fake); None: the sim of the policy's
             env config (phantom, camera size, movement range).
         progress: Show a tqdm bar over the episodes.
+        binned_noise: Sim camera noise binned from the full-resolution sensor
+            (``NavEnvConfig.binned_noise``) or not; None: as the policy trained.
 
     Returns:
         The summary written to ``metrics.json``.
@@ -105,6 +108,8 @@ def evaluate_policy(
     if target not in TARGETS:
         raise ValueError(f"evaluate_policy: target must be one of {TARGETS}, got {target!r}")
     env_cfg = tc.env_config()
+    if binned_noise is not None:
+        env_cfg = dataclasses.replace(env_cfg, binned_noise=binned_noise)
     platform = platform_factory() if platform_factory is not None else _sim_platform(env_cfg, tip)
     tap = PlatformTap(platform)
     env = make_run_env(policy, tap, target=target, tip_source=tip)
@@ -118,6 +123,7 @@ def evaluate_policy(
         "trained_target": tc.target,
         "target": target,
         "tip": tip,
+        "binned_noise": env_cfg.binned_noise,
         "seeds": [first_seed, first_seed + episodes - 1],
     }
 

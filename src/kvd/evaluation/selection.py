@@ -10,6 +10,7 @@ the choice off that noise without looking at the test.
 from __future__ import annotations
 
 import json
+import shutil
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -51,22 +52,25 @@ def _validate(
     *,
     episodes: int,
     first_seed: int,
-    target: str | None,
+    target: str,
     tip: str,
     platform_factory: Any,
     progress: bool,
 ) -> dict[str, Any]:
-    """The validation summary of one checkpoint, reusing a finished one with the same seeds."""
+    """The validation summary of one checkpoint, reusing a finished one with the same seeds,
+    tip and target that is newer than the checkpoint (a run trained again into the same
+    folder rewrites its checkpoints)."""
     from kvd.evaluation.reproduce import evaluate_policy
 
     done = out / "metrics.json"
-    if done.is_file():
-        summary = json.loads(done.read_text("utf-8"))
+    if done.is_file() and done.stat().st_mtime >= zip_path.stat().st_mtime:
+        summary: dict[str, Any] = json.loads(done.read_text("utf-8"))
         meta = summary.get("meta", {})
         want = [first_seed, first_seed + episodes - 1]
-        if meta.get("seeds") == want and meta.get("tip") == tip:
-            if target is None or meta.get("target") == target:
-                return summary
+        if meta.get("seeds") == want and meta.get("tip") == tip and meta.get("target") == target:
+            return summary
+    if out.exists():
+        shutil.rmtree(out)  # no episode files of an earlier validation left beside the new ones
     return evaluate_policy(
         zip_path,
         out,
@@ -98,7 +102,8 @@ def select_checkpoint(
     written to ``RUN/validation/sac_N_steps/``; a finished validation with the same seeds is
     reused, so an interrupted selection loses only the checkpoint it was on. The choice is
     the highest validation success rate, then mean reward, then the later step; it is written
-    with every score to ``RUN/validation/selection.json``.
+    with every score to ``RUN/validation/selection.json`` (``RUN/validation/TARGET/`` for a
+    target the run did not train on).
 
     Args:
         run_dir: ``kvd train`` run folder (``checkpoints/`` and ``eval/evaluations.npz``).
@@ -115,9 +120,11 @@ def select_checkpoint(
         ``(chosen, candidates)``; candidates in the order validated.
 
     Raises:
-        ValueError: Bad ``top``/``episodes``, or a run without evaluated checkpoints.
+        ValueError: Bad ``top``/``episodes``, a run without evaluated checkpoints, or a run
+            trained on random targets validated without ``target``.
     """
-    from kvd.agents.sac import evaluated_checkpoints
+    from kvd.agents.sac import TrainConfig, evaluated_checkpoints
+    from kvd.envs import TARGETS
 
     if not (isinstance(top, int) and top >= 1):
         raise ValueError(f"select_checkpoint: top must be an int >= 1, got {top!r}")
@@ -131,12 +138,22 @@ def select_checkpoint(
             "(checkpoints/sac_N_steps.zip and eval/evaluations.npz; train with --eval-every "
             "a multiple of --checkpoint-every)"
         )
+    trained = TrainConfig.from_json((run / "config.json").read_text("utf-8")).target
+    target = target or (trained if trained in TARGETS else None)
+    if target not in TARGETS:
+        raise ValueError(
+            f"select_checkpoint: the run trained on {trained!r} targets: give target, one of "
+            f"{TARGETS}"
+        )
+    # A run trained on one target keeps its validation in RUN/validation; other targets
+    # (a run trained on random targets) get a folder each.
+    folder = run / "validation" if target == trained else run / "validation" / target
     ranked = sorted(rows, key=lambda t: (t[2], t[3], t[0]), reverse=True)[:top]
     scores = []
     for steps, zip_path, sr, reward in ranked:
         summary = _validate(
             zip_path,
-            run / "validation" / zip_path.stem,
+            folder / zip_path.stem,
             episodes=episodes,
             first_seed=first_seed,
             target=target,
@@ -162,11 +179,12 @@ def select_checkpoint(
         "episodes": episodes,
         "seeds": [first_seed, first_seed + episodes - 1],
         "tip": tip,
+        "target": target,
         "chosen": chosen.to_dict(),
         "candidates": [c.to_dict() for c in scores],
     }
-    (run / "validation").mkdir(parents=True, exist_ok=True)
-    (run / "validation" / "selection.json").write_text(json.dumps(record, indent=1), "utf-8")
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "selection.json").write_text(json.dumps(record, indent=1), "utf-8")
     return chosen, scores
 
 
