@@ -46,41 +46,27 @@ class CheckpointScore:
         return {**asdict(self), "path": str(self.path)}
 
 
-def _validate(
-    zip_path: Path,
-    out: Path,
-    *,
-    episodes: int,
-    first_seed: int,
-    target: str,
-    tip: str,
-    platform_factory: Any,
-    progress: bool,
-) -> dict[str, Any]:
-    """The validation summary of one checkpoint, reusing a finished one with the same seeds,
-    tip and target that is newer than the checkpoint (a run trained again into the same
-    folder rewrites its checkpoints)."""
+def _validate(zip_path: Path, out: Path, **eval_kw: Any) -> dict[str, Any]:
+    """The validation summary of one checkpoint (``eval_kw``: :func:`evaluate_policy`'s
+    keywords), reusing a finished one with the same seeds, tip and target that is newer than
+    the checkpoint (a run trained again into the same folder rewrites its checkpoints)."""
     from kvd.evaluation.reproduce import evaluate_policy
 
     done = out / "metrics.json"
     if done.is_file() and done.stat().st_mtime >= zip_path.stat().st_mtime:
         summary: dict[str, Any] = json.loads(done.read_text("utf-8"))
         meta = summary.get("meta", {})
-        want = [first_seed, first_seed + episodes - 1]
-        if meta.get("seeds") == want and meta.get("tip") == tip and meta.get("target") == target:
+        first, n = eval_kw["first_seed"], eval_kw["episodes"]
+        same = (meta.get("seeds"), meta.get("tip"), meta.get("target")) == (
+            [first, first + n - 1],
+            eval_kw["tip"],
+            eval_kw["target"],
+        )
+        if same:
             return summary
     if out.exists():
         shutil.rmtree(out)  # no episode files of an earlier validation left beside the new ones
-    return evaluate_policy(
-        zip_path,
-        out,
-        target=target,
-        episodes=episodes,
-        tip=tip,
-        first_seed=first_seed,
-        platform_factory=platform_factory,
-        progress=progress,
-    )
+    return evaluate_policy(zip_path, out, **eval_kw)
 
 
 def select_checkpoint(
@@ -149,18 +135,17 @@ def select_checkpoint(
     # (a run trained on random targets) get a folder each.
     folder = run / "validation" if target == trained else run / "validation" / target
     ranked = sorted(rows, key=lambda t: (t[2], t[3], t[0]), reverse=True)[:top]
+    eval_kw = dict(
+        target=target,
+        episodes=episodes,
+        tip=tip,
+        first_seed=first_seed,
+        platform_factory=platform_factory,
+        progress=progress,
+    )
     scores = []
     for steps, zip_path, sr, reward in ranked:
-        summary = _validate(
-            zip_path,
-            folder / zip_path.stem,
-            episodes=episodes,
-            first_seed=first_seed,
-            target=target,
-            tip=tip,
-            platform_factory=platform_factory,
-            progress=progress,
-        )
+        summary = _validate(zip_path, folder / zip_path.stem, **eval_kw)
         m = summary["metrics"]
         scores.append(
             CheckpointScore(
