@@ -6,6 +6,10 @@ import argparse
 import json
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from kvd.agents.sac import TrainConfig
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -20,10 +24,20 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--target", default="LSA", choices=["LSA", "LCA", "BCA", "random"])
     p.add_argument("--variant", default="kvd", choices=ALL_VARIANT_NAMES)
-    p.add_argument("--steps", type=int, default=150_000, help="total env steps of the run")
+    p.add_argument(
+        "--steps",
+        type=int,
+        default=None,
+        help="total env steps of the run (default: 150000; with --resume, the saved run's)",
+    )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", required=True, help="run folder")
-    p.add_argument("--resume", action="store_true", help="continue from the last checkpoint")
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue from the last checkpoint; options left at their defaults are taken "
+        "from the run's config.json (give --steps to extend the run)",
+    )
     p.add_argument("--encoder", default="efficientnet-lite0")
     p.add_argument("--encoder-weights", default=None, help="weights file of the encoder")
     p.add_argument("--obs-size", type=int, default=None, help="observation side, px")
@@ -67,7 +81,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "fitted when learning starts (pre-trained-CNN variants; default 128; 0: off)",
     )
     p.add_argument("--no-progress", action="store_true")
-    p.set_defaults(func=_train)
+    p.set_defaults(func=_train, train_parser=p)
 
     x = subparsers.add_parser(
         "export-policy",
@@ -95,18 +109,18 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     x.set_defaults(func=_export)
 
 
-def _train(args: argparse.Namespace) -> int:
-    from kvd.agents.sac import TrainConfig, train
+def _config(args: argparse.Namespace) -> TrainConfig:
+    from kvd.agents.sac import TrainConfig
 
     env: dict = {"tip_source": args.tip_source, "tip_noise_px": args.tip_noise_px}
     if args.phantom_seeds is not None:
         env["phantom_seeds"] = tuple(args.phantom_seeds)
     if args.binned_noise:
         env["binned_noise"] = True
-    config = TrainConfig(
+    return TrainConfig(
         target=args.target,
         variant=args.variant,
-        total_steps=args.steps,
+        total_steps=TrainConfig.total_steps if args.steps is None else args.steps,
         seed=args.seed,
         encoder=args.encoder,
         encoder_weights=args.encoder_weights,
@@ -129,6 +143,43 @@ def _train(args: argparse.Namespace) -> int:
         env=env,
         progress=not args.no_progress,
     )
+
+
+def resume_config(args: argparse.Namespace) -> TrainConfig:
+    """The config of ``kvd train --resume``: the run's saved config.json, with the options
+    the user changed from their defaults on top (``train`` then refuses any that differ from
+    the saved run, except ``--steps``). So ``kvd train --out RUN --resume`` continues a killed
+    run as it was started, and ``--steps N`` extends it."""
+    import dataclasses
+
+    from kvd.agents.sac import TrainConfig
+
+    given = _config(args)
+    cfg_file = Path(args.out) / "config.json"
+    if not cfg_file.exists():
+        return given  # train() says there is nothing to resume
+    saved = TrainConfig.from_json(cfg_file.read_text())
+    default = _config(args.train_parser.parse_args(["--out", str(args.out)]))
+    merged = {}
+    for f in dataclasses.fields(TrainConfig):
+        if f.name in ("env", "progress"):
+            continue
+        value = getattr(given, f.name)
+        if f.name == "total_steps" and args.steps is not None:
+            merged[f.name] = value
+            continue
+        merged[f.name] = getattr(saved, f.name) if value == getattr(default, f.name) else value
+    env = dict(saved.env)
+    for k, v in given.env.items():
+        if default.env.get(k) != v:
+            env[k] = v
+    return dataclasses.replace(saved, **merged, env=env, progress=given.progress)
+
+
+def _train(args: argparse.Namespace) -> int:
+    from kvd.agents.sac import train
+
+    config = resume_config(args) if args.resume else _config(args)
     res = train(config, args.out, resume=args.resume)
     start = "" if res.resumed_from is None else f" (resumed from step {res.resumed_from})"
     print(
