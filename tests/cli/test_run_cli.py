@@ -195,3 +195,17 @@ def test_a_motion_cut_short_by_ctrl_c_is_booked_then_retracted(tmp_path):
             res = retract(bench, 20.0)
             assert res.complete and abs(emu.position_mm) < 1e-2
             assert abs(emu.wire.inserted_mm) < 1e-2
+
+
+@pytest.mark.parametrize("binned", [False, True])
+def test_sim_bench_takes_the_policys_camera_noise(binned):
+    import argparse
+
+    from kvd.cli.run import _sim_platform
+    from kvd.envs import NavEnvConfig
+
+    args = argparse.Namespace(phantom="arch-I", width_px=612, height_px=512)
+    env_cfg = NavEnvConfig(binned_noise=binned)
+    platform = _sim_platform(args, env_cfg)
+    assert platform.camera.config.binning == (4.0 if binned else 1.0)
+    assert platform.limits == env_cfg.limits

@@ -119,7 +119,7 @@ def run_demo(cfg: DemoConfig) -> DemoResult:
     from kvd.evaluation.plots import plot_trajectories
     from kvd.evaluation.rollout import PlatformTap, load_policy, make_run_env, run_episode
     from kvd.evaluation.video import FrameRecorder, write_video
-    from kvd.sim import CameraConfig, SimPlatform
+    from kvd.sim import SimPlatform
 
     t_start = time.perf_counter()
     res = DemoResult()
@@ -154,7 +154,7 @@ def run_demo(cfg: DemoConfig) -> DemoResult:
     except (KeyError, ValueError) as exc:
         raise DemoError(f"--phantom {cfg.phantom!r}: {exc}") from exc
     first = policies[cfg.targets[0]].config.env_config()
-    camera = CameraConfig(width_px=cfg.width_px, height_px=cfg.height_px)
+    camera = first.camera(cfg.width_px, cfg.height_px)  # the policy's noise model
     tap = PlatformTap(SimPlatform(phantom, camera=camera, limits=first.limits))
     _log(cfg, f"kvd demo: phantom {phantom.name}, camera {cfg.width_px}x{cfg.height_px} px")
 

@@ -111,13 +111,15 @@ def _phantom(spec: str) -> Any:
         raise _SetupError(f"--phantom {spec!r}: {exc}") from exc
 
 
-def _sim_platform(args: argparse.Namespace, limits: Any) -> Any:
-    from kvd.sim import CameraConfig, SimPlatform
+def _sim_platform(args: argparse.Namespace, env_cfg: Any) -> Any:
+    """The sim bench at ``--width-px``, with the policy's env limits and camera noise model
+    (``NavEnvConfig.binned_noise``)."""
+    from kvd.sim import SimPlatform
 
     phantom = _phantom(args.phantom)
     print(f"sim: phantom {phantom.name}, camera {args.width_px}x{args.height_px} px")
-    camera = CameraConfig(width_px=args.width_px, height_px=args.height_px)
-    return SimPlatform(phantom, camera=camera, limits=limits)
+    camera = env_cfg.camera(args.width_px, args.height_px)
+    return SimPlatform(phantom, camera=camera, limits=env_cfg.limits)
 
 
 def _start_emulators(
@@ -357,7 +359,7 @@ def _run_checked(args: argparse.Namespace) -> int:
     with contextlib.ExitStack() as stack:
         bench_config = None
         if args.platform == "sim":
-            platform = _sim_platform(args, env_cfg.limits)
+            platform = _sim_platform(args, env_cfg)
         else:
             platform, bench_config = _bench_platform(args, stack, out, env_cfg, target, overrides)
         tap = PlatformTap(platform)
