@@ -88,6 +88,11 @@ def test_reproduce_with_two_jobs_runs_both_variants_in_parallel(tmp_path, capsys
     for v in ("pc", "kvd"):
         assert (tmp_path / "LSA" / v / "test" / "metrics.json").is_file()
         assert f"LSA {v}: trained in" in printed
+    # Without a probe, the first run to finish times only its own variant: the other run,
+    # still going, is named as untimed rather than left out of the estimate.
+    estimates = [line for line in printed.splitlines() if "remaining estimate" in line]
+    assert len(estimates) == 2 and "+ 1 run of variants not yet timed" in estimates[0]
+    assert "not yet timed" not in estimates[1]
     progress = [line for line in printed.splitlines() if "] training: LSA" in line]
     assert progress and all("/120" in line for line in progress)
     assert "| LSA | kvd (n=1) |" in (tmp_path / "table.md").read_text()

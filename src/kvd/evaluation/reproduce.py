@@ -578,23 +578,31 @@ def reproduce(
                     f"{1 / p.train_step_s:.2f} steps/s learning"
                 )
 
-    def remaining_estimate() -> float:
-        per_run = []
+    def remaining_estimate() -> str:
+        """Time left for the runs not done, from their last checkpoint (a run in progress
+        counts what it has done), and how many runs are of a variant with no speed yet."""
+        per_run, untimed = [], 0
         for (t, v), (cfg, state) in plan.items():
-            if state == "done" or v not in probes:
+            if state == "done":
                 continue
-            ck = latest_checkpoint(out / t / v) if state == "resume" else None
+            if v not in probes:
+                untimed += 1
+                continue
+            ck = latest_checkpoint(out / t / v)  # "fresh" runs write checkpoints as they go
             done = ck[0] if ck else 0
             est = probes[v].estimate_s(done, cfg.total_steps, cfg.learning_starts)
             steps = config.episodes * cfg.env_config().max_episode_steps
             per_run.append(est + steps * probes[v].env_step_s)  # testing: full episodes, a bound
-        return makespan(per_run, config.jobs)
+        text = _fmt_s(makespan(per_run, config.jobs))
+        if untimed:
+            text += f" + {untimed} run{'s' * (untimed > 1)} of variants not yet timed"
+        return text
 
     if probes:
         par = f" with {config.jobs} jobs at once" if config.jobs > 1 else ""
         _log(
             f"estimated time for {len(todo)} training runs and their tests{par}: "
-            f"{_fmt_s(remaining_estimate())} (from the speed probe)"
+            f"{remaining_estimate()} (from the speed probe)"
         )
     elif todo:
         _log("no speed probe (probe_steps 0): no time estimate")
@@ -620,7 +628,7 @@ def reproduce(
                 probes[v] = SpeedProbe(env_s, float("nan"))
             _log(
                 f"{tag}: trained in {_fmt_s(r['dt'])} ({r['rate']:.1f} steps/s); "
-                f"remaining estimate {_fmt_s(remaining_estimate())}"
+                f"remaining estimate {remaining_estimate()}"
             )
         else:
             res.skipped_training.append((t, v))
