@@ -41,10 +41,14 @@ def test_config_json_round_trip():
 
 
 def test_resume_continues_step_count_and_replay(tmp_path):
+    import numpy as np
     from stable_baselines3 import SAC
 
-    cfg = TrainConfig(variant="kvd", **{**TINY, "total_steps": 250, "checkpoint_every": 100})
+    every = {"checkpoint_every": 100, "eval_every": 50, "eval_episodes": 1}
+    cfg = TrainConfig(variant="kvd", **{**TINY, "total_steps": 250, **every})
     train(cfg, tmp_path, platform_factory=FakePlatform)  # "killed" after its 200-step checkpoint
+    npz = tmp_path / "eval" / "evaluations.npz"
+    assert np.load(npz)["timesteps"].tolist() == [50, 100, 150, 200, 250]
     steps, model_zip, buf = latest_checkpoint(tmp_path)
     assert steps == 200
     # Every model zip stays; only the newest replay buffer (they are ~1 GB on real runs).
@@ -58,12 +62,16 @@ def test_resume_continues_step_count_and_replay(tmp_path):
     m.load_replay_buffer(buf)
     assert m.num_timesteps == 200 and m.replay_buffer.size() == 200
     res = train(
-        TrainConfig(variant="kvd", **{**TINY, "checkpoint_every": 100}),
+        TrainConfig(variant="kvd", **{**TINY, **every}),
         tmp_path,
         resume=True,
         platform_factory=FakePlatform,
     )
     assert res.resumed_from == 200 and res.num_timesteps == 300
+    # The evaluations before the checkpoint are kept; the one after it (250) is redone.
+    d = np.load(npz)
+    assert d["timesteps"].tolist() == [50, 100, 150, 200, 250, 300]
+    assert d["results"].shape == d["successes"].shape == (6, 1)
     assert latest_checkpoint(tmp_path)[0] == 300
     with pytest.raises(ValueError, match="another config"):
         train(

@@ -490,6 +490,31 @@ class TrainResult:
     final_model: Path
 
 
+def restore_evaluations(evaluator: Any, npz: Path, upto_step: int) -> int:
+    """Give a resumed run's ``EvalCallback`` the evaluations made before the resume point.
+
+    SB3's callback starts with empty lists and rewrites ``evaluations.npz`` from them at its
+    first evaluation, which would drop the whole history before the resume (and its
+    ``best_mean_reward`` starts at -inf, so that first evaluation would overwrite
+    ``best_model.zip`` however poor). Entries after ``upto_step`` (made after the checkpoint
+    that is resumed) are dropped: they are redone. Returns the number of entries kept.
+    """
+    if not npz.is_file():
+        return 0
+    with np.load(npz) as d:
+        keep = np.asarray(d["timesteps"]) <= upto_step
+        evaluator.evaluations_timesteps = np.asarray(d["timesteps"])[keep].tolist()
+        evaluator.evaluations_results = np.asarray(d["results"])[keep].tolist()
+        evaluator.evaluations_length = np.asarray(d["ep_lengths"])[keep].tolist()
+        if "successes" in d:
+            evaluator.evaluations_successes = np.asarray(d["successes"])[keep].tolist()
+    if evaluator.evaluations_results:
+        means = [float(np.mean(r)) for r in evaluator.evaluations_results]
+        evaluator.best_mean_reward = max(means)
+        evaluator.last_mean_reward = means[-1]
+    return int(keep.sum())
+
+
 def train(
     config: TrainConfig,
     out_dir: str | Path,
@@ -563,17 +588,18 @@ def train(
             [functools.partial(make_env, config, platform_factory=platform_factory)]
         )
         eval_env.seed(10_000 + config.seed)  # evaluation episodes differ from training ones
-        callbacks.append(
-            EvalCallback(
-                eval_env,
-                eval_freq=max(config.eval_every // config.n_envs, 1),
-                n_eval_episodes=config.eval_episodes,
-                log_path=str(out / "eval"),
-                best_model_save_path=str(out / "eval"),
-                deterministic=True,
-                verbose=0,
-            )
+        evaluator = EvalCallback(
+            eval_env,
+            eval_freq=max(config.eval_every // config.n_envs, 1),
+            n_eval_episodes=config.eval_episodes,
+            log_path=str(out / "eval"),
+            best_model_save_path=str(out / "eval"),
+            deterministic=True,
+            verbose=0,
         )
+        if ckpt is not None:
+            restore_evaluations(evaluator, out / "eval" / "evaluations.npz", ckpt[0])
+        callbacks.append(evaluator)
     remaining = config.total_steps - model.num_timesteps
     if remaining > 0:
         model.learn(
