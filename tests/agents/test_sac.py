@@ -189,3 +189,55 @@ def test_feature_projection_is_fitted_when_learning_starts_and_survives_resume(t
     assert m2.policy.actor.features_extractor.proj_mean.equal(fitted)
     with pytest.raises(ValueError, match="normalize_features or feature_projection"):
         TrainConfig(variant="kvd", feature_projection=4, normalize_features=True)
+
+
+def test_restore_evaluations_keeps_history_best_and_counter(tmp_path):
+    import numpy as np
+    from stable_baselines3.common.callbacks import EvalCallback
+
+    from kvd.agents.sac import restore_evaluations
+
+    npz = tmp_path / "evaluations.npz"
+    results = np.array([[-5.0, -7.0], [-1.0, -1.0], [-3.0, -3.0]])
+    np.savez(
+        npz,
+        timesteps=[100, 200, 300],
+        results=results,
+        ep_lengths=np.full((3, 2), 10),
+        successes=np.array([[0.0, 1.0], [1.0, 1.0], [1.0, 0.0]]),
+    )
+    ev = EvalCallback(gym_env(), eval_freq=100)
+    assert restore_evaluations(ev, npz, upto_step=200) == 2
+    assert ev.evaluations_timesteps == [100, 200] and ev.evaluations_successes[1] == [1.0, 1.0]
+    assert ev.best_mean_reward == -1.0 and ev.last_mean_reward == -1.0 and ev.n_calls == 200
+    # The 300 entry is dropped, but had it been the best, best_model.zip would hold it.
+    results[2] = [0.0, 0.0]
+    np.savez(
+        npz,
+        timesteps=[100, 200, 300],
+        results=results,
+        ep_lengths=np.full((3, 2), 10),
+        successes=np.ones((3, 2)),
+    )
+    ev = EvalCallback(gym_env(), eval_freq=100)
+    restore_evaluations(ev, npz, upto_step=200, n_envs=2)
+    assert ev.best_mean_reward == 0.0 and ev.n_calls == 100
+    # Arrays that do not line up: moved aside, with a warning, not a crash.
+    np.savez(
+        npz,
+        timesteps=[100, 200],
+        results=results[:2],
+        ep_lengths=np.full((2, 2), 10),
+        successes=np.ones((1, 2)),
+    )
+    ev = EvalCallback(gym_env(), eval_freq=100)
+    with pytest.warns(UserWarning, match="do not line up"):
+        assert restore_evaluations(ev, npz, upto_step=200) == 0
+    assert not npz.exists() and (tmp_path / "evaluations_before_resume.npz").is_file()
+    assert ev.evaluations_timesteps == []
+
+
+def gym_env():
+    import gymnasium as gym
+
+    return gym.make("Pendulum-v1")

@@ -8,7 +8,7 @@ import pytest
 
 from kvd.agents.sac import TrainConfig
 from kvd.cli.main import build_parser
-from kvd.cli.train import resume_config
+from kvd.cli.train import _config, resume_config
 
 
 def _args(*argv: str):
@@ -48,6 +48,65 @@ def test_resume_keeps_a_changed_option_so_train_can_refuse_it(run):
     assert cfg.batch_size == 32 and cfg.target == "BCA" and cfg.env == saved.env
     cfg = resume_config(_args("--out", str(out), "--resume", "--tip-noise-px", "1.0"))
     assert cfg.env == {**saved.env, "tip_noise_px": 1.0}
+
+
+def test_resume_keeps_an_option_given_at_its_default_value(run):
+    # Typed options count even when they equal the CLI default (LSA, 64, oracle): train()
+    # then refuses them instead of silently resuming the saved BCA / 128 run.
+    out, saved = run
+    assert resume_config(_args("--out", str(out), "--resume", "--target", "LSA")).target == "LSA"
+    cfg = resume_config(_args("--out", str(out), "--resume", "--batch-size", "64"))
+    assert cfg.batch_size == 64
+    cfg = resume_config(_args("--out", str(out), "--resume", "--tip-noise-px", "0"))
+    assert cfg.env["tip_noise_px"] == 0.0
+
+
+def test_resume_with_env_and_feature_options(tmp_path):
+    saved = TrainConfig(
+        variant="kvd",
+        normalize_features=True,
+        feature_projection=0,
+        env={"tip_source": "oracle", "tip_noise_px": 0.0, "phantom_seeds": (0, 10)},
+    )
+    (tmp_path / "config.json").write_text(saved.to_json())
+    same = [
+        "--out",
+        str(tmp_path),
+        "--resume",
+        "--phantom-seeds",
+        "0",
+        "10",
+        "--normalize-features",
+    ]
+    assert resume_config(_args(*same)) == saved
+    cfg = resume_config(_args("--out", str(tmp_path), "--resume", "--binned-noise"))
+    assert cfg.env == {**saved.env, "binned_noise": True}
+    with pytest.raises(ValueError, match="do not fit the run"):
+        resume_config(_args("--out", str(tmp_path), "--resume", "--project-features", "64"))
+
+
+def test_a_config_from_an_older_version_resumes_as_saved(tmp_path):
+    import json
+
+    d = json.loads(TrainConfig(variant="pc", total_steps=20_000).to_json())
+    del d["normalize_features"], d["feature_projection"]  # written before these options
+    (tmp_path / "config.json").write_text(json.dumps(d))
+    cfg = resume_config(_args("--out", str(tmp_path), "--resume"))
+    assert cfg.variant == "pc" and cfg.total_steps == 20_000 and cfg.feature_projection == 0
+
+
+def test_new_run_takes_the_documented_defaults(tmp_path):
+    cfg = _config(_args("--out", str(tmp_path / "new")))
+    assert cfg == TrainConfig(
+        target="LSA",
+        variant="kvd",
+        total_steps=150_000,
+        eval_every=10_000,
+        eval_episodes=5,
+        env={"tip_source": "oracle", "tip_noise_px": 0.0},
+    )
+    norm = _config(_args("--out", str(tmp_path / "new"), "--normalize-features"))
+    assert norm.normalize_features and norm.feature_projection == 0
 
 
 def test_resume_of_a_folder_without_config_gives_the_cli_config(tmp_path):

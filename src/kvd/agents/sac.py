@@ -7,6 +7,8 @@ import functools
 import json
 import os
 import re
+import shutil
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -490,28 +492,46 @@ class TrainResult:
     final_model: Path
 
 
-def restore_evaluations(evaluator: Any, npz: Path, upto_step: int) -> int:
+def restore_evaluations(evaluator: Any, npz: Path, upto_step: int, n_envs: int = 1) -> int:
     """Give a resumed run's ``EvalCallback`` the evaluations made before the resume point.
 
     SB3's callback starts with empty lists and rewrites ``evaluations.npz`` from them at its
-    first evaluation, which would drop the whole history before the resume (and its
+    first evaluation, which would drop the whole history before the resume; its
     ``best_mean_reward`` starts at -inf, so that first evaluation would overwrite
-    ``best_model.zip`` however poor). Entries after ``upto_step`` (made after the checkpoint
-    that is resumed) are dropped: they are redone. Returns the number of entries kept.
+    ``best_model.zip`` however poor; and its call counter starts at 0, so the evaluations
+    would fall at resume step + k * eval_every. Here the entries up to ``upto_step`` are kept
+    (later ones were made by the steps that are lost, and are redone at the same steps),
+    ``best_mean_reward`` is the best of the whole file (that is the model in
+    ``best_model.zip``) and the counter continues from ``upto_step``. A file whose arrays do
+    not line up is moved aside to ``evaluations_before_resume.npz`` with a warning.
+
+    Returns the number of entries kept.
     """
+    evaluator.n_calls = upto_step // max(n_envs, 1)
     if not npz.is_file():
         return 0
-    with np.load(npz) as d:
-        keep = np.asarray(d["timesteps"]) <= upto_step
-        evaluator.evaluations_timesteps = np.asarray(d["timesteps"])[keep].tolist()
-        evaluator.evaluations_results = np.asarray(d["results"])[keep].tolist()
-        evaluator.evaluations_length = np.asarray(d["ep_lengths"])[keep].tolist()
-        if "successes" in d:
-            evaluator.evaluations_successes = np.asarray(d["successes"])[keep].tolist()
-    if evaluator.evaluations_results:
-        means = [float(np.mean(r)) for r in evaluator.evaluations_results]
-        evaluator.best_mean_reward = max(means)
-        evaluator.last_mean_reward = means[-1]
+    with np.load(npz) as f:
+        d = {k: np.asarray(f[k]) for k in f.files}
+    ts = d.get("timesteps", np.zeros(0))
+    names = ("results", "ep_lengths", "successes")
+    if any(k not in d or len(d[k]) != len(ts) for k in names):
+        aside = npz.with_name("evaluations_before_resume.npz")
+        shutil.move(npz, aside)
+        warnings.warn(
+            f"{npz}: arrays { ({k: len(d[k]) for k in d}) } do not line up; moved to {aside}, "
+            "the evaluations start anew",
+            stacklevel=2,
+        )
+        return 0
+    keep = ts <= upto_step
+    evaluator.evaluations_timesteps = ts[keep].tolist()
+    evaluator.evaluations_results = d["results"][keep].tolist()
+    evaluator.evaluations_length = d["ep_lengths"][keep].tolist()
+    evaluator.evaluations_successes = d["successes"][keep].tolist()
+    if len(ts):
+        evaluator.best_mean_reward = float(d["results"].mean(axis=1).max())
+    if keep.any():
+        evaluator.last_mean_reward = float(d["results"][keep][-1].mean())
     return int(keep.sum())
 
 
@@ -532,8 +552,9 @@ def train(
         config: The run; on resume the saved ``config.json`` must match it, except
             ``total_steps`` (extend a run) and ``progress``.
         out_dir: Run folder.
-        resume: Continue from the newest checkpoint: weights, optimizer, replay buffer and step
-            count; only the steps since that checkpoint are lost.
+        resume: Continue from the newest checkpoint: weights, optimizer, replay buffer, step
+            count and the evaluations made up to it (:func:`restore_evaluations`); only the
+            steps since that checkpoint are lost.
         platform_factory: Platform builder for tests; None: the sim.
 
     Raises:
@@ -598,7 +619,8 @@ def train(
             verbose=0,
         )
         if ckpt is not None:
-            restore_evaluations(evaluator, out / "eval" / "evaluations.npz", ckpt[0])
+            npz = out / "eval" / "evaluations.npz"
+            restore_evaluations(evaluator, npz, ckpt[0], config.n_envs)
         callbacks.append(evaluator)
     remaining = config.total_steps - model.num_timesteps
     if remaining > 0:

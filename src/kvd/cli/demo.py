@@ -154,6 +154,15 @@ def run_demo(cfg: DemoConfig) -> DemoResult:
     except (KeyError, ValueError) as exc:
         raise DemoError(f"--phantom {cfg.phantom!r}: {exc}") from exc
     first = policies[cfg.targets[0]].config.env_config()
+    for t, pol in policies.items():  # one sim bench for all targets: the first policy's
+        env_t = pol.config.env_config()
+        if (env_t.binned_noise, env_t.limits) != (first.binned_noise, first.limits):
+            _log(
+                cfg,
+                f"warning: the {t} policy was trained with another camera noise or movement "
+                f"range than the {cfg.targets[0]} policy; the demo's one sim bench uses the "
+                f"{cfg.targets[0]} policy's",
+            )
     camera = first.camera(cfg.width_px, cfg.height_px)  # the policy's noise model
     tap = PlatformTap(SimPlatform(phantom, camera=camera, limits=first.limits))
     _log(cfg, f"kvd demo: phantom {phantom.name}, camera {cfg.width_px}x{cfg.height_px} px")

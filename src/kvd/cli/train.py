@@ -6,7 +6,7 @@ import argparse
 import json
 import sys
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
     from kvd.agents.sac import TrainConfig
@@ -22,66 +22,65 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         description="Train SAC on the simulated bench. Writes config.json, monitor CSV, "
         "TensorBoard logs, evaluations and checkpoints (model + replay buffer) under --out.",
     )
-    p.add_argument("--target", default="LSA", choices=["LSA", "LCA", "BCA", "random"])
-    p.add_argument("--variant", default="kvd", choices=ALL_VARIANT_NAMES)
+    p.add_argument("--target", choices=["LSA", "LCA", "BCA", "random"], help="default: LSA")
+    p.add_argument("--variant", choices=ALL_VARIANT_NAMES, help="default: kvd")
     p.add_argument(
         "--steps",
         type=int,
-        default=None,
-        help="total env steps of the run (default: 150000; with --resume, the saved run's)",
+        help="total env steps of the run (default: 150000)",
     )
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, help="default: 0")
     p.add_argument("--out", required=True, help="run folder")
     p.add_argument(
         "--resume",
         action="store_true",
-        help="continue from the last checkpoint; options left at their defaults are taken "
-        "from the run's config.json (give --steps to extend the run)",
+        help="continue from the last checkpoint with the run's config.json; --steps N extends "
+        "the run, any other option that differs from the saved run is refused",
     )
-    p.add_argument("--encoder", default="efficientnet-lite0")
-    p.add_argument("--encoder-weights", default=None, help="weights file of the encoder")
-    p.add_argument("--obs-size", type=int, default=None, help="observation side, px")
-    p.add_argument("--batch-size", type=int, default=64)
-    p.add_argument("--buffer-size", type=int, default=100_000)
-    p.add_argument("--learning-starts", type=int, default=1000)
-    p.add_argument("--train-freq", type=int, default=1)
-    p.add_argument("--gradient-steps", type=int, default=1)
-    p.add_argument("--checkpoint-every", type=int, default=5000)
-    p.add_argument("--eval-every", type=int, default=10_000)
-    p.add_argument("--eval-episodes", type=int, default=5)
-    p.add_argument("--n-envs", type=int, default=1, help="> 1: SubprocVecEnv")
-    p.add_argument("--tip-source", default="oracle", choices=["oracle", "detector"])
-    p.add_argument("--tip-noise-px", type=float, default=0.0, help="oracle noise, full-res px")
+    p.add_argument("--encoder", help="default: efficientnet-lite0")
+    p.add_argument("--encoder-weights", help="weights file of the encoder")
+    p.add_argument("--obs-size", type=int, help="observation side, px")
+    p.add_argument("--batch-size", type=int, help="default: 64")
+    p.add_argument("--buffer-size", type=int, help="default: 100000")
+    p.add_argument("--learning-starts", type=int, help="default: 1000")
+    p.add_argument("--train-freq", type=int, help="default: 1")
+    p.add_argument("--gradient-steps", type=int, help="default: 1")
+    p.add_argument("--checkpoint-every", type=int, help="default: 5000")
+    p.add_argument("--eval-every", type=int, help="default: 10000")
+    p.add_argument("--eval-episodes", type=int, help="default: 5")
+    p.add_argument("--n-envs", type=int, help="> 1: SubprocVecEnv (default: 1)")
+    p.add_argument("--tip-source", choices=["oracle", "detector"], help="default: oracle")
+    p.add_argument("--tip-noise-px", type=float, help="oracle noise, full-res px (default: 0)")
     p.add_argument(
         "--phantom-seeds",
         type=int,
         nargs=2,
-        default=None,
         metavar=("LOW", "HIGH"),
         help="draw a random phantom per episode from seeds [LOW, HIGH)",
     )
     p.add_argument(
         "--binned-noise",
         action="store_true",
+        default=None,
         help="sim camera noise per pixel of the 2448 px sensor, so the smaller training render "
         "is a binned frame (what the image variants see on full-resolution frames)",
     )
     p.add_argument(
         "--normalize-features",
         action="store_true",
+        default=None,
         help="standardize the policy inputs (BatchNorm, pre-trained-CNN variants) instead of "
         "projecting them",
     )
     p.add_argument(
         "--project-features",
         type=int,
-        default=None,
         metavar="K",
         help="feed the policy the first K principal components of the encoder features, "
         "fitted when learning starts (pre-trained-CNN variants; default 128; 0: off)",
     )
     p.add_argument("--no-progress", action="store_true")
-    p.set_defaults(func=_train, train_parser=p)
+    p.set_defaults(func=_train)
 
     x = subparsers.add_parser(
         "export-policy",
@@ -109,71 +108,92 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     x.set_defaults(func=_export)
 
 
+# The `kvd train` options that make the TrainConfig, with their defaults. The parser's own
+# defaults are None, so that `--resume` can tell an option the user gave from one left out.
+DEFAULTS: dict[str, Any] = {
+    "target": "LSA",
+    "variant": "kvd",
+    "steps": 150_000,
+    "seed": 0,
+    "encoder": "efficientnet-lite0",
+    "encoder_weights": None,
+    "obs_size": None,
+    "batch_size": 64,
+    "buffer_size": 100_000,
+    "learning_starts": 1000,
+    "train_freq": 1,
+    "gradient_steps": 1,
+    "checkpoint_every": 5000,
+    "eval_every": 10_000,
+    "eval_episodes": 5,
+    "n_envs": 1,
+    "tip_source": "oracle",
+    "tip_noise_px": 0.0,
+    "phantom_seeds": None,
+    "binned_noise": False,
+    "normalize_features": False,
+    "project_features": None,
+}
+# Option -> the TrainConfig field it sets; the ones not here go into TrainConfig.env.
+_FIELD = {
+    "steps": "total_steps",
+    "obs_size": "obs_size_px",
+    "project_features": "feature_projection",
+}
+_ENV_OPTIONS = ("tip_source", "tip_noise_px", "phantom_seeds", "binned_noise")
+
+
+def _given(args: argparse.Namespace) -> dict[str, Any]:
+    """The TrainConfig options given on the command line (not left at their defaults)."""
+    return {k: getattr(args, k) for k in DEFAULTS if getattr(args, k, None) is not None}
+
+
 def _config(args: argparse.Namespace) -> TrainConfig:
     from kvd.agents.sac import TrainConfig
 
-    env: dict = {"tip_source": args.tip_source, "tip_noise_px": args.tip_noise_px}
-    if args.phantom_seeds is not None:
-        env["phantom_seeds"] = tuple(args.phantom_seeds)
-    if args.binned_noise:
+    a = {**DEFAULTS, **_given(args)}
+    env: dict = {"tip_source": a["tip_source"], "tip_noise_px": a["tip_noise_px"]}
+    if a["phantom_seeds"] is not None:
+        env["phantom_seeds"] = tuple(a["phantom_seeds"])
+    if a["binned_noise"]:
         env["binned_noise"] = True
-    return TrainConfig(
-        target=args.target,
-        variant=args.variant,
-        total_steps=TrainConfig.total_steps if args.steps is None else args.steps,
-        seed=args.seed,
-        encoder=args.encoder,
-        encoder_weights=args.encoder_weights,
-        obs_size_px=args.obs_size,
-        batch_size=args.batch_size,
-        buffer_size=args.buffer_size,
-        learning_starts=args.learning_starts,
-        train_freq=args.train_freq,
-        gradient_steps=args.gradient_steps,
-        checkpoint_every=args.checkpoint_every,
-        eval_every=args.eval_every,
-        eval_episodes=args.eval_episodes,
-        n_envs=args.n_envs,
-        normalize_features=args.normalize_features,
-        feature_projection=(
-            (0 if args.normalize_features else TrainConfig.feature_projection)
-            if args.project_features is None
-            else args.project_features
-        ),
-        env=env,
-        progress=not args.no_progress,
-    )
+    if a["project_features"] is None:
+        a["project_features"] = 0 if a["normalize_features"] else TrainConfig.feature_projection
+    fields = {_FIELD.get(k, k): v for k, v in a.items() if k not in _ENV_OPTIONS}
+    return TrainConfig(**fields, env=env, progress=not args.no_progress)
 
 
 def resume_config(args: argparse.Namespace) -> TrainConfig:
     """The config of ``kvd train --resume``: the run's saved config.json, with the options
-    the user changed from their defaults on top (``train`` then refuses any that differ from
-    the saved run, except ``--steps``). So ``kvd train --out RUN --resume`` continues a killed
-    run as it was started, and ``--steps N`` extends it."""
+    given on the command line on top (``train`` then refuses any that differ from the saved
+    run, except ``--steps``, which extends it). So ``kvd train --out RUN --resume`` continues
+    a killed run as it was started.
+
+    Raises:
+        ValueError: The options given cannot be combined with the saved run's.
+    """
     import dataclasses
 
     from kvd.agents.sac import TrainConfig
 
-    given = _config(args)
+    full = _config(args)
     cfg_file = Path(args.out) / "config.json"
     if not cfg_file.exists():
-        return given  # train() says there is nothing to resume
+        return full  # train() says there is nothing to resume
     saved = TrainConfig.from_json(cfg_file.read_text())
-    default = _config(args.train_parser.parse_args(["--out", str(args.out)]))
-    merged = {}
-    for f in dataclasses.fields(TrainConfig):
-        if f.name in ("env", "progress"):
-            continue
-        value = getattr(given, f.name)
-        if f.name == "total_steps" and args.steps is not None:
-            merged[f.name] = value
-            continue
-        merged[f.name] = getattr(saved, f.name) if value == getattr(default, f.name) else value
-    env = dict(saved.env)
-    for k, v in given.env.items():
-        if default.env.get(k) != v:
-            env[k] = v
-    return dataclasses.replace(saved, **merged, env=env, progress=given.progress)
+    given = _given(args)
+    if "normalize_features" in given and "project_features" not in given:
+        given["project_features"] = None  # the projection follows --normalize-features
+    fields = {
+        _FIELD.get(k, k): getattr(full, _FIELD.get(k, k)) for k in given if k not in _ENV_OPTIONS
+    }
+    env = {**saved.env, **{k: full.env.get(k, False) for k in given if k in _ENV_OPTIONS}}
+    try:
+        return dataclasses.replace(saved, **fields, env=env, progress=full.progress)
+    except ValueError as exc:
+        raise ValueError(
+            f"--resume: the options given do not fit the run in {args.out} ({saved}): {exc}"
+        ) from exc
 
 
 def _train(args: argparse.Namespace) -> int:

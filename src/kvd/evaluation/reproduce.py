@@ -585,8 +585,8 @@ def reproduce(
         for (t, v), (cfg, state) in plan.items():
             if state == "done":
                 continue
-            if v not in probes:
-                untimed += 1
+            if v not in probes or not math.isfinite(probes[v].train_step_s):
+                untimed += 1  # no speed yet, or only from a run that never learned
                 continue
             ck = latest_checkpoint(out / t / v)  # "fresh" runs write checkpoints as they go
             done = ck[0] if ck else 0
