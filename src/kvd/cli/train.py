@@ -40,14 +40,17 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--encoder", help="default: efficientnet-lite0")
     p.add_argument("--encoder-weights", help="weights file of the encoder")
     p.add_argument("--obs-size", type=int, help="observation side, px")
-    p.add_argument("--batch-size", type=int, help="default: 64")
-    p.add_argument("--buffer-size", type=int, help="default: 100000")
-    p.add_argument("--learning-starts", type=int, help="default: 1000")
-    p.add_argument("--train-freq", type=int, help="default: 1")
-    p.add_argument("--gradient-steps", type=int, help="default: 1")
-    p.add_argument("--checkpoint-every", type=int, help="default: 5000")
-    p.add_argument("--eval-every", type=int, help="default: 10000")
-    p.add_argument("--eval-episodes", type=int, help="default: 5")
+    for name in (
+        "batch-size",
+        "buffer-size",
+        "learning-starts",
+        "train-freq",
+        "gradient-steps",
+        "checkpoint-every",
+        "eval-every",
+        "eval-episodes",
+    ):
+        p.add_argument(f"--{name}", type=int, help=f"default: {DEFAULTS[name.replace('-', '_')]}")
     p.add_argument("--n-envs", type=int, help="> 1: SubprocVecEnv (default: 1)")
     p.add_argument("--tip-source", choices=["oracle", "detector"], help="default: oracle")
     p.add_argument("--tip-noise-px", type=float, help="oracle noise, full-res px (default: 0)")
