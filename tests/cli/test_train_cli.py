@@ -112,3 +112,13 @@ def test_new_run_takes_the_documented_defaults(tmp_path):
 def test_resume_of_a_folder_without_config_gives_the_cli_config(tmp_path):
     cfg = resume_config(_args("--out", str(tmp_path), "--resume", "--target", "LCA"))
     assert cfg.target == "LCA" and cfg.total_steps == 150_000
+
+
+def test_cli_defaults_agree_with_train_config():
+    from kvd.cli.train import _ENV_OPTIONS, _FIELD, DEFAULTS
+
+    fields = {f.name: f.default for f in dataclasses.fields(TrainConfig)}
+    for option, value in DEFAULTS.items():
+        if option in _ENV_OPTIONS or option == "project_features":
+            continue  # env keys; the projection default depends on --normalize-features
+        assert fields[_FIELD.get(option, option)] == value, option

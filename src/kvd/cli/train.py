@@ -24,11 +24,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--target", choices=["LSA", "LCA", "BCA", "random"], help="default: LSA")
     p.add_argument("--variant", choices=ALL_VARIANT_NAMES, help="default: kvd")
-    p.add_argument(
-        "--steps",
-        type=int,
-        help="total env steps of the run (default: 150000)",
-    )
+    p.add_argument("--steps", type=int, help="total env steps of the run (default: 150000)")
     p.add_argument("--seed", type=int, help="default: 0")
     p.add_argument("--out", required=True, help="run folder")
     p.add_argument(
@@ -113,6 +109,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 # The `kvd train` options that make the TrainConfig, with their defaults. The parser's own
 # defaults are None, so that `--resume` can tell an option the user gave from one left out.
+# They repeat TrainConfig's field defaults (a test checks they agree) because importing
+# kvd.agents.sac, which imports torch, would make `kvd --help` slow.
 DEFAULTS: dict[str, Any] = {
     "target": "LSA",
     "variant": "kvd",
