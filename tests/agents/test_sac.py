@@ -77,6 +77,15 @@ def test_resume_continues_step_count_and_replay(tmp_path):
         train(
             TrainConfig(variant="pc", **TINY), tmp_path, resume=True, platform_factory=FakePlatform
         )
+    # Extending to fewer steps than the checkpoint would write a total below the model's.
+    with pytest.raises(ValueError, match="below the newest checkpoint"):
+        train(
+            TrainConfig(variant="kvd", **{**TINY, **every, "total_steps": 250}),
+            tmp_path,
+            resume=True,
+            platform_factory=FakePlatform,
+        )
+    assert TrainConfig.from_json((tmp_path / "config.json").read_text()).total_steps == 300
 
 
 def test_feature_normalization_learns_the_statistics_and_holds_them_in_test_mode(tmp_path):

@@ -122,3 +122,14 @@ def test_cli_defaults_agree_with_train_config():
         if option in _ENV_OPTIONS or option == "project_features":
             continue  # env keys; the projection default depends on --normalize-features
         assert fields[_FIELD.get(option, option)] == value, option
+
+
+def test_train_errors_are_one_line_not_a_traceback(run, tmp_path, capsys):
+    from kvd.cli.main import main
+
+    folder, _ = run  # a config.json but no checkpoint
+    assert main(["train", "--out", str(folder), "--resume"]) == 2
+    assert "kvd train: --resume: no checkpoint" in capsys.readouterr().err
+    assert main(["train", "--out", str(tmp_path / "new"), "--batch-size", "0"]) == 2
+    assert "kvd train: TrainConfig.batch_size" in capsys.readouterr().err
+    assert not (tmp_path / "new" / "config.json").exists()

@@ -475,6 +475,10 @@ def best_checkpoint(out_dir: str | Path) -> tuple[int, Path, float, float] | Non
     return max(rows, key=lambda t: (t[2], t[3], t[0]))
 
 
+class ResumeError(ValueError):
+    """``train(resume=True)`` with a config that cannot continue the saved run."""
+
+
 @dataclass(frozen=True)
 class TrainResult:
     """What a run left behind.
@@ -559,7 +563,8 @@ def train(
 
     Raises:
         FileNotFoundError: ``resume`` without a checkpoint in ``out_dir``.
-        ValueError: ``resume`` with a config that differs from the saved one.
+        ResumeError: ``resume`` with a config that differs from the saved one (other than
+            ``total_steps``), or with ``total_steps`` below the newest checkpoint.
     """
     import torch
     from stable_baselines3 import SAC
@@ -579,7 +584,14 @@ def train(
         saved = TrainConfig.from_json(cfg_file.read_text())
         same = dataclasses.replace(saved, total_steps=config.total_steps, progress=config.progress)
         if same != config:
-            raise ValueError(f"--resume: the run in {out} was started with another config: {saved}")
+            raise ResumeError(
+                f"--resume: the run in {out} was started with another config: {saved}"
+            )
+        if config.total_steps < ckpt[0]:
+            raise ResumeError(
+                f"--resume: total_steps={config.total_steps} is below the newest checkpoint "
+                f"({ckpt[0]} steps) of the run in {out}: the run is already past it"
+            )
     cfg_file.write_text(config.to_json())
     env = _vec_env(config, out, platform_factory, resume)
     if ckpt is not None:

@@ -198,10 +198,18 @@ def resume_config(args: argparse.Namespace) -> TrainConfig:
 
 
 def _train(args: argparse.Namespace) -> int:
-    from kvd.agents.sac import train
+    from kvd.agents.sac import ResumeError, train
 
-    config = resume_config(args) if args.resume else _config(args)
-    res = train(config, args.out, resume=args.resume)
+    try:
+        config = resume_config(args) if args.resume else _config(args)
+    except ValueError as exc:  # an invalid option value, or options that do not fit the run
+        print(f"kvd train: {exc}", file=sys.stderr)
+        return 2
+    try:
+        res = train(config, args.out, resume=args.resume)
+    except (ResumeError, FileNotFoundError) as exc:  # nothing to resume, a missing weights file
+        print(f"kvd train: {exc}", file=sys.stderr)
+        return 2
     start = "" if res.resumed_from is None else f" (resumed from step {res.resumed_from})"
     print(
         f"trained {res.num_timesteps} steps{start}; wrote {res.out_dir} (final: {res.final_model})"
