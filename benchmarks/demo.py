@@ -2,7 +2,7 @@
 
 Prints ``key: value`` lines: ``total_s`` (target: under 120 s on a 2-core CPU), the seconds
 of each stage (see ``kvd.cli.demo.DemoResult``), steps and ``success_LSA``/``_LCA``/``_BCA``
-(1 or 0). Run by hand: ``python -m benchmarks.demo [--out DIR]``.
+(1 or 0). Run by hand: ``python -m benchmarks.demo [--policies state|kvd] [--out DIR]``.
 """
 
 from __future__ import annotations
@@ -22,6 +22,7 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=None, help="keep the demo's files here")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--phantom", default="arch-I")
+    parser.add_argument("--policies", default="state", help="shipped set: state or kvd")
     args = parser.parse_args()
 
     import torch
@@ -31,7 +32,15 @@ def main() -> None:
 
     with tempfile.TemporaryDirectory() as tmp:
         out = args.out or Path(tmp) / "demo"
-        res = run_demo(DemoConfig(out=out, seed=args.seed, phantom=args.phantom, verbose=False))
+        res = run_demo(
+            DemoConfig(
+                out=out,
+                seed=args.seed,
+                phantom=args.phantom,
+                policies=args.policies,
+                verbose=False,
+            )
+        )
     print(f"total_s: {res.seconds['total']:.1f}")
     for stage in ("setup", "models", "knowledge", "perception", "policy", "physics", "outputs"):
         print(f"{stage}_s: {res.seconds[stage]:.2f}")

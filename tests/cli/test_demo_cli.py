@@ -55,12 +55,33 @@ def test_demo_names_the_missing_policy(tmp_path, capsys):
     assert "nav_LSA.pt" in capsys.readouterr().err
 
 
-def test_shipped_models_reach_the_lsa(tmp_path, capsys):
+@pytest.mark.parametrize("policies", ["state", "kvd"])
+def test_shipped_models_reach_the_lsa(policies, tmp_path, capsys):
     # The shipped FR-UNet, YOLOv8 detector and LSA policy, as a new user runs them.
     out = tmp_path / "demo"
-    rc = main(["demo", "--target", "LSA", "--out", str(out), "--quiet"])
+    rc = main(["demo", "--target", "LSA", "--policies", policies, "--out", str(out), "--quiet"])
     text = capsys.readouterr().out
     assert rc == 0, text
     assert "reached 1/1 targets" in text
+    assert f"| LSA | {policies} | yes |" in (out / "metrics.md").read_text()
     traj = json.loads((out / "trajectories" / "LSA.json").read_text())
     assert traj["summary"]["success"] and traj["summary"]["final_distance_to_target_px"] <= 40
+
+
+@pytest.mark.parametrize("target", ["LSA", "LCA", "BCA"])
+def test_shipped_image_policies_are_the_papers_variant(target):
+    from kvd.cli.demo import shipped_policy_path
+    from kvd.evaluation.rollout import load_policy
+
+    policy = load_policy(shipped_policy_path(target, policies="kvd"))
+    env = policy.config.env_config()
+    assert policy.config.variant == "kvd" and policy.config.target == target
+    assert (env.observation, env.reward, env.binned_noise) == ("explicit", "pnr", True)
+    assert env.phantom_seeds is None  # trained on the default phantom
+
+
+def test_unknown_policy_set_is_refused():
+    from kvd.cli.demo import shipped_policy_path
+
+    with pytest.raises(ValueError, match="policies must be one of"):
+        shipped_policy_path("LSA", policies="cnn")

@@ -27,9 +27,18 @@ MODELS_DIR = Path(__file__).resolve().parents[1] / "assets" / "models"
 DEMO_WIDTH_PX, DEMO_HEIGHT_PX = 2448, 2048
 
 
-def shipped_policy_path(target: str, folder: Path | None = None) -> Path:
-    """Where the navigation policy of ``target`` lives (shipped: ``kvd/assets/models``)."""
-    return (folder or MODELS_DIR) / f"nav_{target}.pt"
+#: The shipped policy sets: ``state`` (knowledge-state vector, ``kvd/assets/models``) and
+#: ``kvd`` (the paper's image policy: explicit observation through frozen EfficientNet-Lite0,
+#: trained with binned sensor noise, ``kvd/assets/models/kvd``).
+POLICY_SETS = {"state": MODELS_DIR, "kvd": MODELS_DIR / "kvd"}
+
+
+def shipped_policy_path(target: str, folder: Path | None = None, policies: str = "state") -> Path:
+    """Where the navigation policy of ``target`` lives: in ``folder`` when given, else in the
+    shipped set ``policies`` (see :data:`POLICY_SETS`)."""
+    if folder is None and policies not in POLICY_SETS:
+        raise ValueError(f"policies must be one of {sorted(POLICY_SETS)}, got {policies!r}")
+    return (folder or POLICY_SETS[policies]) / f"nav_{target}.pt"
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -48,10 +57,17 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--phantom", default="arch-I", help="arch-I (default) or random:SEED ...")
     p.add_argument("--out", type=Path, default=Path("kvd_out/demo"), help="output folder")
     p.add_argument(
+        "--policies",
+        choices=sorted(POLICY_SETS),
+        default="state",
+        help="shipped navigation policies: state (knowledge-state vector; default) or kvd "
+        "(the paper's image policy, explicit observation through a frozen CNN)",
+    )
+    p.add_argument(
         "--policy-dir",
         type=Path,
         default=None,
-        help="folder with nav_LSA.pt, nav_LCA.pt, nav_BCA.pt (default: the shipped ones)",
+        help="folder with nav_LSA.pt, nav_LCA.pt, nav_BCA.pt (instead of --policies)",
     )
     p.add_argument("--max-steps", type=int, default=None, help="default: the policy's (50)")
     p.add_argument("--seed", type=int, default=0, help="episode seed (start rotation, jitter)")
@@ -73,6 +89,7 @@ class DemoConfig:
     phantom: str = "arch-I"
     out: Path = Path("kvd_out/demo")
     policy_dir: Path | None = None
+    policies: str = "state"
     max_steps: int | None = None
     seed: int = 0
     tip: str = "yolo"
@@ -131,7 +148,9 @@ def run_demo(cfg: DemoConfig) -> DemoResult:
             f"--width-px {cfg.width_px}: the shipped tip detector needs frames >= 800 px wide "
             f"(default {DEMO_WIDTH_PX})"
         )
-    paths = {t: shipped_policy_path(t, cfg.policy_dir) for t in cfg.targets}
+    if cfg.policy_dir is None and cfg.policies not in POLICY_SETS:
+        raise DemoError(f"policies {cfg.policies!r}: choose one of {sorted(POLICY_SETS)}")
+    paths = {t: shipped_policy_path(t, cfg.policy_dir, cfg.policies) for t in cfg.targets}
     missing = [str(p) for p in paths.values() if not p.is_file()]
     if missing:
         raise DemoError(
@@ -334,6 +353,7 @@ def _demo(args: argparse.Namespace) -> int:
         phantom=args.phantom,
         out=args.out,
         policy_dir=args.policy_dir,
+        policies=args.policies,
         max_steps=args.max_steps,
         seed=args.seed,
         tip=args.tip,
