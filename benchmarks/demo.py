@@ -22,7 +22,7 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=None, help="keep the demo's files here")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--phantom", default="arch-I")
-    parser.add_argument("--policies", default="state", help="shipped set: state or kvd")
+    parser.add_argument("--policies", choices=("state", "kvd"), default="state")
     args = parser.parse_args()
 
     import torch

@@ -4,7 +4,7 @@ import csv
 
 import pytest
 
-from kvd.agents.sac import VARIANTS, TrainConfig, latest_checkpoint, train
+from kvd.agents.sac import VARIANTS, ResumeError, TrainConfig, latest_checkpoint, train
 from kvd.envs.testing import FakePlatform
 from tests.helpers import TINY_TRAIN
 
@@ -78,7 +78,7 @@ def test_resume_continues_step_count_and_replay(tmp_path):
             TrainConfig(variant="pc", **TINY), tmp_path, resume=True, platform_factory=FakePlatform
         )
     # Extending to fewer steps than the checkpoint would write a total below the model's.
-    with pytest.raises(ValueError, match="below the newest checkpoint"):
+    with pytest.raises(ResumeError, match="below the newest checkpoint"):
         train(
             TrainConfig(variant="kvd", **{**TINY, **every, "total_steps": 250}),
             tmp_path,

@@ -53,6 +53,9 @@ def test_demo_names_the_missing_policy(tmp_path, capsys):
     rc = main(["demo", "--policy-dir", str(tmp_path), "--out", str(tmp_path / "o")])
     assert rc == 2
     assert "nav_LSA.pt" in capsys.readouterr().err
+    both = ["demo", "--policies", "kvd", "--policy-dir", str(tmp_path)]
+    assert main([*both, "--out", str(tmp_path / "o")]) == 2
+    assert "not both" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("policies", ["state", "kvd"])

@@ -132,4 +132,29 @@ def test_train_errors_are_one_line_not_a_traceback(run, tmp_path, capsys):
     assert "kvd train: --resume: no checkpoint" in capsys.readouterr().err
     assert main(["train", "--out", str(tmp_path / "new"), "--batch-size", "0"]) == 2
     assert "kvd train: TrainConfig.batch_size" in capsys.readouterr().err
+    missing = ["--encoder", "resnet18", "--encoder-weights", str(tmp_path / "none.pth")]
+    assert main(["train", "--out", str(tmp_path / "new"), *missing]) == 2
+    assert "kvd train: encoder 'resnet18' needs" in capsys.readouterr().err
     assert not (tmp_path / "new" / "config.json").exists()
+    # A checkpoint (its two files) but another variant: train() refuses it, in one line.
+    ckpts = folder / "checkpoints"
+    ckpts.mkdir()
+    (ckpts / "sac_100_steps.zip").touch()
+    (ckpts / "sac_replay_buffer_100_steps.pkl").touch()
+    assert main(["train", "--out", str(folder), "--resume", "--variant", "pc"]) == 2
+    assert "started with another config" in capsys.readouterr().err
+    (folder / "config.json").write_text("{not json")
+    assert main(["train", "--out", str(folder), "--resume"]) == 2
+    assert "cannot read the run's" in capsys.readouterr().err
+
+
+def test_train_failures_inside_training_keep_their_traceback(tmp_path, monkeypatch):
+    import kvd.agents.sac
+    from kvd.cli.main import main
+
+    def fails(*args, **kwargs):
+        raise FileNotFoundError("a file went missing mid-run")
+
+    monkeypatch.setattr(kvd.agents.sac, "train", fails)
+    with pytest.raises(FileNotFoundError, match="mid-run"):
+        main(["train", "--out", str(tmp_path), "--variant", "state"])

@@ -59,7 +59,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--policies",
         choices=sorted(POLICY_SETS),
-        default="state",
+        default=None,
         help="shipped navigation policies: state (knowledge-state vector; default) or kvd "
         "(the paper's image policy, explicit observation through a frozen CNN)",
     )
@@ -156,8 +156,12 @@ def run_demo(cfg: DemoConfig) -> DemoResult:
         raise DemoError(
             "navigation policy not found: "
             + ", ".join(missing)
-            + " (train one with `kvd train --variant kvd+state --target T --out runs/T` and "
-            "`kvd export-policy runs/T --out nav_T.pt`, then pass --policy-dir)"
+            + (
+                " (train one with `kvd train --variant kvd+state --target T --out runs/T` and "
+                "`kvd export-policy runs/T --out nav_T.pt`, then pass --policy-dir)"
+                if cfg.policy_dir is not None
+                else " (a shipped file is missing: reinstall kvd)"
+            )
         )
     t0 = time.perf_counter()
     policies = {}
@@ -343,6 +347,9 @@ def demo_table(
 
 def _demo(args: argparse.Namespace) -> int:
     targets = TARGETS if args.target == "all" else (args.target,)
+    if args.policies is not None and args.policy_dir is not None:
+        print("kvd demo: give --policies or --policy-dir, not both", file=sys.stderr)
+        return 2
     if args.max_steps is not None and not 1 <= args.max_steps <= 100_000:
         print(
             f"kvd demo: --max-steps must be in [1, 100000], got {args.max_steps}", file=sys.stderr
@@ -353,7 +360,7 @@ def _demo(args: argparse.Namespace) -> int:
         phantom=args.phantom,
         out=args.out,
         policy_dir=args.policy_dir,
-        policies=args.policies,
+        policies=args.policies or "state",
         max_steps=args.max_steps,
         seed=args.seed,
         tip=args.tip,

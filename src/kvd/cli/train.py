@@ -181,7 +181,10 @@ def resume_config(args: argparse.Namespace) -> TrainConfig:
     cfg_file = Path(args.out) / "config.json"
     if not cfg_file.exists():
         return full  # train() says there is nothing to resume
-    saved = TrainConfig.from_json(cfg_file.read_text())
+    try:
+        saved = TrainConfig.from_json(cfg_file.read_text())
+    except (ValueError, TypeError, KeyError) as exc:  # not JSON, or not a TrainConfig's
+        raise ValueError(f"--resume: cannot read the run's {cfg_file}: {exc!r}") from exc
     given = _given(args)
     if "normalize_features" in given and "project_features" not in given:
         given["project_features"] = None  # the projection follows --normalize-features
@@ -198,16 +201,23 @@ def resume_config(args: argparse.Namespace) -> TrainConfig:
 
 
 def _train(args: argparse.Namespace) -> int:
-    from kvd.agents.sac import ResumeError, train
+    from kvd.agents.encoders import ENCODERS, resolve_weights
+    from kvd.agents.sac import VARIANTS, ResumeError, latest_checkpoint, train
 
+    # The user's mistakes end in one line; anything raised once training runs keeps its
+    # traceback. So the files are checked here, before train() starts.
     try:
         config = resume_config(args) if args.resume else _config(args)
-    except ValueError as exc:  # an invalid option value, or options that do not fit the run
+        if args.resume and latest_checkpoint(args.out) is None:
+            raise ValueError(f"--resume: no checkpoint (model + replay buffer) in {args.out}")
+        if VARIANTS[config.variant].pretrained_cnn:
+            resolve_weights(ENCODERS[config.encoder], config.encoder_weights)
+    except (ValueError, FileNotFoundError) as exc:
         print(f"kvd train: {exc}", file=sys.stderr)
         return 2
     try:
         res = train(config, args.out, resume=args.resume)
-    except (ResumeError, FileNotFoundError) as exc:  # nothing to resume, a missing weights file
+    except ResumeError as exc:  # the options differ from the saved run's
         print(f"kvd train: {exc}", file=sys.stderr)
         return 2
     start = "" if res.resumed_from is None else f" (resumed from step {res.resumed_from})"
