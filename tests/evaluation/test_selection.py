@@ -103,3 +103,21 @@ def test_export_policy_takes_the_validated_checkpoint(run, tmp_path):
     assert payload["source"].endswith("sac_30_steps.zip")
     assert main(["export-policy", str(run), "--validated", "--best", "--out", str(out)]) == 2
     assert main(["export-policy", str(tmp_path), "--validated", "--out", str(out)]) == 2
+
+
+def test_the_table_does_not_round_a_difference_away():
+    from pathlib import Path
+
+    from kvd.evaluation.selection import CheckpointScore, format_pct
+
+    assert [format_pct(x) for x in (1.0, 0.995, 0.96, 0.975, 0.0)] == [
+        "100",
+        "99.5",
+        "96",
+        "97.5",
+        "0",
+    ]
+    a = CheckpointScore(100, Path("a.zip"), 1.0, -5.0, 0.995, -50.0, 15.0)
+    b = CheckpointScore(200, Path("b.zip"), 1.0, -5.0, 1.0, -52.0, 14.0)
+    table = selection_table(b, [a, b])
+    assert "| 100 | 100 | 99.5 |" in table and "| 200 (chosen) | 100 | 100 |" in table

@@ -147,7 +147,12 @@ def _eval(args: argparse.Namespace) -> int:
 
 
 def _select(args: argparse.Namespace) -> int:
-    from kvd.evaluation.selection import VALIDATION_FIRST_SEED, select_checkpoint, selection_table
+    from kvd.evaluation.selection import (
+        VALIDATION_FIRST_SEED,
+        format_pct,
+        select_checkpoint,
+        selection_table,
+    )
 
     first = VALIDATION_FIRST_SEED if args.first_seed is None else args.first_seed
     if first < 20:  # `kvd eval` tests on seeds 0..19 by default
@@ -170,7 +175,7 @@ def _select(args: argparse.Namespace) -> int:
         print(f"kvd select-checkpoint: {exc}", file=sys.stderr)
         return 2
     print(selection_table(chosen, scores), end="")
-    print(f"chosen: {chosen.path} (validation success {100 * chosen.val_sr:.0f}%)")
+    print(f"chosen: {chosen.path} (validation success {format_pct(chosen.val_sr)}%)")
     print(f"wrote {args.run_dir / 'validation' / 'selection.json'}")
     return 0
 

@@ -254,6 +254,8 @@ def _export(args: argparse.Namespace) -> int:
                 file=sys.stderr,
             )
             return 2
+        from kvd.evaluation.selection import format_pct
+
         sel = json.loads(record.read_text(encoding="utf-8"))
         steps = int(sel["chosen"]["steps"])
         source = args.policy / "checkpoints" / f"sac_{steps}_steps.zip"
@@ -272,7 +274,8 @@ def _export(args: argparse.Namespace) -> int:
             "rule": sel["rule"],
         }
         print(
-            f"validated checkpoint: {source} (validation success {100 * sel['chosen']['val_sr']:.0f}%)"
+            f"validated checkpoint: {source} "
+            f"(validation success {format_pct(sel['chosen']['val_sr'])}%)"
         )
     if args.best:
         from kvd.agents.sac import best_checkpoint

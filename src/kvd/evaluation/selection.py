@@ -173,6 +173,12 @@ def select_checkpoint(
     return chosen, scores
 
 
+def format_pct(fraction: float) -> str:
+    """A success rate in percent without rounding a real difference away: 0.995 -> "99.5"
+    (not "100", which would look like a tie with a checkpoint at 100%), 1.0 -> "100"."""
+    return f"{100 * fraction:.2f}".rstrip("0").rstrip(".")
+
+
 def selection_table(chosen: CheckpointScore, scores: list[CheckpointScore]) -> str:
     """The candidates as a markdown table, the chosen one marked."""
     lines = [
@@ -182,7 +188,7 @@ def selection_table(chosen: CheckpointScore, scores: list[CheckpointScore]) -> s
     for c in sorted(scores, key=lambda c: c.steps):
         mark = " (chosen)" if c is chosen else ""
         lines.append(
-            f"| {c.steps}{mark} | {100 * c.eval_sr:.0f} | {100 * c.val_sr:.0f} | "
+            f"| {c.steps}{mark} | {format_pct(c.eval_sr)} | {format_pct(c.val_sr)} | "
             f"{c.val_reward:.1f} | {c.val_length:.1f} |"
         )
     return "\n".join(lines) + "\n"
