@@ -476,7 +476,7 @@ def best_checkpoint(out_dir: str | Path) -> tuple[int, Path, float, float] | Non
 
 
 class ResumeError(ValueError):
-    """``train(resume=True)`` with a config that cannot continue the saved run."""
+    """``train(resume=True)`` cannot continue the run: no checkpoint, or another config."""
 
 
 @dataclass(frozen=True)
@@ -562,9 +562,9 @@ def train(
         platform_factory: Platform builder for tests; None: the sim.
 
     Raises:
-        FileNotFoundError: ``resume`` without a checkpoint in ``out_dir``.
-        ResumeError: ``resume`` with a config that differs from the saved one (other than
-            ``total_steps``), or with ``total_steps`` below the newest checkpoint.
+        ResumeError: ``resume`` without a checkpoint in ``out_dir``, with a config that
+            differs from the saved one (other than ``total_steps``), or with ``total_steps``
+            below the newest checkpoint.
     """
     import torch
     from stable_baselines3 import SAC
@@ -578,7 +578,7 @@ def train(
     ckpt = latest_checkpoint(out) if resume else None
     if resume:
         if ckpt is None:
-            raise FileNotFoundError(
+            raise ResumeError(
                 f"--resume: no checkpoint (model + replay buffer) in {out}/checkpoints"
             )
         saved = TrainConfig.from_json(cfg_file.read_text())

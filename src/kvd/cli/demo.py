@@ -148,9 +148,10 @@ def run_demo(cfg: DemoConfig) -> DemoResult:
             f"--width-px {cfg.width_px}: the shipped tip detector needs frames >= 800 px wide "
             f"(default {DEMO_WIDTH_PX})"
         )
-    if cfg.policy_dir is None and cfg.policies not in POLICY_SETS:
-        raise DemoError(f"policies {cfg.policies!r}: choose one of {sorted(POLICY_SETS)}")
-    paths = {t: shipped_policy_path(t, cfg.policy_dir, cfg.policies) for t in cfg.targets}
+    try:
+        paths = {t: shipped_policy_path(t, cfg.policy_dir, cfg.policies) for t in cfg.targets}
+    except ValueError as exc:  # an unknown policy set
+        raise DemoError(str(exc)) from exc
     missing = [str(p) for p in paths.values() if not p.is_file()]
     if missing:
         raise DemoError(

@@ -202,14 +202,12 @@ def resume_config(args: argparse.Namespace) -> TrainConfig:
 
 def _train(args: argparse.Namespace) -> int:
     from kvd.agents.encoders import ENCODERS, resolve_weights
-    from kvd.agents.sac import VARIANTS, ResumeError, latest_checkpoint, train
+    from kvd.agents.sac import VARIANTS, ResumeError, train
 
     # The user's mistakes end in one line; anything raised once training runs keeps its
-    # traceback. So the files are checked here, before train() starts.
+    # traceback. So the weights file is checked here, before train() starts.
     try:
         config = resume_config(args) if args.resume else _config(args)
-        if args.resume and latest_checkpoint(args.out) is None:
-            raise ValueError(f"--resume: no checkpoint (model + replay buffer) in {args.out}")
         if VARIANTS[config.variant].pretrained_cnn:
             resolve_weights(ENCODERS[config.encoder], config.encoder_weights)
     except (ValueError, FileNotFoundError) as exc:
@@ -217,7 +215,7 @@ def _train(args: argparse.Namespace) -> int:
         return 2
     try:
         res = train(config, args.out, resume=args.resume)
-    except ResumeError as exc:  # the options differ from the saved run's
+    except ResumeError as exc:  # nothing to resume, or options that differ from the run's
         print(f"kvd train: {exc}", file=sys.stderr)
         return 2
     start = "" if res.resumed_from is None else f" (resumed from step {res.resumed_from})"
