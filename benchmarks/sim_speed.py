@@ -1,4 +1,5 @@
-"""Speed of the simulated bench: random full-range actions with and without a camera frame each."""
+"""Speed of the simulated bench: random full-range actions with and without a camera frame each,
+and the Newton iterations per increment of the converged contact solver."""
 
 from __future__ import annotations
 
@@ -19,6 +20,15 @@ def _actions(rng: np.random.Generator, n: int, s_mm: float, r_deg: float) -> np.
 def _run(platform: SimPlatform, actions: np.ndarray, render: bool) -> dict[str, float]:
     action_s, render_s, pen = [], [], 0.0
     refused = 0
+    steps = []  # RodStepResult of every move (iterations per increment, convergence)
+    rod_step = platform.rod.step
+
+    def recording_step(translation_mm: float, rotation_deg: float):  # type: ignore[no-untyped-def]
+        res = rod_step(translation_mm, rotation_deg)
+        steps.append(res)
+        return res
+
+    platform.rod.step = recording_step  # type: ignore[method-assign]
     for k, (t_mm, r_deg) in enumerate(actions):
         if k % EPISODE_STEPS == 0:
             platform.reset(seed=k)
@@ -36,8 +46,14 @@ def _run(platform: SimPlatform, actions: np.ndarray, render: bool) -> dict[str, 
         render_s.append(t2 - t1)
         refused += int(report.refused)
         pen = max(pen, report.extra.get("max_penetration_mm", 0.0))
+    platform.rod.step = rod_step  # type: ignore[method-assign]
+    its = np.concatenate([np.asarray(r.increment_iterations) for r in steps if r.n_increments])
+    n_inc = sum(r.n_increments for r in steps)
     a = np.array(action_s)
     return {
+        "median_iterations": float(np.median(its)),
+        "p95_iterations": float(np.percentile(its, 95)),
+        "nonconverged_fraction": sum(r.nonconverged_increments for r in steps) / max(n_inc, 1),
         "actions_per_s": len(a) / a.sum(),
         "p95_action_ms": float(np.percentile(a, 95) * 1e3),
         "median_action_ms": float(np.median(a) * 1e3),
@@ -85,6 +101,9 @@ def main() -> None:
         f"max_penetration_mm: {max(rendered['max_penetration_mm'], physics['max_penetration_mm']):.4f}"
     )
     print(f"refused_moves: {rendered['refused']}")
+    print(f"median_iterations_per_increment: {rendered['median_iterations']:.0f}")
+    print(f"p95_iterations_per_increment: {rendered['p95_iterations']:.0f}")
+    print(f"nonconverged_fraction: {rendered['nonconverged_fraction']:.4f}")
 
 
 if __name__ == "__main__":

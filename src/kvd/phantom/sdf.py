@@ -15,6 +15,7 @@ from dataclasses import dataclass
 
 import numba
 import numpy as np
+from numpy.typing import ArrayLike
 
 OUTSIDE_MM = 10.0
 
@@ -68,6 +69,93 @@ def sdf_lookup(
     gy = ((c10 - c00) + ((c11 - c01) - (c10 - c00)) * tz) * inv_spacing
     gz = (c1 - c0) * inv_spacing
     return phi, gx, gy, gz
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _bspline2(u: float, n: int) -> tuple[int, float, float, float, float, float, float]:
+    """Quadratic B-spline stencil along one axis: first index, weights, derivatives (voxel units).
+
+    ``u`` is the coordinate in voxel units; the stencil covers voxels ``i0 - 1 .. i0 + 1``
+    around the nearest centre ``i0`` (second derivatives are 1, -2, 1).
+    """
+    i0 = int(np.floor(u + 0.5))
+    i0 = min(max(i0, 1), n - 2)
+    t = u - i0
+    a = 0.5 - t
+    b = 0.5 + t
+    return i0 - 1, 0.5 * a * a, 0.75 - t * t, 0.5 * b * b, -a, -2.0 * t, b
+
+
+@numba.njit(cache=True, fastmath=True, nogil=True)
+def sdf_lookup_smooth(
+    values: np.ndarray, origin: np.ndarray, inv_spacing: float, x: float, y: float, z: float
+) -> tuple[float, float, float, float, float, float, float, float, float, float]:
+    """Quadratic B-spline value, gradient and Hessian of a voxel-centred SDF at one point (mm).
+
+    Returns ``(phi, gx, gy, gz, hxx, hyy, hzz, hxy, hxz, hyz)``. Unlike the trilinear
+    :func:`sdf_lookup`, the gradient is continuous (the field is C1) and the Hessian carries
+    the wall curvature, which a Newton contact solve needs: without it the model is softer
+    than the wall tangentially and the iterates of a node pressed on a curved wall cycle.
+    The B-spline approximates rather than interpolates; on a signed distance its bias is
+    about ``spacing^2 / 8`` times the mean curvature sum (a few micrometres for vessels of a
+    few mm at 0.5 mm voxels), and it is exact for planes. Hand-written for the same reason
+    as :func:`sdf_lookup` (numba inner loop). Outside the grid it reads ``OUTSIDE_MM``.
+    """
+    nx, ny, nz = values.shape
+    fx = (x - origin[0]) * inv_spacing
+    fy = (y - origin[1]) * inv_spacing
+    fz = (z - origin[2]) * inv_spacing
+    if fx < 0.0 or fy < 0.0 or fz < 0.0 or fx > nx - 1.0 or fy > ny - 1.0 or fz > nz - 1.0:
+        cx = 0.5 * (nx - 1) - fx
+        cy = 0.5 * (ny - 1) - fy
+        cz = 0.5 * (nz - 1) - fz
+        n = np.sqrt(cx * cx + cy * cy + cz * cz) + 1e-12
+        return OUTSIDE_MM, -cx / n, -cy / n, -cz / n, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
+    i, wx0, wx1, wx2, dx0, dx1, dx2 = _bspline2(fx, nx)
+    j, wy0, wy1, wy2, dy0, dy1, dy2 = _bspline2(fy, ny)
+    k, wz0, wz1, wz2, dz0, dz1, dz2 = _bspline2(fz, nz)
+    wx = (wx0, wx1, wx2)
+    wy = (wy0, wy1, wy2)
+    wz = (wz0, wz1, wz2)
+    dx = (dx0, dx1, dx2)
+    dy = (dy0, dy1, dy2)
+    dz = (dz0, dz1, dz2)
+    ddw = (1.0, -2.0, 1.0)
+    phi = gx = gy = gz = hxx = hyy = hzz = hxy = hxz = hyz = 0.0
+    for a in range(3):
+        for b in range(3):
+            s0 = 0.0  # sums along z of value, first and second z-derivative weights
+            s1 = 0.0
+            s2 = 0.0
+            for c in range(3):
+                v = values[i + a, j + b, k + c]
+                s0 += wz[c] * v
+                s1 += dz[c] * v
+                s2 += ddw[c] * v
+            wxy = wx[a] * wy[b]
+            phi += wxy * s0
+            gx += dx[a] * wy[b] * s0
+            gy += wx[a] * dy[b] * s0
+            gz += wxy * s1
+            hxx += ddw[a] * wy[b] * s0
+            hyy += wx[a] * ddw[b] * s0
+            hzz += wxy * s2
+            hxy += dx[a] * dy[b] * s0
+            hxz += dx[a] * wy[b] * s1
+            hyz += wx[a] * dy[b] * s1
+    h2 = inv_spacing * inv_spacing
+    return (
+        phi,
+        gx * inv_spacing,
+        gy * inv_spacing,
+        gz * inv_spacing,
+        hxx * h2,
+        hyy * h2,
+        hzz * h2,
+        hxy * h2,
+        hxz * h2,
+        hyz * h2,
+    )
 
 
 @numba.njit(cache=True, nogil=True)
@@ -128,8 +216,8 @@ class SDFGrid:
     def from_function(
         cls,
         fn: Callable[[np.ndarray], np.ndarray],
-        lower_mm: np.ndarray,
-        upper_mm: np.ndarray,
+        lower_mm: ArrayLike,
+        upper_mm: ArrayLike,
         spacing_mm: float,
     ) -> SDFGrid:
         """Sample a vectorised signed-distance function ``fn(points (N, 3)) -> (N,)`` on a grid.

@@ -1,4 +1,4 @@
-"""Energy, gradient and banded Gauss-Newton system of the guidewire (numba; see ``kvd.sim.rod``).
+"""Energy, gradient and banded Newton system of the guidewire (numba; see ``kvd.sim.rod``).
 
 Node arrays are indexed by *material* index from the distal tip: node ``k`` sits ``k * L`` mm
 of wire behind the tip, so a node keeps its index (its rest curvature, its friction state)
@@ -17,7 +17,11 @@ import math
 import numba
 import numpy as np
 
-from kvd.phantom.sdf import sdf_lookup
+from kvd.phantom.sdf import sdf_lookup, sdf_lookup_smooth
+from kvd.sim import _numba_cache
+
+# Before any kernel here or in _rod_kernels is called: their caches inline code of other files.
+_numba_cache.check()
 
 # No 'nnan'/'ninf': the solver checks for non-finite steps and must keep those checks. No
 # 'reassoc' either: vectorised reductions then depend on array alignment, and results differed
@@ -29,28 +33,46 @@ _jit = numba.njit(cache=True, nogil=True, fastmath=_FM)
 P_SEG = 0  # segment length L (mm)
 P_RADIUS = 1  # wire radius (mm)
 P_KS = 2  # axial stiffness (N/mm)
-P_KC = 3  # contact stiffness (N/mm)
+P_KC = 3  # contact stiffness: the augmented-Lagrangian penalty (N/mm)
 P_MU = 4  # Coulomb friction coefficient
 P_EPSV = 5  # friction smoothing length (mm)
-P_LOOK = 6  # contact look-ahead distance (mm)
-P_TRUST = 7  # trust region: largest node move per Gauss-Newton step (mm)
-P_TOL = 8  # convergence: largest node move (mm)
-P_DAMP = 9  # Levenberg damping (N/mm)
-P_ITERS = 10  # Gauss-Newton iterations per increment
+P_OUTER = 6  # multiplier updates per increment at most
+P_TRUST = 7  # trust region: largest node move per Newton step (mm)
+P_TOL = 8  # convergence: largest node move of the last step (mm)
+P_DAMP = 9  # smallest Levenberg-Marquardt damping (N/mm)
+P_ITERS = 10  # Newton iterations per increment at most
 P_TINC = 11  # translation increment (mm)
 P_RINC = 12  # rotation increment (rad)
 P_MININC = 13  # smallest translation increment tried before stalling (mm)
 P_FPUSH = 14  # largest axial force at the sheath before the drive slips (N)
 P_PENSTALL = 15  # penetration that counts as a jam (mm)
-P_CLEAN = 16  # clean-up passes
-P_PENTOL = 17  # penetration the clean-up leaves alone (mm)
+P_TOLF = 16  # convergence: largest residual force on a node (N)
+P_PENTOL = 17  # convergence: largest wall penetration (mm)
 P_MINLEN = 18  # minimum inserted length (mm)
 P_MAXLEN = 19  # maximum inserted length (mm)
 P_STRSTALL = 20  # segment strain that counts as a jam (fraction)
-P_EXTRA = 21  # extra Gauss-Newton iterations allowed while a node is deep in the wall
-P_PENEXTRA = 22  # penetration (mm) that asks for extra iterations
-P_LSEARCH = 23  # line-search halvings per Gauss-Newton step
-N_PARAMS = 24
+P_SELF = 21  # self-contact on (1) / off (0)
+P_SELFSKIP = 22  # segments this close along the wire never self-collide
+P_GEOC = 23  # compressive geometric stiffness of the axial springs on (1) / off (0)
+P_LMTRIES = 24  # factorisations per Newton iteration at most (Levenberg-Marquardt retries)
+P_KSELF = 25  # self-contact stiffness (N/mm)
+P_TIPN = 26  # nodes of the rigidly predicted distal tip
+P_CURVI = 27  # curvilinear (length-keeping) Newton update on (1) / off (0)
+P_CURVIMIN = 28  # steps (mm) below which the plain update is used
+P_TINCFREE = 29  # translation increment while the wire is clear of the wall (mm)
+P_RINCFREE = 30  # rotation increment while the wire is clear of the wall (rad)
+N_PARAMS = 31
+
+#: Nodes whose trilinear wall distance is below this (mm, beyond the wire radius) are far from
+#: the wall: cheap lookup, no contact. Covers a held contact force of up to kc * 0.25 mm.
+_FAR_MARGIN_MM = 0.25
+#: Width (N) over which the contact force max(0, t) is smoothed (C2) around t = 0.
+_SMOOTH_N = 0.1
+#: Distance (mm) before a node would take wall load within which, pushed toward the wall, it
+#: is modelled in the Newton step as in contact (semi-smooth Newton on the contact condition).
+_ACTIVATION_MM = 0.0
+#: Broad phase of the self-contact: chunks of this many consecutive segments.
+_CHUNK = 4
 
 
 @_jit
@@ -170,14 +192,218 @@ def _kb_jacobian(e_in, e_out, jac, kb, gi, go, amat, bmat):
 
 
 @_jit
-def assemble(
-    pos, nf, x0, lam, cvec, mvec, rest_kb, kbw, prm, sdf_v, sdf_o, sdf_inv, hb, grad, phi, nrm
-):
-    """Gauss-Newton normal equations (lower band) and gradient of the increment's energy.
+def wall(pos, k, prm, sdf_v, sdf_o, sdf_inv, out):
+    """Wall distance of node ``k``: ``out`` = (phi, gradient (3), Hessian xx yy zz xy xz yz).
 
-    Energy: bending sum_k kbw_k / 2 |kb_k - c_k|^2, axial ks / 2 (|e| - L)^2, contact
-    kc / 2 max(0, phi + a)^2, lagged Coulomb friction (implicit tangent spring). Also stores the
-    node SDF values and unit normals in ``phi`` / ``nrm``.
+    Nodes clearly away from the wall (more than ``_FAR_MARGIN_MM`` off it) get the cheap
+    trilinear value and a zero Hessian; the others the C1 B-spline lookup, which the Newton
+    solve needs (continuous normal, wall curvature). Returns True for a near-wall node.
+    """
+    x, y, z = pos[k, 0], pos[k, 1], pos[k, 2]
+    ph, gx, gy, gz = sdf_lookup(sdf_v, sdf_o, sdf_inv, x, y, z)
+    if ph + prm[P_RADIUS] < -_FAR_MARGIN_MM:
+        out[0] = ph
+        out[1] = gx
+        out[2] = gy
+        out[3] = gz
+        for i in range(4, 10):
+            out[i] = 0.0
+        return False
+    r = sdf_lookup_smooth(sdf_v, sdf_o, sdf_inv, x, y, z)
+    for i in range(10):
+        out[i] = r[i]
+    return True
+
+
+@_jit
+def contact_law(gap, mult, kc):
+    """Augmented-Lagrangian wall contact of one node: (energy, normal force, stiffness).
+
+    ``gap`` is the wall penetration beyond the wire radius (mm, > 0 in the wall) and ``mult``
+    the multiplier estimate (N), the node's contact force at the end of the previous
+    increment. The force is ``max(0, mult + kc * gap)``: a node that keeps its load stays on
+    the wall with no penetration, so the force does not depend on ``kc``, and ``kc`` only sets
+    how fast a change of load is absorbed (Bertsekas, "Constrained optimization and Lagrange
+    multiplier methods", 1982, ch. 3; the multiplier is updated within the increment while
+    the penetration exceeds its tolerance).
+    """
+    t = mult + kc * gap
+    w = _SMOOTH_N
+    if t <= -w:
+        return 0.0, 0.0, 0.0
+    if t < w:
+        q = t + w
+        return q * q * q / (12.0 * w * kc), q * q / (4.0 * w), kc * q / (2.0 * w)
+    return (2.0 * w * w / 3.0 + 0.5 * (t * t - w * w)) / kc, t, kc
+
+
+@_jit
+def _psd_curvature(w, m, force):
+    """``m`` = ``force`` times the PSD part of the SDF Hessian ``w[4:10]`` in the wall's
+    tangent plane (3x3).
+
+    Concave walls (inside a tube) curve toward the node and stiffen its sliding; convex lips
+    would make the block indefinite, so negative curvatures are dropped (projected Newton).
+    The Hessian of a distance field has the normal as a null direction, so only its
+    tangential 2x2 part is kept, whose eigen-decomposition has a closed form.
+    """
+    gx, gy, gz = w[1], w[2], w[3]
+    gn = math.sqrt(gx * gx + gy * gy + gz * gz) + 1e-12
+    nx, ny, nz = gx / gn, gy / gn, gz / gn
+    # Tangent basis (a, b) of the plane normal to n.
+    if abs(nx) < 0.9:
+        ax, ay, az = 0.0, -nz, ny  # (1, 0, 0) x n
+    else:
+        ax, ay, az = nz, 0.0, -nx  # (0, 1, 0) x n
+    an = math.sqrt(ax * ax + ay * ay + az * az)
+    ax, ay, az = ax / an, ay / an, az / an
+    bx = ny * az - nz * ay
+    by = nz * ax - nx * az
+    bz = nx * ay - ny * ax
+    hxx, hyy, hzz, hxy, hxz, hyz = w[4], w[5], w[6], w[7], w[8], w[9]
+    hax = hxx * ax + hxy * ay + hxz * az
+    hay = hxy * ax + hyy * ay + hyz * az
+    haz = hxz * ax + hyz * ay + hzz * az
+    hbx = hxx * bx + hxy * by + hxz * bz
+    hby = hxy * bx + hyy * by + hyz * bz
+    hbz = hxz * bx + hyz * by + hzz * bz
+    p = ax * hax + ay * hay + az * haz
+    q = ax * hbx + ay * hby + az * hbz
+    r = bx * hbx + by * hby + bz * hbz
+    # Eigenvalues of [[p, q], [q, r]] and the unit eigenvector (c, s) of the first.
+    mean = 0.5 * (p + r)
+    rad = math.sqrt(0.25 * (p - r) ** 2 + q * q)
+    l1 = max(mean + rad, 0.0)
+    l2 = max(mean - rad, 0.0)
+    ang = 0.5 * math.atan2(2.0 * q, p - r)
+    c = math.cos(ang)
+    s = math.sin(ang)
+    v1 = (c * ax + s * bx, c * ay + s * by, c * az + s * bz)
+    v2 = (-s * ax + c * bx, -s * ay + c * by, -s * az + c * bz)
+    for i in range(3):
+        for j in range(3):
+            m[i, j] = force * (l1 * v1[i] * v1[j] + l2 * v2[i] * v2[j])
+
+
+@_jit
+def segment_distance(pos, i, j):
+    """Closest points of wire segments ``i`` (nodes i, i+1) and ``j``: (distance, s, t), with
+    s and t running from 0 to 1 along each (after Ericson, "Real-Time Collision Detection",
+    2005, 5.1.9; scalar code: it runs inside the Newton loop)."""
+    d10 = pos[i + 1, 0] - pos[i, 0]
+    d11 = pos[i + 1, 1] - pos[i, 1]
+    d12 = pos[i + 1, 2] - pos[i, 2]
+    d20 = pos[j + 1, 0] - pos[j, 0]
+    d21 = pos[j + 1, 1] - pos[j, 1]
+    d22 = pos[j + 1, 2] - pos[j, 2]
+    r0 = pos[i, 0] - pos[j, 0]
+    r1 = pos[i, 1] - pos[j, 1]
+    r2 = pos[i, 2] - pos[j, 2]
+    a = d10 * d10 + d11 * d11 + d12 * d12
+    e = d20 * d20 + d21 * d21 + d22 * d22
+    f = d20 * r0 + d21 * r1 + d22 * r2
+    c = d10 * r0 + d11 * r1 + d12 * r2
+    b = d10 * d20 + d11 * d21 + d12 * d22
+    den = a * e - b * b
+    s = min(max((b * f - c * e) / den, 0.0), 1.0) if den > 1e-12 else 0.0
+    t = (b * s + f) / e
+    if t < 0.0:
+        t = 0.0
+        s = min(max(-c / a, 0.0), 1.0)
+    elif t > 1.0:
+        t = 1.0
+        s = min(max((b - c) / a, 0.0), 1.0)
+    x0 = r0 + s * d10 - t * d20
+    x1 = r1 + s * d11 - t * d21
+    x2 = r2 + s * d12 - t * d22
+    return math.sqrt(x0 * x0 + x1 * x1 + x2 * x2), s, t
+
+
+@_jit
+def self_pairs(pos, nf, prm, margin, pairs):
+    """Broad phase of the self-contact: segment pairs that may touch within ``margin`` (mm).
+
+    Bounding spheres of chunks of consecutive segments, then the exact segment distance. Writes
+    ``(i, j)`` rows into ``pairs`` and returns their number (segments ``i`` = nodes i..i+1).
+    """
+    skip = int(prm[P_SELFSKIP])
+    reach = 2.0 * prm[P_RADIUS] + margin
+    nseg = nf  # free segments 0 .. nf-1 (segment nf-1 ends on the sheath)
+    nch = (nseg + _CHUNK - 1) // _CHUNK
+    cen = np.zeros((nch, 3))
+    rad = np.zeros(nch)
+    for c in range(nch):
+        lo = c * _CHUNK
+        hi = min(lo + _CHUNK, nseg)  # nodes lo .. hi
+        for a in range(3):
+            s = 0.0
+            for k in range(lo, hi + 1):
+                s += pos[k, a]
+            cen[c, a] = s / (hi + 1 - lo)
+        r = 0.0
+        for k in range(lo, hi + 1):
+            dx = pos[k, 0] - cen[c, 0]
+            dy = pos[k, 1] - cen[c, 1]
+            dz = pos[k, 2] - cen[c, 2]
+            r = max(r, math.sqrt(dx * dx + dy * dy + dz * dz))
+        rad[c] = r
+    count = 0
+    for ca in range(nch):
+        for cb in range(ca, nch):
+            if (cb - ca) * _CHUNK + _CHUNK - 1 <= skip:
+                continue  # every segment pair of these chunks is within the skip distance
+            dx = cen[ca, 0] - cen[cb, 0]
+            dy = cen[ca, 1] - cen[cb, 1]
+            dz = cen[ca, 2] - cen[cb, 2]
+            if math.sqrt(dx * dx + dy * dy + dz * dz) > rad[ca] + rad[cb] + reach:
+                continue
+            for i in range(ca * _CHUNK, min(ca * _CHUNK + _CHUNK, nseg)):
+                j0 = max(cb * _CHUNK, i + skip + 1)
+                for j in range(j0, min(cb * _CHUNK + _CHUNK, nseg)):
+                    d, _s, _t = segment_distance(pos, i, j)
+                    if d < reach and count < pairs.shape[0]:
+                        pairs[count, 0] = i
+                        pairs[count, 1] = j
+                        count += 1
+    return count
+
+
+@_jit
+def assemble(
+    pos,
+    nf,
+    anchor,
+    nlag,
+    lam,
+    mult,
+    cvec,
+    mvec,
+    rest_kb,
+    kbw,
+    prm,
+    sdf_v,
+    sdf_o,
+    sdf_inv,
+    hb,
+    grad,
+    phi,
+    nrm,
+    ext,
+    pairs,
+    npairs,
+    act,
+):
+    """Newton normal equations (lower band) and gradient of the increment's energy.
+
+    Energy: bending sum_k kbw_k / 2 |kb_k - c_k|^2 (Gauss-Newton Hessian), axial
+    ks / 2 (|e| - L)^2 (with geometric stiffness), wall contact on ``phi + a`` (with
+    the wall curvature; augmented-Lagrangian with the multipliers ``mult``, see
+    :func:`contact_law`), Coulomb friction on the held normal force ``lam`` about the stick
+    points ``anchor`` in the tangent plane of ``nlag`` (exact Hessian), self-contact between
+    the segment pairs listed in ``pairs`` (in-band blocks of the Gauss-Newton Hessian) and
+    the external node forces ``ext``. Stores node SDF values and unit normals in
+    ``phi`` / ``nrm``, flags the nodes in contact in the Newton model in ``act`` and returns
+    (the largest residual force on a free node (N), the energy as :func:`energy` gives it).
     """
     seg = prm[P_SEG]
     rad = prm[P_RADIUS]
@@ -185,7 +411,7 @@ def assemble(
     kc = prm[P_KC]
     mu = prm[P_MU]
     epsv = prm[P_EPSV]
-    look = prm[P_LOOK]
+    geoc = prm[P_GEOC] > 0.5
     n = 3 * nf
     hb[:n, :] = 0.0
     grad[:n] = 0.0
@@ -198,11 +424,17 @@ def assemble(
     go = np.empty(3)
     amat = np.empty((3, 3))
     bmat = np.empty((3, 3))
+    w10 = np.empty(10)
+    en = 0.0
     # Bending: vertices 1 .. nf (vertex nf joins the sheath edge and the first free edge).
     for k in range(1, nf + 1):
         w = kbw[k]
         if w <= 0.0:
             continue
+        if k == nf:
+            # The vertex at the sheath exit: the edge behind it is held rigid in the sheath,
+            # so only half a segment of wire bends there (Voronoi length L/2).
+            w *= 2.0
         for a in range(3):
             e_in[a] = pos[k, a] - pos[k + 1, a]
             e_out[a] = pos[k - 1, a] - pos[k, a]
@@ -210,8 +442,8 @@ def assemble(
         rk = rest_kb[k]
         if rk != 0.0:
             # c_k turns with its own edge (the director is transported, dm = -(m.dt) t), so
-            # dc/de_in = -|c| / |e_in| ([m]x - (m x t) t^T); without it Gauss-Newton reads a
-            # rigid turn of the curved tip as bending and converges only linearly.
+            # dc/de_in = -|c| / |e_in| ([m]x - (m x t) t^T); without it Newton reads a rigid
+            # turn of the curved tip as bending and converges only linearly.
             li = math.sqrt(e_in[0] ** 2 + e_in[1] ** 2 + e_in[2] ** 2)
             t0, t1, t2 = e_in[0] / li, e_in[1] / li, e_in[2] / li
             m0, m1, m2 = mvec[k, 0], mvec[k, 1], mvec[k, 2]
@@ -235,6 +467,7 @@ def assemble(
         r0 = kb[0] - cvec[k, 0]
         r1 = kb[1] - cvec[k, 1]
         r2 = kb[2] - cvec[k, 2]
+        en += 0.5 * w * (r0 * r0 + r1 * r1 + r2 * r2)
         for ia in range(3):
             na = k + 1 - ia
             if na >= nf:
@@ -263,11 +496,14 @@ def assemble(
         ln = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
         t = (d0 / ln, d1 / ln, d2 / ln)
         r = ln - seg
-        # Geometric stiffness only in tension (it is indefinite in compression).
-        geo = ks * r / ln if r > 0.0 else 0.0
+        # Geometric stiffness: stabilising in tension; in compression it is what lets a pushed
+        # shaft buckle (without it a blocked wire acts as a stiff column). It can make the
+        # system indefinite; the solve then adds a shift.
+        geo = ks * r / ln if (r > 0.0 or geoc) else 0.0
         for i in range(3):
             for j in range(3):
                 m[i, j] = ks * t[i] * t[j] + geo * ((1.0 if i == j else 0.0) - t[i] * t[j])
+        en += 0.5 * ks * r * r
         for j in range(3):
             grad[3 * k + j] += ks * r * t[j]
         _add_block(hb, k, k, m, 1.0)
@@ -276,49 +512,131 @@ def assemble(
                 grad[3 * (k + 1) + j] -= ks * r * t[j]
             _add_block(hb, k + 1, k + 1, m, 1.0)
             _add_block(hb, k + 1, k, m, -1.0)
-    # Contact and friction, node by node.
+    # Self-contact of the wire (segments i and j, nodes i, i+1 and j, j+1).
+    if npairs > 0:
+        kself = prm[P_KSELF]
+        reach = 2.0 * rad
+        for p in range(npairs):
+            i = pairs[p, 0]
+            j = pairs[p, 1]
+            d, s, tt = segment_distance(pos, i, j)
+            ov = reach - d
+            if ov <= 0.0 or d < 1e-9:
+                continue
+            en += 0.5 * kself * ov * ov
+            nd = np.empty(3)
+            for c in range(3):
+                nd[c] = (
+                    pos[i, c]
+                    + s * (pos[i + 1, c] - pos[i, c])
+                    - pos[j, c]
+                    - tt * (pos[j + 1, c] - pos[j, c])
+                ) / d
+            for i2 in range(3):
+                for j2 in range(3):
+                    m[i2, j2] = nd[i2] * nd[j2]
+            nodes = (i, i + 1, j, j + 1)
+            wts = (1.0 - s, s, -(1.0 - tt), -tt)
+            for a in range(4):
+                na = nodes[a]
+                if na >= nf:
+                    continue
+                for c in range(3):
+                    grad[3 * na + c] -= kself * ov * wts[a] * nd[c]
+                for b in range(4):
+                    nb = nodes[b]
+                    # In-band blocks only (the two segments' own nodes): the band solver
+                    # cannot hold the cross blocks, so the step is a little short there.
+                    if nb >= nf or nb > na or (a < 2) != (b < 2):
+                        continue
+                    _add_block(hb, na, nb, m, kself * wts[a] * wts[b])
+    big = 0.0
+    # Wall contact, friction and external forces, node by node.
     for k in range(nf):
-        ph, gx, gy, gz = sdf_lookup(sdf_v, sdf_o, sdf_inv, pos[k, 0], pos[k, 1], pos[k, 2])
+        near = wall(pos, k, prm, sdf_v, sdf_o, sdf_inv, w10)
+        ph = w10[0]
+        gx, gy, gz = w10[1], w10[2], w10[3]
         gn = math.sqrt(gx * gx + gy * gy + gz * gz) + 1e-12
-        nv = (gx / gn, gy / gn, gz / gn)
         phi[k] = ph
-        nrm[k, 0] = nv[0]
-        nrm[k, 1] = nv[1]
-        nrm[k, 2] = nv[2]
+        nrm[k, 0] = gx / gn
+        nrm[k, 1] = gy / gn
+        nrm[k, 2] = gz / gn
         gap = ph + rad
-        if gap > -look:
-            for i in range(3):
-                for j in range(3):
-                    m[i, j] = nv[i] * nv[j]
-            _add_block(hb, k, k, m, kc)
-            if gap > 0.0:
-                for j in range(3):
-                    grad[3 * k + j] += kc * gap * nv[j]
         lk = lam[k]
         if lk > 0.0 and mu > 0.0:
-            u0 = pos[k, 0] - x0[k, 0]
-            u1 = pos[k, 1] - x0[k, 1]
-            u2 = pos[k, 2] - x0[k, 2]
-            un = u0 * nv[0] + u1 * nv[1] + u2 * nv[2]
-            u0 -= un * nv[0]
-            u1 -= un * nv[1]
-            u2 -= un * nv[2]
+            nx, ny, nz = nlag[k, 0], nlag[k, 1], nlag[k, 2]
+            u0 = pos[k, 0] - anchor[k, 0]
+            u1 = pos[k, 1] - anchor[k, 1]
+            u2 = pos[k, 2] - anchor[k, 2]
+            un = u0 * nx + u1 * ny + u2 * nz
+            u0 -= un * nx
+            u1 -= un * ny
+            u2 -= un * nz
             ul = math.sqrt(u0 * u0 + u1 * u1 + u2 * u2)
             if ul < epsv:
-                wf = mu * lk * (2.0 / epsv - ul / (epsv * epsv))
+                f0 = -ul * ul * ul / (3.0 * epsv * epsv) + ul * ul / epsv + epsv / 3.0
+                f1 = 2.0 / epsv - ul / (epsv * epsv)  # f0'(u) / u
+                f2 = 2.0 / epsv - 2.0 * ul / (epsv * epsv)  # f0''(u)
             else:
-                wf = mu * lk / ul
-            grad[3 * k + 0] += wf * u0
-            grad[3 * k + 1] += wf * u1
-            grad[3 * k + 2] += wf * u2
+                f0 = ul
+                f1 = 1.0 / ul
+                f2 = 0.0
+            wf = mu * lk
+            en += wf * f0
+            grad[3 * k + 0] += wf * f1 * u0
+            grad[3 * k + 1] += wf * f1 * u1
+            grad[3 * k + 2] += wf * f1 * u2
+            nv = (nx, ny, nz)
+            if ul > 1e-12:
+                uh = (u0 / ul, u1 / ul, u2 / ul)
+            else:
+                uh = (0.0, 0.0, 0.0)
+                f2 = f1
             for i in range(3):
                 for j in range(3):
-                    m[i, j] = (1.0 if i == j else 0.0) - nv[i] * nv[j]
+                    proj = (1.0 if i == j else 0.0) - nv[i] * nv[j]
+                    m[i, j] = f1 * (proj - uh[i] * uh[j]) + f2 * uh[i] * uh[j]
             _add_block(hb, k, k, m, wf)
+        for j in range(3):
+            grad[3 * k + j] -= ext[k, j]
+            en -= ext[k, j] * pos[k, j]
+        # The wall last: grad now holds every other force on this node.
+        ec, fc, kcon = contact_law(gap, mult[k], kc) if near else (0.0, 0.0, 0.0)
+        en += ec
+        g3 = (gx, gy, gz)
+        fmodel = fc
+        if near and kcon == 0.0 and _ACTIVATION_MM > 0.0:
+            tc = mult[k] + kc * gap
+            push = -(grad[3 * k] * gx + grad[3 * k + 1] * gy + grad[3 * k + 2] * gz)
+            if tc > -kc * _ACTIVATION_MM and push > 0.0:
+                # Pushed toward the wall and about to touch it: model the contact as already
+                # taking load (a force tc <= 0 that the step brings to the load pushing it), so
+                # the step lands the node on the wall with the right force in one go.
+                fmodel = tc
+                kcon = kc
+        act[k] = 2.0 if fc > 0.0 else (1.0 if kcon > 0.0 else 0.0)
+        if kcon > 0.0:
+            for i in range(3):
+                for j in range(3):
+                    m[i, j] = g3[i] * g3[j]
+            _add_block(hb, k, k, m, kcon)
+            for j in range(3):
+                grad[3 * k + j] += fmodel * g3[j]
+            if fc > 0.0:
+                _psd_curvature(w10, m, fc)
+                _add_block(hb, k, k, m, 1.0)
+        # Residual with the true contact force (the model force differs only before contact).
+        r0 = grad[3 * k] - (fmodel - fc) * gx
+        r1 = grad[3 * k + 1] - (fmodel - fc) * gy
+        r2 = grad[3 * k + 2] - (fmodel - fc) * gz
+        big = max(big, r0 * r0 + r1 * r1 + r2 * r2)
+    return math.sqrt(big), en
 
 
 @_jit
-def energy(pos, nf, x0, lam, cvec, kbw, prm, sdf_v, sdf_o, sdf_inv):
+def energy(
+    pos, nf, anchor, nlag, lam, mult, cvec, kbw, prm, sdf_v, sdf_o, sdf_inv, ext, pairs, npairs
+):
     """The increment's potential (N mm) with the rest curvatures ``cvec`` held fixed."""
     seg = prm[P_SEG]
     rad = prm[P_RADIUS]
@@ -326,11 +644,14 @@ def energy(pos, nf, x0, lam, cvec, kbw, prm, sdf_v, sdf_o, sdf_inv):
     kc = prm[P_KC]
     mu = prm[P_MU]
     epsv = prm[P_EPSV]
+    w10 = np.empty(10)
     e = 0.0
     for k in range(1, nf + 1):
         w = kbw[k]
         if w <= 0.0:
             continue
+        if k == nf:
+            w *= 2.0  # the vertex at the sheath exit (see assemble)
         ax = pos[k, 0] - pos[k + 1, 0]
         ay = pos[k, 1] - pos[k + 1, 1]
         az = pos[k, 2] - pos[k + 1, 2]
@@ -350,17 +671,16 @@ def energy(pos, nf, x0, lam, cvec, kbw, prm, sdf_v, sdf_o, sdf_inv):
         dz = pos[k, 2] - pos[k + 1, 2]
         r = math.sqrt(dx * dx + dy * dy + dz * dz) - seg
         e += 0.5 * ks * r * r
-        ph, gx, gy, gz = sdf_lookup(sdf_v, sdf_o, sdf_inv, pos[k, 0], pos[k, 1], pos[k, 2])
-        gap = ph + rad
-        if gap > 0.0:
-            e += 0.5 * kc * gap * gap
+        near = wall(pos, k, prm, sdf_v, sdf_o, sdf_inv, w10)
+        gap = w10[0] + rad
+        if near:
+            e += contact_law(gap, mult[k], kc)[0]
         lk = lam[k]
         if lk > 0.0 and mu > 0.0:
-            gn = math.sqrt(gx * gx + gy * gy + gz * gz) + 1e-12
-            nx, ny, nz = gx / gn, gy / gn, gz / gn
-            u0 = pos[k, 0] - x0[k, 0]
-            u1 = pos[k, 1] - x0[k, 1]
-            u2 = pos[k, 2] - x0[k, 2]
+            nx, ny, nz = nlag[k, 0], nlag[k, 1], nlag[k, 2]
+            u0 = pos[k, 0] - anchor[k, 0]
+            u1 = pos[k, 1] - anchor[k, 1]
+            u2 = pos[k, 2] - anchor[k, 2]
             un = u0 * nx + u1 * ny + u2 * nz
             u0 -= un * nx
             u1 -= un * ny
@@ -371,23 +691,42 @@ def energy(pos, nf, x0, lam, cvec, kbw, prm, sdf_v, sdf_o, sdf_inv):
             else:
                 f0 = ul
             e += mu * lk * f0
+        e -= ext[k, 0] * pos[k, 0] + ext[k, 1] * pos[k, 1] + ext[k, 2] * pos[k, 2]
+    if npairs > 0:
+        kself = prm[P_KSELF]
+        reach = 2.0 * rad
+        for p in range(npairs):
+            i = pairs[p, 0]
+            j = pairs[p, 1]
+            d, _s, _t = segment_distance(pos, i, j)
+            if d < reach:
+                e += 0.5 * kself * (reach - d) ** 2
     return e
 
 
 @_jit
-def band_solve(hb, rhs, n, shift):
+def band_solve(hb, rhs, n, shift, modify):
     """Solve ``(H + shift I) x = rhs`` in place with a banded Cholesky (lower bandwidth 8).
 
-    Returns False when the matrix is not positive definite (the caller adds a shift).
+    With ``modify``, a pivot that is not positive (an indefinite matrix: a compressed shaft past
+    its buckling load) is replaced by its absolute value, so the step still goes downhill
+    along the unstable direction (a modified Cholesky, after Gill and Murray); the line search
+    and trust region bound it. Without it, returns False on such a pivot. Returns True when
+    the factorisation went through unmodified.
     """
     bw = hb.shape[1] - 1
+    clean = True
     for j in range(n):
-        s = hb[j, 0] + shift
+        d0 = hb[j, 0] + shift
+        s = d0
         for k in range(max(0, j - bw), j):
             v = hb[j, j - k]
             s -= v * v
-        if not s > 0.0:
-            return False
+        if not s > 1e-12 * abs(d0):
+            if not modify or not (abs(s) < 1e300):
+                return False
+            clean = False
+            s = max(abs(s), 1e-4 * abs(d0) + 1e-9)
         ljj = math.sqrt(s)
         hb[j, 0] = ljj
         inv = 1.0 / ljj
@@ -406,4 +745,4 @@ def band_solve(hb, rhs, n, shift):
         for k in range(i + 1, min(n, i + bw + 1)):
             s -= hb[k, k - i] * rhs[k]
         rhs[i] = s / hb[i, 0]
-    return True
+    return clean

@@ -1,10 +1,14 @@
-"""Increment loop of the quasi-static guidewire solver: predictor, solve, stalls, clean-up.
+"""Increment loop of the quasi-static guidewire solver: predictors, Newton solve, stalls, friction.
 
 Numba kernels (see ``kvd.sim.rod`` for the method). Node arrays are indexed by *material* index
 from the distal tip: node ``k`` sits ``k * L`` mm of wire behind the tip, so a node keeps its
 index (its rest curvature, its friction state) while the wire is fed in or pulled back. Nodes
 ``0 .. nf-1`` are free (outside the sheath); nodes ``nf, nf+1, ...`` lie on the sheath line and
 are fixed.
+
+The per-node state carried from one increment to the next is the converged wall normal force
+``lam`` (it weights the friction of the next increment and starts its contact multipliers),
+the friction stick point ``anchor`` and the wall normal ``nlag`` at that point.
 """
 
 from __future__ import annotations
@@ -13,35 +17,45 @@ import math
 
 import numpy as np
 
-from kvd.phantom.sdf import sdf_lookup
 from kvd.sim._rod_energy import (
-    P_CLEAN,
+    _FAR_MARGIN_MM,
+    P_CURVI,
+    P_CURVIMIN,
     P_DAMP,
-    P_EXTRA,
+    P_EPSV,
     P_FPUSH,
     P_ITERS,
     P_KC,
     P_KS,
-    P_LSEARCH,
+    P_LMTRIES,
     P_MAXLEN,
     P_MININC,
     P_MINLEN,
-    P_PENEXTRA,
+    P_OUTER,
     P_PENSTALL,
     P_PENTOL,
     P_RADIUS,
     P_RINC,
+    P_RINCFREE,
     P_SEG,
+    P_SELF,
     P_STRSTALL,
     P_TINC,
+    P_TINCFREE,
+    P_TIPN,
     P_TOL,
+    P_TOLF,
     P_TRUST,
     _jit,
     assemble,
     band_solve,
+    contact_law,
     energy,
     rest_curvature,
     rotate_about,
+    segment_distance,
+    self_pairs,
+    wall,
 )
 
 # Indices into the per-step output vector.
@@ -54,7 +68,21 @@ O_NINC = 5
 O_CLAMP = 6
 O_NONFINITE = 7
 O_ITERS = 8
-N_OUT = 9
+O_NONCONV = 9  # increments that ended before the tolerances were met
+O_RESID = 10  # largest residual force left at the end of an increment (N)
+O_SELFPEN = 11  # largest self-penetration of the wire (mm)
+N_OUT = 12
+
+#: Smallest Levenberg-Marquardt damping (N/mm) after a failed factorisation or step.
+_MU_MIN = 1e-4
+#: How far past the wall a node arriving from outside may land in one Newton step (mm): on it;
+#: the contact stiffness of ``contact_law`` near the wall then lets the next step see it.
+_LAND_MM = 0.0
+#: Smallest distance (mm) of every node to the wall, before and after a prediction, for the
+#: larger free-space increments.
+_FREE_CLEARANCE_MM = 1.0
+#: Extra distance (mm) within which segment pairs are tracked for self-contact.
+_SELF_MARGIN_MM = 1.0
 
 
 @_jit
@@ -73,33 +101,210 @@ def place_sheath_nodes(pos, inserted, seg, p0, d0, first):
 
 
 @_jit
-def _node_stats(pos, nf, prm, sdf_v, sdf_o, sdf_inv, phi, nrm):
-    """Refresh node SDF values/normals; return (max penetration (mm), max |strain|)."""
+def node_stats(pos, nf, prm, sdf_v, sdf_o, sdf_inv, phi, nrm):
+    """Refresh node SDF values/normals; return (max penetration (mm), max |strain|, smallest
+    distance of a node to the wall (mm))."""
     rad = prm[P_RADIUS]
     seg = prm[P_SEG]
-    pen = 0.0
+    pen = -1e30
     strain = 0.0
+    w10 = np.empty(10)
     for k in range(nf):
-        ph, gx, gy, gz = sdf_lookup(sdf_v, sdf_o, sdf_inv, pos[k, 0], pos[k, 1], pos[k, 2])
-        gn = math.sqrt(gx * gx + gy * gy + gz * gz) + 1e-12
-        phi[k] = ph
-        nrm[k, 0] = gx / gn
-        nrm[k, 1] = gy / gn
-        nrm[k, 2] = gz / gn
-        pen = max(pen, ph + rad)
+        wall(pos, k, prm, sdf_v, sdf_o, sdf_inv, w10)
+        gn = math.sqrt(w10[1] ** 2 + w10[2] ** 2 + w10[3] ** 2) + 1e-12
+        phi[k] = w10[0]
+        nrm[k, 0] = w10[1] / gn
+        nrm[k, 1] = w10[2] / gn
+        nrm[k, 2] = w10[3] / gn
+        pen = max(pen, w10[0] + rad)
         d0 = pos[k, 0] - pos[k + 1, 0]
         d1 = pos[k, 1] - pos[k + 1, 1]
         d2 = pos[k, 2] - pos[k + 1, 2]
         strain = max(strain, abs(math.sqrt(d0 * d0 + d1 * d1 + d2 * d2) / seg - 1.0))
-    return pen, strain
+    return max(pen, 0.0), strain, -pen
+
+
+@_jit
+def _self_penetration(pos, nf, prm, pairs):
+    """Largest overlap (mm) of two wire segments that may not touch (0 when self-contact is off)."""
+    if prm[P_SELF] < 0.5:
+        return 0.0
+    count = self_pairs(pos, nf, prm, 0.0, pairs)
+    worst = 0.0
+    reach = 2.0 * prm[P_RADIUS]
+    for p in range(count):
+        d, _s, _t = segment_distance(pos, pairs[p, 0], pairs[p, 1])
+        worst = max(worst, reach - d)
+    return worst
+
+
+@_jit
+def take_step(pos, out, step, scale, nf, curvi, prm, sdf_v, sdf_o, sdf_inv, phi, nrm, act):
+    """``out`` = ``pos`` moved by ``-scale * step``; with ``curvi``, along the wire's manifold.
+
+    A plain step moves each node by its Newton update. Two second-order effects that the
+    Newton model cannot see make plain steps of more than a few micrometres fail:
+
+    * The segments are nearly inextensible (ks ~ 1e4 N/mm): a sideways move of one end by
+      ``d`` stretches a segment by ``d^2 / 2L``, a spurious force of several N for ``d`` =
+      0.05 mm, which the next iteration mostly undoes. The curvilinear update keeps the step's
+      change of each segment's direction and its linearised change of length, and rebuilds
+      the nodes from the sheath.
+    * A node sliding on a curved wall leaves it at second order (a tube's wall by
+      ``s^2 / 2R``), so at the wall stiffness the step is rejected and sliding takes many
+      iterations. Each node in contact is turned about its proximal neighbour back to the wall
+      distance the step predicted for it, keeping the segment's length: the second-order
+      correction of SQP methods (Nocedal and Wright, "Numerical Optimization", 18.3).
+    """
+    if not curvi:
+        for k in range(nf):
+            for a in range(3):
+                out[k, a] = pos[k, a] - scale * step[3 * k + a]
+    else:
+        rad = prm[P_RADIUS]
+        w10 = np.empty(10)
+        for a in range(3):
+            out[nf, a] = pos[nf, a]
+        for k in range(nf - 1, -1, -1):
+            e0 = pos[k, 0] - pos[k + 1, 0]
+            e1 = pos[k, 1] - pos[k + 1, 1]
+            e2 = pos[k, 2] - pos[k + 1, 2]
+            ln = math.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
+            nx0 = step[3 * (k + 1)] if k + 1 < nf else 0.0
+            nx1 = step[3 * (k + 1) + 1] if k + 1 < nf else 0.0
+            nx2 = step[3 * (k + 1) + 2] if k + 1 < nf else 0.0
+            d0 = -scale * (step[3 * k] - nx0)
+            d1 = -scale * (step[3 * k + 1] - nx1)
+            d2 = -scale * (step[3 * k + 2] - nx2)
+            f0 = e0 + d0
+            f1 = e1 + d1
+            f2 = e2 + d2
+            lnew = ln + (e0 * d0 + e1 * d1 + e2 * d2) / ln
+            c = lnew / math.sqrt(f0 * f0 + f1 * f1 + f2 * f2)
+            out[k, 0] = out[k + 1, 0] + c * f0
+            out[k, 1] = out[k + 1, 1] + c * f1
+            out[k, 2] = out[k + 1, 2] + c * f2
+            if act[k] > 0.0:
+                # Predicted wall distance (first order in the node's plain step).
+                pred = phi[k] + rad
+                for a in range(3):
+                    pred -= scale * nrm[k, a] * step[3 * k + a]
+                wall(out, k, prm, sdf_v, sdf_o, sdf_inv, w10)
+                miss = w10[0] + rad - pred
+                # Move along the wall normal's part across the segment, then restore the length.
+                t0 = (out[k, 0] - out[k + 1, 0]) / lnew
+                t1 = (out[k, 1] - out[k + 1, 1]) / lnew
+                t2 = (out[k, 2] - out[k + 1, 2]) / lnew
+                gt = w10[1] * t0 + w10[2] * t1 + w10[3] * t2
+                v0 = w10[1] - gt * t0
+                v1 = w10[2] - gt * t1
+                v2 = w10[3] - gt * t2
+                vv = v0 * v0 + v1 * v1 + v2 * v2
+                if vv > 0.25:  # not meeting the wall head-on
+                    g0 = out[k, 0] - miss * v0 / vv - out[k + 1, 0]
+                    g1 = out[k, 1] - miss * v1 / vv - out[k + 1, 1]
+                    g2 = out[k, 2] - miss * v2 / vv - out[k + 1, 2]
+                    c = lnew / math.sqrt(g0 * g0 + g1 * g1 + g2 * g2)
+                    out[k, 0] = out[k + 1, 0] + c * g0
+                    out[k, 1] = out[k + 1, 1] + c * g1
+                    out[k, 2] = out[k + 1, 2] + c * g2
+    for k in range(nf, nf + 2):
+        for a in range(3):
+            out[k, a] = pos[k, a]
+
+
+@_jit
+def _wall_filter(pos, nf, prm, step, scale, phi, nrm, act):
+    """Largest fraction of the step after which no node has gone into the wall further than
+    ``_LAND_MM`` (from outside) or ``P_PENTOL`` deeper (from inside), to first order.
+
+    A node off the wall has no contact stiffness, so the Newton model of a soft part (the
+    distal tip swinging) can drive it far into the wall; from there the next step overshoots
+    back out, and the two cycle. Stopping such a node just inside the wall lets the next step
+    see its contact (the filter of continuous collision detection in IPC, Li et al. 2020).
+    """
+    rad = prm[P_RADIUS]
+    allow = prm[P_PENTOL]
+    frac = 1.0
+    for k in range(nf):
+        if act[k] > 0.0:
+            continue  # the Newton model already holds this node's contact
+        dg = -scale * (
+            nrm[k, 0] * step[3 * k] + nrm[k, 1] * step[3 * k + 1] + nrm[k, 2] * step[3 * k + 2]
+        )
+        if dg <= 0.0:
+            continue
+        g0 = phi[k] + rad
+        # A node arriving from outside stops on the wall (its contact is then in the next
+        # model); one already in it may go at most the tolerance deeper.
+        limit = _LAND_MM if g0 < 0.0 else g0 + allow
+        if g0 + dg > limit:
+            frac = min(frac, max((limit - g0) / dg, 0.0))
+    return frac
+
+
+@_jit
+def _self_filter(pos, nf, step, scale, prm, pairs, npairs):
+    """Largest fraction of the step after which no two tracked wire segments have passed into
+    each other (to first order, from their closest points): the self-contact counterpart of
+    :func:`_wall_filter`, so a fast-moving loop lands on the shaft instead of through it."""
+    reach = 2.0 * prm[P_RADIUS]
+    allow = prm[P_PENTOL]
+    frac = 1.0
+    for p in range(npairs):
+        i = pairs[p, 0]
+        j = pairs[p, 1]
+        d, s, t = segment_distance(pos, i, j)
+        if d < 1e-9:
+            continue
+        dd = 0.0  # first-order change of the distance along the step
+        for a in range(3):
+            n_a = (
+                pos[i, a]
+                + s * (pos[i + 1, a] - pos[i, a])
+                - pos[j, a]
+                - t * (pos[j + 1, a] - pos[j, a])
+            ) / d
+            si1 = step[3 * (i + 1) + a] if i + 1 < nf else 0.0
+            sj1 = step[3 * (j + 1) + a] if j + 1 < nf else 0.0
+            mi = (1.0 - s) * step[3 * i + a] + s * si1
+            mj = (1.0 - t) * step[3 * j + a] + t * sj1
+            dd -= scale * n_a * (mi - mj)
+        if dd >= 0.0:
+            continue
+        limit = reach if d > reach else d - allow
+        if d + dd < limit:
+            frac = min(frac, max((d - limit) / -dd, 0.0))
+    return frac
+
+
+@_jit
+def update_multipliers(pos, nf, prm, sdf_v, sdf_o, sdf_inv, mult):
+    """Augmented-Lagrangian update ``mult <- max(0, mult + kc * gap)``; returns the largest
+    penetration (mm) it absorbed."""
+    kc = prm[P_KC]
+    rad = prm[P_RADIUS]
+    w10 = np.empty(10)
+    worst = 0.0
+    for k in range(nf):
+        if wall(pos, k, prm, sdf_v, sdf_o, sdf_inv, w10):
+            gap = w10[0] + rad
+            mult[k] = contact_law(gap, mult[k], kc)[1]
+            if mult[k] > 0.0:
+                worst = max(worst, gap)
+        else:
+            mult[k] = 0.0
+    return worst
 
 
 @_jit
 def solve_increment(
     pos,
     nf,
-    x0,
+    anchor,
+    nlag,
     lam,
+    mult,
     cvec,
     mvec,
     kbw,
@@ -114,146 +319,224 @@ def solve_increment(
     grad,
     phi,
     nrm,
+    ext,
+    pairs,
+    trial,
+    hb0,
+    g0,
+    act,
     max_iter,
 ):
-    """Damped Gauss-Newton with a trust region; returns (iterations, non-finite flag)."""
+    """Newton with Levenberg-Marquardt damping, a trust region and a wall filter.
+
+    Each iteration factorises the Newton matrix plus a damping ``mu``; a matrix that is not
+    positive definite (a compressed shaft past its buckling load) or a step that raises the
+    increment's energy raises ``mu`` tenfold and tries again, a good step lowers it
+    tenfold (Nocedal and Wright, "Numerical Optimization", 10.3). Converged when the
+    residual force on every free node is below ``P_TOLF``, the last step moved no node more
+    than ``P_TOL`` and no node is in the wall deeper than ``P_PENTOL``; a converged state that
+    is still too deep updates the contact multipliers and goes on. Returns (iterations,
+    converged, non-finite, final residual (N), segment pairs tracked for self-contact).
+    """
     n = 3 * nf
     trust = prm[P_TRUST]
     tol = prm[P_TOL]
+    tolf = prm[P_TOLF]
+    pentol = prm[P_PENTOL]
     damp = prm[P_DAMP]
+    rad = prm[P_RADIUS]
+    tries = int(prm[P_LMTRIES])
+    outer_left = int(prm[P_OUTER])
+    self_on = prm[P_SELF] > 0.5
+    npairs = 0
+    mu = damp
     its = 0
-    trial = np.empty((nf + 2, 3))
-    while True:
+    resid = 0.0
+    while its < max_iter:
         its += 1
+        if self_on:
+            # Segment pairs that could meet within this step (nodes move at most the trust
+            # region each).
+            npairs = self_pairs(pos, nf, prm, _SELF_MARGIN_MM + 2.0 * trust, pairs)
         rest_curvature(pos, nf, d0, u0, rest_kb, cvec, mvec)
-        assemble(
-            pos,
-            nf,
-            x0,
-            lam,
-            cvec,
-            mvec,
-            rest_kb,
-            kbw,
-            prm,
-            sdf_v,
-            sdf_o,
-            sdf_inv,
-            hb,
-            grad,
-            phi,
-            nrm,
-        )
-        if not band_solve(hb, grad, n, damp):
-            # Not positive definite through round-off: re-assemble with a larger shift.
-            assemble(
-                pos,
-                nf,
-                x0,
-                lam,
-                cvec,
-                mvec,
-                rest_kb,
-                kbw,
-                prm,
-                sdf_v,
-                sdf_o,
-                sdf_inv,
-                hb,
-                grad,
-                phi,
-                nrm,
-            )
-            if not band_solve(hb, grad, n, 1e3 * damp + 1.0):
-                return its, True
-        big = 0.0
+        resid, e0 = assemble(
+            pos, nf, anchor, nlag, lam, mult, cvec, mvec, rest_kb, kbw, prm, sdf_v, sdf_o,
+            sdf_inv, hb, grad, phi, nrm, ext, pairs, npairs, act,
+        )  # fmt: skip
+        if not resid < 1e30:
+            return its, False, True, resid, npairs
+        pen = 0.0
         for k in range(nf):
-            mv = grad[3 * k] ** 2 + grad[3 * k + 1] ** 2 + grad[3 * k + 2] ** 2
-            if not mv < 1e30:
-                return its, True
-            big = max(big, mv)
-        big = math.sqrt(big)
-        scale = 1.0 if big <= trust else trust / big
-        n_ls = int(prm[P_LSEARCH])
-        if n_ls > 0:
-            # Optional backtracking on the increment's potential (off by default: on random
-            # actions it gave the same cost and more stalls than the plain trust region).
-            e0 = energy(pos, nf, x0, lam, cvec, kbw, prm, sdf_v, sdf_o, sdf_inv)
-            trial[: nf + 2] = pos[: nf + 2]
-            for _ls in range(n_ls + 1):
-                for i in range(n):
-                    trial[i // 3, i % 3] = pos[i // 3, i % 3] - scale * grad[i]
-                if energy(trial, nf, x0, lam, cvec, kbw, prm, sdf_v, sdf_o, sdf_inv) <= e0:
-                    break
-                if _ls < n_ls:
-                    scale *= 0.5
-            for i in range(n):
-                pos[i // 3, i % 3] = trial[i // 3, i % 3]
-        else:
-            for i in range(n):
-                pos[i // 3, i % 3] -= scale * grad[i]
-        if big * scale < tol:
+            pen = max(pen, phi[k] + rad)
+        hb0[:n] = hb[:n]
+        g0[:n] = grad[:n]
+        step = 0.0
+        accepted = False
+        for attempt in range(tries):
+            if attempt > 0:
+                hb[:n] = hb0[:n]
+                grad[:n] = g0[:n]
+            if not band_solve(hb, grad, n, mu, False):
+                mu = max(10.0 * mu, _MU_MIN)
+                continue
+            big = 0.0
+            for k in range(nf):
+                big = max(big, grad[3 * k] ** 2 + grad[3 * k + 1] ** 2 + grad[3 * k + 2] ** 2)
+            big = math.sqrt(big)
+            if not big < 1e30:
+                mu = max(10.0 * mu, _MU_MIN)
+                continue
+            scale = 1.0 if big <= trust else trust / big
+            scale *= _wall_filter(pos, nf, prm, grad, scale, phi, nrm, act)
+            if npairs > 0:
+                scale *= _self_filter(pos, nf, grad, scale, prm, pairs, npairs)
+            step = big * scale
+            curvi = prm[P_CURVI] > 0.5 and step > prm[P_CURVIMIN]
+            take_step(pos, trial, grad, scale, nf, curvi, prm, sdf_v, sdf_o, sdf_inv, phi, nrm, act)
+            if step < tol:
+                accepted = True  # a converged iterate: nothing to check
+                break
+            # The energy holds the rest curvatures fixed, so it differs slightly from the
+            # lagged-frame model near convergence: a relative slack of 1e-10 keeps that from
+            # rejecting good steps.
+            e1 = energy(
+                trial, nf, anchor, nlag, lam, mult, cvec, kbw, prm, sdf_v, sdf_o, sdf_inv, ext,
+                pairs, npairs,
+            )  # fmt: skip
+            if not e1 <= e0 + 1e-10 * abs(e0) + 1e-15:
+                mu = max(10.0 * mu, _MU_MIN)
+                continue
+            accepted = True
             break
-        if its >= max_iter:
-            # Out of iterations: carry on (up to the extra budget) only while a node is deep in
-            # the wall, since its penalty force would become next increment's friction load.
-            if its >= max_iter + int(prm[P_EXTRA]):
-                break
-            pen, _st = _node_stats(pos, nf, prm, sdf_v, sdf_o, sdf_inv, phi, nrm)
-            if pen <= prm[P_PENEXTRA]:
-                break
-    return its, False
+        if not accepted:
+            return its, False, False, resid, npairs
+        pos[:nf] = trial[:nf]
+        mu = max(mu / 10.0, damp)
+        if resid < tolf and step < tol:
+            if pen <= pentol:
+                return its, True, False, resid, npairs
+            if outer_left > 0:
+                outer_left -= 1
+                update_multipliers(pos, nf, prm, sdf_v, sdf_o, sdf_inv, mult)
+    return its, False, False, resid, npairs
 
 
 @_jit
-def update_normal_force(nf, prm, phi, lam):
-    """Normal contact force per node (N) from the converged iterate, held over the next increment."""
+def finish_increment(nf, prm, pos, phi, nrm, lam, mult, anchor, nlag):
+    """After an increment: the converged normal forces, then stick or slide of the friction
+    anchors (``phi`` / ``nrm`` must hold the wall at the final positions: ``node_stats``).
+
+    A node in contact keeps its stick point while its tangential offset stays within the
+    smoothing length (static friction); beyond it the stick point is dragged along at that
+    distance (sliding). A node off the wall forgets it.
+    """
     kc = prm[P_KC]
     rad = prm[P_RADIUS]
+    epsv = prm[P_EPSV]
     for k in range(nf):
-        lam[k] = kc * max(0.0, phi[k] + rad)
+        gap = phi[k] + rad
+        f = contact_law(gap, mult[k], kc)[1] if gap > -_FAR_MARGIN_MM else 0.0
+        if f > 0.0 and lam[k] > 0.0:
+            nx, ny, nz = nlag[k, 0], nlag[k, 1], nlag[k, 2]
+            u0 = pos[k, 0] - anchor[k, 0]
+            u1 = pos[k, 1] - anchor[k, 1]
+            u2 = pos[k, 2] - anchor[k, 2]
+            un = u0 * nx + u1 * ny + u2 * nz
+            u0 -= un * nx
+            u1 -= un * ny
+            u2 -= un * nz
+            ul = math.sqrt(u0 * u0 + u1 * u1 + u2 * u2)
+            c = epsv / ul if ul > epsv else 1.0
+            anchor[k, 0] = pos[k, 0] - c * u0
+            anchor[k, 1] = pos[k, 1] - c * u1
+            anchor[k, 2] = pos[k, 2] - c * u2
+        else:
+            anchor[k, 0] = pos[k, 0]
+            anchor[k, 1] = pos[k, 1]
+            anchor[k, 2] = pos[k, 2]
+        if f > 0.0:
+            nlag[k, 0] = nrm[k, 0]
+            nlag[k, 1] = nrm[k, 1]
+            nlag[k, 2] = nrm[k, 2]
+        lam[k] = f
+        mult[k] = f
     lam[nf:] = 0.0
+    mult[nf:] = 0.0
+
+
+@_jit
+def restore_lengths(pos, nf, seg):
+    """Give every free segment its rest length, keeping its direction (from the sheath out)."""
+    ox, oy, oz = pos[nf, 0], pos[nf, 1], pos[nf, 2]
+    for k in range(nf - 1, -1, -1):
+        dx = pos[k, 0] - ox
+        dy = pos[k, 1] - oy
+        dz = pos[k, 2] - oz
+        ln = math.sqrt(dx * dx + dy * dy + dz * dz)
+        ox, oy, oz = pos[k, 0], pos[k, 1], pos[k, 2]
+        f = seg / ln
+        pos[k, 0] = pos[k + 1, 0] + dx * f
+        pos[k, 1] = pos[k + 1, 1] + dy * f
+        pos[k, 2] = pos[k + 1, 2] + dz * f
+
+
+@_jit
+def project_out(pos, nf, prm, sdf_v, sdf_o, sdf_inv):
+    """Move nodes that are in the wall back to its surface (two projections along the normal)."""
+    rad = prm[P_RADIUS]
+    w10 = np.empty(10)
+    for k in range(nf):
+        for _r in range(2):
+            wall(pos, k, prm, sdf_v, sdf_o, sdf_inv, w10)
+            gap = w10[0] + rad
+            if gap <= 0.0:
+                break
+            g2 = w10[1] ** 2 + w10[2] ** 2 + w10[3] ** 2 + 1e-12
+            pos[k, 0] -= gap * w10[1] / g2
+            pos[k, 1] -= gap * w10[2] / g2
+            pos[k, 2] -= gap * w10[3] / g2
 
 
 @_jit
 def cleanup(pos, nf, prm, sdf_v, sdf_o, sdf_inv):
-    """Restore segment lengths (keeping edge directions) and push penetrating nodes back inside."""
-    seg = prm[P_SEG]
-    rad = prm[P_RADIUS]
-    pentol = prm[P_PENTOL]
-    for _ in range(int(prm[P_CLEAN])):
-        # Lengths, from the sheath toward the tip: node k follows its proximal neighbour.
-        ox, oy, oz = pos[nf, 0], pos[nf, 1], pos[nf, 2]
-        for k in range(nf - 1, -1, -1):
-            dx = pos[k, 0] - ox
-            dy = pos[k, 1] - oy
-            dz = pos[k, 2] - oz
-            ln = math.sqrt(dx * dx + dy * dy + dz * dz)
-            ox, oy, oz = pos[k, 0], pos[k, 1], pos[k, 2]
-            f = seg / ln
-            pos[k, 0] = pos[k + 1, 0] + dx * f
-            pos[k, 1] = pos[k + 1, 1] + dy * f
-            pos[k, 2] = pos[k + 1, 2] + dz * f
-        # Wall: a projection step along the SDF gradient, twice for the trilinear error.
-        for k in range(nf):
-            for _r in range(2):
-                ph, gx, gy, gz = sdf_lookup(sdf_v, sdf_o, sdf_inv, pos[k, 0], pos[k, 1], pos[k, 2])
-                gap = ph + rad
-                if gap <= pentol:
-                    break
-                g2 = gx * gx + gy * gy + gz * gz + 1e-12
-                pos[k, 0] -= gap * gx / g2
-                pos[k, 1] -= gap * gy / g2
-                pos[k, 2] -= gap * gz / g2
+    """Safety net after an unconverged increment: restore segment lengths and push penetrating
+    nodes back inside (a converged increment is left as it is: it is in equilibrium)."""
+    for _ in range(2):
+        restore_lengths(pos, nf, prm[P_SEG])
+        project_out(pos, nf, prm, sdf_v, sdf_o, sdf_inv)
 
 
 @_jit
-def predict(pos, old, nf_new, du, seg, inserted_new, p0, d0):
-    """Follow-the-leader predictor: every node slides ``du`` along the previous wire shape."""
+def _rotation_matrix(a, b, out):
+    """Rotation taking unit ``a`` to unit ``b`` (the shortest one)."""
+    v0 = a[1] * b[2] - a[2] * b[1]
+    v1 = a[2] * b[0] - a[0] * b[2]
+    v2 = a[0] * b[1] - a[1] * b[0]
+    c = a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+    f = 1.0 / (1.0 + c) if c > -0.999999 else 0.0
+    vx = ((0.0, -v2, v1), (v2, 0.0, -v0), (-v1, v0, 0.0))
+    for i in range(3):
+        for j in range(3):
+            s = 0.0
+            for q in range(3):
+                s += vx[i][q] * vx[q][j]
+            out[i, j] = (1.0 if i == j else 0.0) + vx[i][j] + f * s
+
+
+@_jit
+def predict(pos, old, nf_new, du, seg, inserted_new, p0, d0, ntip, careful):
+    """Follow-the-leader predictor for a feed of ``du``: every node slides along the previous
+    wire shape, except the curved distal tip, which is carried rigidly by its first shaft node
+    (so its shape is kept, which is exact in free space). ``careful``: every node slides along
+    the old shape and the tip is not pushed out beyond its old end (used where the full
+    predictor would pass the wire through itself)."""
     tx = old[0, 0] - old[1, 0]
     ty = old[0, 1] - old[1, 1]
     tz = old[0, 2] - old[1, 2]
     inv = 1.0 / math.sqrt(tx * tx + ty * ty + tz * tz)
+    if careful:
+        inv = 0.0
+        ntip = 0
     for k in range(nf_new):
         s = k * seg - du  # material coordinate on the old shape, from the old tip
         if s < 0.0:
@@ -265,15 +548,138 @@ def predict(pos, old, nf_new, du, seg, inserted_new, p0, d0):
             f = s / seg - j
             for a in range(3):
                 pos[k, a] = (1.0 - f) * old[j, a] + f * old[j + 1, a]
+    nt = ntip
+    if 0 < nt < nf_new:
+        s = nt * seg - du
+        j = max(int(s / seg), 0)
+        t_new = old[j] - old[j + 1]
+        t_new /= math.sqrt(t_new @ t_new)
+        t_old = old[nt] - old[nt + 1]
+        t_old /= math.sqrt(t_old @ t_old)
+        rot = np.empty((3, 3))
+        _rotation_matrix(t_old, t_new, rot)
+        for k in range(nt):
+            for a in range(3):
+                v = 0.0
+                for b in range(3):
+                    v += rot[a, b] * (old[k, b] - old[nt, b])
+                pos[k, a] = pos[nt, a] + v
     place_sheath_nodes(pos, inserted_new, seg, p0, d0, nf_new)
+
+
+@_jit
+def predict_rotation(pos, nf, angle, ntip, p0, d0):
+    """Turn the curved tip about the shaft tangent behind it by the base rotation ``angle``
+    (full torque transmission; the whole free wire about the sheath axis when it is all tip)."""
+    if ntip < nf:
+        c = pos[ntip].copy()
+        t = pos[ntip] - pos[ntip + 1]
+        t /= math.sqrt(t @ t)
+        nt = ntip
+    else:
+        c = p0.copy()
+        t = d0.copy()
+        nt = nf
+    axis = -t  # + rotation = counter-clockwise seen from the proximal end
+    for k in range(nt):
+        v = rotate_about(pos[k] - c, axis, angle)
+        for a in range(3):
+            pos[k, a] = c[a] + v[a]
+
+
+@_jit
+def _backup(pos, lam, anchor, nlag, dst, ncopy):
+    for k in range(ncopy):
+        for a in range(3):
+            dst[k, a] = pos[k, a]
+            dst[k, 3 + a] = anchor[k, a]
+            dst[k, 6 + a] = nlag[k, a]
+        dst[k, 9] = lam[k]
+
+
+@_jit
+def _restore(pos, lam, anchor, nlag, src, ncopy):
+    for k in range(ncopy):
+        for a in range(3):
+            pos[k, a] = src[k, a]
+            anchor[k, a] = src[k, 3 + a]
+            nlag[k, a] = src[k, 6 + a]
+        lam[k] = src[k, 9]
+
+
+@_jit
+def _record(inc_its, out, its, conv, resid):
+    i = int(out[O_NINC])
+    if i < inc_its.shape[0]:
+        inc_its[i] = its
+    out[O_NINC] += 1.0
+    out[O_ITERS] += its
+    if not conv:
+        out[O_NONCONV] += 1.0
+    out[O_RESID] = max(out[O_RESID], resid)
+
+
+@_jit
+def _increment(
+    pos, nf, lam, mult, anchor, nlag, cvec, mvec, kbw, rest_kb, d0, u0, prm, sdf_v, sdf_o,
+    sdf_inv, hb, grad, phi, nrm, ext, pairs, trial, hb0, g0, act, max_iter, out, inc_its,
+):  # fmt: skip
+    """Solve one increment from the predicted ``pos``; returns (converged, non-finite, number of
+    segment pairs tracked for self-contact at the end)."""
+    mult[:nf] = lam[:nf]
+    its, conv, bad, resid, npairs = solve_increment(
+        pos, nf, anchor, nlag, lam, mult, cvec, mvec, kbw, rest_kb, d0, u0, prm, sdf_v, sdf_o,
+        sdf_inv, hb, grad, phi, nrm, ext, pairs, trial, hb0, g0, act, max_iter,
+    )  # fmt: skip
+    _record(inc_its, out, its, conv, resid)
+    return conv, bad, npairs
+
+
+@_jit
+def _accept(
+    pos,
+    nf,
+    lam,
+    mult,
+    anchor,
+    nlag,
+    prm,
+    sdf_v,
+    sdf_o,
+    sdf_inv,
+    phi,
+    nrm,
+    pairs,
+    conv,
+    npairs,
+    stats,
+    out,
+):
+    """Keep a solved increment: clean-up if unconverged, contact/friction state, statistics.
+
+    ``stats`` holds (penetration, strain, clearance) of ``node_stats`` at the solved positions,
+    refreshed here when the clean-up moves nodes. Returns the clearance (mm).
+    """
+    pen, st, clear = stats
+    if not conv:
+        cleanup(pos, nf, prm, sdf_v, sdf_o, sdf_inv)
+        pen, st, clear = node_stats(pos, nf, prm, sdf_v, sdf_o, sdf_inv, phi, nrm)
+    finish_increment(nf, prm, pos, phi, nrm, lam, mult, anchor, nlag)
+    out[O_PEN] = max(out[O_PEN], pen)
+    out[O_STRETCH] = max(out[O_STRETCH], st)
+    if npairs > 0:  # no segment pair within the self-contact margin: no overlap to measure
+        out[O_SELFPEN] = max(out[O_SELFPEN], _self_penetration(pos, nf, prm, pairs))
+    return clear
 
 
 @_jit
 def step_kernel(
     pos,
     lam,
-    x0,
-    bk_lam,
+    mult,
+    anchor,
+    nlag,
+    backup,
     cvec,
     mvec,
     kbw,
@@ -290,63 +696,73 @@ def step_kernel(
     grad,
     phi,
     nrm,
+    ext,
+    pairs,
+    trial,
+    hb0,
+    g0,
+    act,
     translation,
     rotation,
     out,
+    inc_its,
 ):
     """One action: rotation increments first, then translation increments with stall handling.
 
     ``scal`` holds (inserted length (mm), base rotation (rad)) and is updated in place; ``out``
-    receives the figures listed by the ``O_*`` indices.
+    receives the figures listed by the ``O_*`` indices and ``inc_its`` the iterations of each
+    increment (as many as fit). While every node is clear of the wall before and after the
+    prediction, increments of up to ``P_TINCFREE`` / ``P_RINCFREE`` are taken: there the
+    predictors are exact and one Newton iteration confirms them.
     """
     seg = prm[P_SEG]
     iters = int(prm[P_ITERS])
+    ntip = int(prm[P_TIPN])
     out[:] = 0.0
     axis = -d0  # + rotation = counter-clockwise seen from the proximal end
-    pen_max = 0.0
-    str_max = 0.0
-    n_inc = 0
-    total_its = 0
+    nf = n_free(scal[0], seg)
+    clear = node_stats(pos, nf, prm, sdf_v, sdf_o, sdf_inv, phi, nrm)[2]
+    # Whether two wire segments were within the self-contact margin at the last solve (unknown
+    # at the start: check); when not, a prediction cannot make them cross.
+    near_self = True
     # Rotation.
-    n_rot = int(math.ceil(abs(rotation) / prm[P_RINC] - 1e-9))
-    for _ in range(n_rot):
-        scal[1] += rotation / n_rot
-        u0 = rotate_about(uref, axis, scal[1])
+    left = rotation
+    while abs(left) > 1e-12:
         nf = n_free(scal[0], seg)
-        x0[: nf + 2] = pos[: nf + 2]
-        its, bad = solve_increment(
-            pos,
-            nf,
-            x0,
-            lam,
-            cvec,
-            mvec,
-            kbw,
-            rest_kb,
-            d0,
-            u0,
-            prm,
-            sdf_v,
-            sdf_o,
-            sdf_inv,
-            hb,
-            grad,
-            phi,
-            nrm,
-            iters,
-        )
-        total_its += its
-        n_inc += 1
+        _backup(pos, lam, anchor, nlag, backup, nf + 2)
+        big = clear > _FREE_CLEARANCE_MM and prm[P_RINCFREE] > prm[P_RINC]
+        while True:
+            inc = prm[P_RINCFREE] if big else prm[P_RINC]
+            dr = math.copysign(min(abs(left), inc), left)
+            predict_rotation(pos, nf, dr, ntip, p0, d0)
+            if not big:
+                break
+            if node_stats(pos, nf, prm, sdf_v, sdf_o, sdf_inv, phi, nrm)[2] > _FREE_CLEARANCE_MM:
+                break
+            _restore(pos, lam, anchor, nlag, backup, nf + 2)
+            big = False
+        project_out(pos, nf, prm, sdf_v, sdf_o, sdf_inv)
+        restore_lengths(pos, nf, seg)
+        if near_self and _self_penetration(pos, nf, prm, pairs) > prm[P_PENTOL]:
+            _restore(pos, lam, anchor, nlag, backup, nf + 2)  # a folded tip swung through
+        scal[1] += dr
+        left -= dr
+        u0 = rotate_about(uref, axis, scal[1])
+        conv, bad, npairs = _increment(
+            pos, nf, lam, mult, anchor, nlag, cvec, mvec, kbw, rest_kb, d0, u0, prm, sdf_v,
+            sdf_o, sdf_inv, hb, grad, phi, nrm, ext, pairs, trial, hb0, g0, act, iters, out,
+            inc_its,
+        )  # fmt: skip
+        near_self = npairs > 0 or prm[P_SELF] < 0.5
         if bad:
-            pos[: nf + 2] = x0[: nf + 2]
+            _restore(pos, lam, anchor, nlag, backup, nf + 2)
             out[O_NONFINITE] += 1.0
             continue
-        _node_stats(pos, nf, prm, sdf_v, sdf_o, sdf_inv, phi, nrm)
-        update_normal_force(nf, prm, phi, lam)
-        cleanup(pos, nf, prm, sdf_v, sdf_o, sdf_inv)
-        pen, st = _node_stats(pos, nf, prm, sdf_v, sdf_o, sdf_inv, phi, nrm)
-        pen_max = max(pen_max, pen)
-        str_max = max(str_max, st)
+        stats = node_stats(pos, nf, prm, sdf_v, sdf_o, sdf_inv, phi, nrm)
+        clear = _accept(
+            pos, nf, lam, mult, anchor, nlag, prm, sdf_v, sdf_o, sdf_inv, phi, nrm, pairs, conv,
+            npairs, stats, out,
+        )  # fmt: skip
     out[O_ROT] = rotation
     # Translation.
     u0 = rotate_about(uref, axis, scal[1])
@@ -357,42 +773,45 @@ def step_kernel(
     inc = prm[P_TINC]
     executed = 0.0
     while abs(remaining) > 1e-9:
-        du = math.copysign(min(abs(remaining), inc), remaining)
         nf_old = n_free(scal[0], seg)
-        new_len = scal[0] + du
-        nf = n_free(new_len, seg)
-        ncopy = max(nf, nf_old) + 3
-        x0[:ncopy] = pos[:ncopy]
-        bk_lam[:ncopy] = lam[:ncopy]
-        predict(pos, x0, nf, du, seg, new_len, p0, d0)
+        big = clear > _FREE_CLEARANCE_MM and prm[P_TINCFREE] > inc
+        while True:
+            du = math.copysign(min(abs(remaining), prm[P_TINCFREE] if big else inc), remaining)
+            new_len = scal[0] + du
+            nf = n_free(new_len, seg)
+            ncopy = max(nf, nf_old) + 3
+            _backup(pos, lam, anchor, nlag, backup, ncopy)
+            trial[:ncopy] = pos[:ncopy]
+            for careful in (False, True):
+                predict(pos, trial, nf, du, seg, new_len, p0, d0, ntip, careful)
+                # Interpolated chords of a curved shape are a little short (at ks ~ 1e4 N/mm
+                # that would start the solve with tens of N of spurious compression), and the
+                # extrapolated tip may be in the wall: restore lengths and push nodes out.
+                cleanup(pos, nf, prm, sdf_v, sdf_o, sdf_inv)
+                restore_lengths(pos, nf, seg)
+                if not near_self or _self_penetration(pos, nf, prm, pairs) <= prm[P_PENTOL]:
+                    break  # (a folded tip carried rigidly may cross the shaft: then careful)
+            if not big:
+                break
+            if node_stats(pos, nf, prm, sdf_v, sdf_o, sdf_inv, phi, nrm)[2] > _FREE_CLEARANCE_MM:
+                break
+            _restore(pos, lam, anchor, nlag, backup, ncopy)
+            big = False
         # Friction state follows the material points; nodes fresh from the sheath have none.
-        lam[nf_old:nf] = 0.0
-        its, bad = solve_increment(
-            pos,
-            nf,
-            x0,
-            lam,
-            cvec,
-            mvec,
-            kbw,
-            rest_kb,
-            d0,
-            u0,
-            prm,
-            sdf_v,
-            sdf_o,
-            sdf_inv,
-            hb,
-            grad,
-            phi,
-            nrm,
-            iters,
-        )
-        total_its += its
-        n_inc += 1
+        for k in range(nf_old, nf):
+            lam[k] = 0.0
+            for a in range(3):
+                anchor[k, a] = pos[k, a]
+        conv, bad, npairs = _increment(
+            pos, nf, lam, mult, anchor, nlag, cvec, mvec, kbw, rest_kb, d0, u0, prm, sdf_v,
+            sdf_o, sdf_inv, hb, grad, phi, nrm, ext, pairs, trial, hb0, g0, act, iters, out,
+            inc_its,
+        )  # fmt: skip
+        near_self = npairs > 0 or prm[P_SELF] < 0.5
         jam = bad
+        stats = (0.0, 0.0, 0.0)
         if not bad:
-            pen, st = _node_stats(pos, nf, prm, sdf_v, sdf_o, sdf_inv, phi, nrm)
+            stats = node_stats(pos, nf, prm, sdf_v, sdf_o, sdf_inv, phi, nrm)
             # Axial force the drive has to deliver at the sheath (compression when pushing).
             dx = pos[nf - 1, 0] - pos[nf, 0]
             dy = pos[nf - 1, 1] - pos[nf, 1]
@@ -400,12 +819,12 @@ def step_kernel(
             force = prm[P_KS] * (math.sqrt(dx * dx + dy * dy + dz * dz) - seg)
             if du > 0.0:
                 force = -force
-            jam = force > prm[P_FPUSH] or pen > prm[P_PENSTALL] or st > prm[P_STRSTALL]
+            jam = force > prm[P_FPUSH] or stats[0] > prm[P_PENSTALL] or stats[1] > prm[P_STRSTALL]
         else:
             out[O_NONFINITE] += 1.0
         if jam:
-            pos[:ncopy] = x0[:ncopy]
-            lam[:ncopy] = bk_lam[:ncopy]
+            _restore(pos, lam, anchor, nlag, backup, ncopy)
+            clear = 0.0  # (the restored state is not clear: it jammed from there)
             inc *= 0.5
             if inc < prm[P_MININC]:
                 out[O_STALL] = 1.0
@@ -414,24 +833,21 @@ def step_kernel(
         scal[0] = new_len
         remaining -= du
         executed += du
-        update_normal_force(nf, prm, phi, lam)
-        cleanup(pos, nf, prm, sdf_v, sdf_o, sdf_inv)
-        pen, st = _node_stats(pos, nf, prm, sdf_v, sdf_o, sdf_inv, phi, nrm)
-        pen_max = max(pen_max, pen)
-        str_max = max(str_max, st)
+        clear = _accept(
+            pos, nf, lam, mult, anchor, nlag, prm, sdf_v, sdf_o, sdf_inv, phi, nrm, pairs, conv,
+            npairs, stats, out,
+        )  # fmt: skip
     out[O_TRANS] = executed
-    out[O_PEN] = pen_max
-    out[O_STRETCH] = str_max
-    out[O_NINC] = n_inc
-    out[O_ITERS] = total_its
 
 
 @_jit
 def settle_kernel(
     pos,
     nf,
-    x0,
     lam,
+    mult,
+    anchor,
+    nlag,
     cvec,
     mvec,
     kbw,
@@ -446,35 +862,27 @@ def settle_kernel(
     grad,
     phi,
     nrm,
+    ext,
+    pairs,
+    trial,
+    hb0,
+    g0,
+    act,
     max_iter,
+    out,
+    inc_its,
 ):
-    """Relax a freshly laid-out wire (no friction history) and clean it up."""
-    x0[: nf + 2] = pos[: nf + 2]
-    lam[:] = 0.0
-    its, bad = solve_increment(
-        pos,
-        nf,
-        x0,
-        lam,
-        cvec,
-        mvec,
-        kbw,
-        rest_kb,
-        d0,
-        u0,
-        prm,
-        sdf_v,
-        sdf_o,
-        sdf_inv,
-        hb,
-        grad,
-        phi,
-        nrm,
-        max_iter,
-    )
+    """Solve one increment with the base held still (a freshly laid-out wire, or new loads)."""
+    out[:] = 0.0
+    conv, bad, npairs = _increment(
+        pos, nf, lam, mult, anchor, nlag, cvec, mvec, kbw, rest_kb, d0, u0, prm, sdf_v, sdf_o,
+        sdf_inv, hb, grad, phi, nrm, ext, pairs, trial, hb0, g0, act, max_iter, out, inc_its,
+    )  # fmt: skip
     if bad:
-        pos[: nf + 2] = x0[: nf + 2]
-    _node_stats(pos, nf, prm, sdf_v, sdf_o, sdf_inv, phi, nrm)
-    update_normal_force(nf, prm, phi, lam)
-    cleanup(pos, nf, prm, sdf_v, sdf_o, sdf_inv)
-    return its
+        out[O_NONFINITE] = 1.0
+        return
+    stats = node_stats(pos, nf, prm, sdf_v, sdf_o, sdf_inv, phi, nrm)
+    _accept(
+        pos, nf, lam, mult, anchor, nlag, prm, sdf_v, sdf_o, sdf_inv, phi, nrm, pairs, conv,
+        npairs, stats, out,
+    )  # fmt: skip

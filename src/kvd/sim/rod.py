@@ -7,17 +7,27 @@ base motion is solved for static equilibrium. The wire is a polyline of nodes ``
 (default 2 mm), indexed from the distal tip so a node is a material point. Its energy is
 
 * bending, the discrete elastic rod of Bergou et al. 2008 ("Discrete elastic rods", SIGGRAPH):
-  ``sum_k EI_k / (2 L) |kb_k - c_k|^2`` with the curvature binormal
-  ``kb_k = 2 e_in x e_out / (|e_in||e_out| + e_in . e_out)``; a stiff shaft and a ~100x softer
-  distal tip whose rest curvature ``c_k`` makes the angled tip (45 deg over 12 mm by default);
+  ``sum_k EI_k / (2 l_k) |kb_k - c_k|^2`` with the curvature binormal
+  ``kb_k = 2 e_in x e_out / (|e_in||e_out| + e_in . e_out)`` and the Voronoi length ``l_k`` (``L``,
+  and ``L / 2`` at the sheath exit, whose inner edge is held rigid); a stiff shaft and a ~100x
+  softer distal tip whose rest curvature ``c_k`` makes the angled tip (45 deg over 12 mm);
 * axial stretch, a stiff penalty ``ks / 2 (|e| - L)^2`` (near-inextensible segments);
-* wall contact through the lumen SDF (negative inside): ``kc / 2 max(0, phi + a)^2`` for the
-  wire radius ``a``;
+* wall contact through the lumen SDF (negative inside) on the gap ``g = phi + a`` for the wire
+  radius ``a``, as an augmented Lagrangian (Bertsekas 1982): the normal force is
+  ``max(0, lambda + kc g)`` (smoothed over 0.1 N, C2) with the multiplier ``lambda`` started at
+  the node's converged force of the previous increment and updated within the increment while
+  a node is deeper than ``penetration_tolerance_mm``, so the converged force does not depend on
+  the penalty ``kc`` (checked for kc = 20..1000: ``kvd.sim.reference_cases``);
+* self-contact of the wire, a penalty on the overlap of segment pairs more than
+  ``self_contact_skip_segments`` apart (closest points of segment pairs, bounding spheres of
+  chunks of segments as broad phase), so a prolapsed tip loop lands on the shaft;
 * Coulomb friction as an implicit, lagged tangential spring (the lagged friction of IPC,
-  Li et al. 2020): the normal force of each node is taken from the end of the previous
-  increment and held fixed; with the tangential slip ``u = (I - n n^T)(x - x0)`` since the
-  increment began, the force is ``-w u`` with ``w = mu lambda / |u|`` beyond a smoothing
-  length ``eps_v`` (so it never exceeds ``mu lambda``) and a C1 ramp below it.
+  Li et al. 2020): each node in contact keeps a stick point and the wall normal there; the
+  force on the tangential offset ``u`` from it is ``mu N f'(|u|)`` with a C2 ramp ``f`` over
+  ``friction_smoothing_mm`` and ``mu N`` beyond (so it never exceeds ``mu N``), where ``N`` is the
+  node's *converged* normal force of the previous increment. The stick point stays while the
+  offset is within the smoothing length (static friction, no creep under a held load) and is
+  dragged along at that distance when the node slides.
 
 Torsion: full torque transmission is assumed (a torsionally rigid wire without torsional wall
 friction). The material frame is then the twist-free (Bishop) frame parallel-transported from
@@ -29,36 +39,43 @@ direction); a positive rotation is counter-clockwise seen from the proximal end.
 Insertion: the sheath is a fixed access point and direction. Pushing feeds wire in and
 pulling withdraws it; the inserted length is tracked and clamped to
 ``[min_inserted_mm, max_inserted_mm]``. Nodes inside the sheath lie on the sheath line and are
-fixed (a clamped base). Before each translation increment a follow-the-leader predictor slides
-every node along the current shape; the tip extrapolates along its direction.
+fixed (a clamped base).
 
-Solver (per increment of at most 1.5 mm / 15 deg by default): damped Gauss-Newton with a
-direct banded Cholesky solve (block bandwidth 2, O(N)), a trust region on the largest node
-move and a few clean-up passes (restore segment lengths keeping edge directions, project
-penetrating nodes back along the SDF gradient), in the spirit of the direct position-based
-solver of Deul et al. 2018 ("Direct position-based solver for stiff rods", Computer Graphics
-Forum). The contact Hessian ``kc n n^T`` is added for nodes within a look-ahead distance of the
-wall (0.2 mm) even before they touch; without it the solve does not converge at the tip. The
-rest curvatures are recomputed from the current iterate every iteration (lagged frame), and
-their derivative with respect to their own edge (``c`` turns with the edge it sits on) is kept
-in the Jacobian, so a rigid turn of the curved tip is not mistaken for bending.
+Solver
+------
+Per increment of at most 1.5 mm / 15 deg, warm-started by a predictor (follow-the-leader along
+the previous shape with the curved tip carried rigidly for a feed, the tip turned about the
+shaft for a rotation; lengths restored and nodes pushed out of the wall), the equilibrium is
+solved by Newton's method on the banded (block bandwidth 2, O(N) Cholesky) system, globalised
+by Levenberg-Marquardt damping on the increment's energy and a trust region, to stated
+tolerances: every node's residual force below ``force_tolerance_n``, the last step below
+``tolerance_mm`` and no node deeper in the wall than ``penetration_tolerance_mm``. What makes
+Newton converge here (each measured to be needed, see ``_rod_kernels``):
 
-Only a tiny Levenberg damping is used (1e-7 N/mm): the long shaft's softest bending modes
-have stiffnesses of ~1e-3 N/mm, and a damping of 1e-4 N/mm made Gauss-Newton converge only
-linearly even in free space. When a node still penetrates the wall by more than
-``extra_iteration_penetration_mm`` after ``max_iterations``, up to ``extra_iterations`` more are
-run, because its penalty force becomes the next increment's friction load.
+* the wall is read from a C1 quadratic B-spline of the SDF (``kvd.phantom.sdf``), whose
+  Hessian gives the contact the wall's curvature; with the trilinear SDF the normal jumps
+  between voxels and the iterates of a node pressed on a curved wall cycle;
+* the geometric stiffness of the axial springs in compression is kept (what lets a pushed
+  shaft buckle), with damping added while the matrix is indefinite;
+* steps are applied along the wire (each segment keeps its length to first order) and nodes in
+  contact are returned to the wall distance the step predicted (a second-order correction),
+  since a plain step stretches the stiff segments and cuts into curved walls at second order;
+* a node arriving at the wall from outside stops on it (a continuous-collision filter), and
+  two wire segments may not pass into each other within one step.
+
+The rest curvatures follow the current iterate (lagged frame), with their derivative with
+respect to their own edge in the Jacobian. An increment that reaches ``max_iterations`` is kept
+after a clean-up (lengths restored, nodes pushed out of the wall) and counted in
+``RodStepResult.nonconverged_increments``.
 
 Stalls: when an increment would need more axial force at the sheath than the drive can give
 (``max_push_force_n``; a friction drive slips), or would jam (penetration or segment strain
 past the stall limits), it is undone and retried at half size down to ``min_increment_mm``;
 then the rest of the translation is dropped and ``RodStepResult.stalled`` is set.
 
-Limitations: no self-contact (a prolapsed tip may pass through the shaft); no torsional
-compliance or whip; friction lags one increment for a newly touching node; in contact the
-default 3 iterations leave the solve unconverged by up to a few 0.1 mm on hard increments (the
-clean-up then keeps penetration <= ``penetration_tolerance_mm``; segment strain stays < 0.1%
-at p99, worst seen ~1% over random actions on 12 random phantoms).
+Limitations: no torsional compliance or whip; friction lags one increment for a newly touching
+node and acts on the wall only (not between wire segments); the self-contact Hessian keeps
+only the blocks the band solver can hold, so a pressed loop converges more slowly.
 
 Everything runs in numba kernels (``kvd.sim._rod_energy``, ``kvd.sim._rod_kernels``;
 ``cache=True``, ``nogil=True``). No random numbers are used, so the same configuration and
@@ -94,25 +111,37 @@ class RodConfig:
         contact_stiffness_n_per_mm: Wall penalty kc.
         friction_coefficient: Coulomb mu (wire on silicone: 0.05-0.1).
         friction_smoothing_mm: Slip below which friction ramps up (static-friction stand-in).
-        contact_lookahead_mm: Distance to the wall within which the contact Hessian is added.
-        trust_region_mm: Largest node move of one Gauss-Newton step.
-        tolerance_mm: Gauss-Newton stops when the largest node move falls below this.
-        damping_n_per_mm: Levenberg damping added to the diagonal.
-        max_iterations: Gauss-Newton iterations per increment.
-        extra_iterations: Further iterations allowed while a node penetrates the wall by more
-            than ``extra_iteration_penetration_mm`` (its penalty force would otherwise become
-            a spurious friction load in the next increment).
-        extra_iteration_penetration_mm: Penetration that asks for extra iterations.
-        line_search_steps: Halvings of a Gauss-Newton step tried until the increment's
-            potential decreases (0: always take the full step).
+        trust_region_mm: Largest node move of one Newton step.
+        tolerance_mm: Convergence: the last Newton step moved no node more than this.
+        force_tolerance_n: Convergence: the residual force on every node is below this.
+        penetration_tolerance_mm: Convergence: no node is deeper in the wall than this.
+        damping_n_per_mm: Smallest Levenberg-Marquardt damping added to the diagonal.
+        max_iterations: Newton iterations per increment at most; an increment that reaches it
+            unconverged is counted in ``RodStepResult.nonconverged_increments``.
+        damping_retries: Levenberg-Marquardt retries of a Newton iteration (tenfold damping
+            each) when the matrix is indefinite or the step raises the energy.
+        multiplier_updates: Contact multiplier updates per increment at most (each when the
+            solve has converged with a node still deeper in the wall than
+            ``penetration_tolerance_mm``).
+        compressive_geometric_stiffness: Keep the geometric stiffness of compressed segments
+            in the Newton matrix (what lets a pushed shaft buckle; a shift is added when the
+            matrix is then indefinite).
+        curvilinear_update: Apply Newton steps along the wire (keeping each segment's length
+            to first order) instead of node by node; see ``_rod_kernels.take_step``.
+        curvilinear_min_step_mm: Steps shorter than this use the plain node update (the
+            quadratic convergence of the last iterations).
+        self_contact: Keep wire segments from passing through each other.
+        self_contact_skip_segments: Segments this close along the wire are never tested.
+        self_contact_stiffness_n_per_mm: Penalty stiffness of the self-contact.
         translation_increment_mm: Largest translation increment.
         rotation_increment_deg: Largest rotation increment.
+        free_translation_increment_mm: Largest translation increment while every node is at
+            least 1 mm from the wall before and after it (the predictor is exact there).
+        free_rotation_increment_deg: The same for rotation.
         min_increment_mm: Smallest translation increment tried before a stall is declared.
         max_push_force_n: Largest axial force the drive transmits before it slips.
         stall_penetration_mm: Wall penetration (beyond the wire radius) that counts as a jam.
         stall_strain: Segment strain (fraction) that counts as a jam.
-        cleanup_passes: Length/wall clean-up passes after each increment.
-        penetration_tolerance_mm: Penetration the clean-up leaves alone (keeps contact forces).
         min_inserted_mm: Shortest inserted length (pulling further is clamped).
         max_inserted_mm: Longest inserted length (the wire's usable length).
         initial_inserted_mm: Inserted length after ``reset`` when none is given.
@@ -124,30 +153,36 @@ class RodConfig:
     wire_radius_mm: float = 0.445
     shaft_bending_stiffness_nmm2: float = 100.0
     tip_bending_stiffness_nmm2: float = 1.0
-    soft_tip_length_mm: float = 20.0
+    soft_tip_length_mm: float = 40.0
     stiffness_transition_mm: float = 10.0
     tip_angle_deg: float = 45.0
-    tip_curve_length_mm: float = 12.0
+    tip_curve_length_mm: float = 20.0
     axial_stiffness_n_per_mm: float = 1.0e4
     contact_stiffness_n_per_mm: float = 100.0
     friction_coefficient: float = 0.08
     friction_smoothing_mm: float = 0.02
-    contact_lookahead_mm: float = 0.2
     trust_region_mm: float = 1.0
     tolerance_mm: float = 1.0e-3
+    force_tolerance_n: float = 1.0e-4
+    penetration_tolerance_mm: float = 0.02
     damping_n_per_mm: float = 1.0e-7
-    max_iterations: int = 3
-    extra_iterations: int = 6
-    extra_iteration_penetration_mm: float = 0.03
-    line_search_steps: int = 0
+    max_iterations: int = 30
+    damping_retries: int = 6
+    multiplier_updates: int = 4
+    compressive_geometric_stiffness: bool = True
+    curvilinear_update: bool = True
+    curvilinear_min_step_mm: float = 0.005
+    self_contact: bool = True
+    self_contact_skip_segments: int = 2
+    self_contact_stiffness_n_per_mm: float = 100.0
     translation_increment_mm: float = 1.5
     rotation_increment_deg: float = 15.0
+    free_translation_increment_mm: float = 6.0
+    free_rotation_increment_deg: float = 45.0
     min_increment_mm: float = 0.125
     max_push_force_n: float = 2.0
     stall_penetration_mm: float = 0.25
     stall_strain: float = 0.03
-    cleanup_passes: int = 3
-    penetration_tolerance_mm: float = 0.02
     min_inserted_mm: float = 5.0
     max_inserted_mm: float = 600.0
     initial_inserted_mm: float = 20.0
@@ -167,22 +202,25 @@ class RodConfig:
             "contact_stiffness_n_per_mm": (1.0, 1e6),
             "friction_coefficient": (0.0, 1.0),
             "friction_smoothing_mm": (1e-4, 1.0),
-            "contact_lookahead_mm": (0.0, 2.0),
             "trust_region_mm": (0.01, 10.0),
             "tolerance_mm": (1e-8, 1.0),
+            "force_tolerance_n": (1e-9, 1.0),
+            "penetration_tolerance_mm": (1e-5, 1.0),
             "damping_n_per_mm": (0.0, 1e3),
-            "max_iterations": (1, 100),
-            "extra_iterations": (0, 100),
-            "extra_iteration_penetration_mm": (0.0, 10.0),
-            "line_search_steps": (0, 20),
+            "max_iterations": (1, 1000),
+            "damping_retries": (0, 20),
+            "multiplier_updates": (0, 50),
+            "self_contact_skip_segments": (1, 20),
+            "curvilinear_min_step_mm": (0.0, 10.0),
+            "self_contact_stiffness_n_per_mm": (1.0, 1e6),
             "translation_increment_mm": (0.01, 10.0),
             "rotation_increment_deg": (0.1, 90.0),
+            "free_translation_increment_mm": (0.01, 20.0),
+            "free_rotation_increment_deg": (0.1, 90.0),
             "min_increment_mm": (1e-4, 10.0),
             "max_push_force_n": (1e-3, 1e4),
             "stall_penetration_mm": (1e-3, 10.0),
             "stall_strain": (1e-4, 1.0),
-            "cleanup_passes": (0, 20),
-            "penetration_tolerance_mm": (0.0, 1.0),
             "min_inserted_mm": (0.1, 1e4),
             "max_inserted_mm": (1.0, 1e4),
             "initial_inserted_mm": (0.1, 1e4),
@@ -191,11 +229,19 @@ class RodConfig:
             value = getattr(self, name)
             if not (math.isfinite(value) and lo <= value <= hi):
                 raise ValueError(f"RodConfig.{name} must be in [{lo}, {hi}], got {value!r}")
-        for name in ("max_iterations", "extra_iterations", "line_search_steps", "cleanup_passes"):
+        for name in (
+            "max_iterations",
+            "damping_retries",
+            "multiplier_updates",
+            "self_contact_skip_segments",
+        ):
             if int(getattr(self, name)) != getattr(self, name):
                 raise ValueError(
                     f"RodConfig.{name} must be an integer, got {getattr(self, name)!r}"
                 )
+        for name in ("compressive_geometric_stiffness", "self_contact", "curvilinear_update"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"RodConfig.{name} must be a bool, got {getattr(self, name)!r}")
         if self.min_increment_mm > self.translation_increment_mm:
             raise ValueError(
                 "RodConfig.min_increment_mm must be <= translation_increment_mm, got "
@@ -215,7 +261,7 @@ class RodConfig:
 
 @dataclass(frozen=True)
 class RodStepResult:
-    """What one ``Guidewire.step`` did.
+    """What one ``Guidewire.step`` (or ``settle``) did.
 
     Attributes:
         translation_mm: Translation executed at the base (less than asked when stalled/clamped).
@@ -226,8 +272,13 @@ class RodStepResult:
         max_stretch: Largest segment strain |l / L - 1| after any increment (fraction).
         n_increments: Increments solved (including retried ones).
         clamped: The inserted length hit ``min_inserted_mm`` or ``max_inserted_mm``.
-        iterations: Gauss-Newton iterations over all increments.
+        iterations: Newton iterations over all increments.
         nonfinite: Increments whose solve gave non-finite values (undone); should be 0.
+        nonconverged_increments: Increments that reached ``max_iterations`` before the
+            tolerances (their end state was cleaned up and kept).
+        increment_iterations: Newton iterations of each increment, in order.
+        max_residual_n: Largest residual node force left at the end of an increment (N).
+        self_penetration_mm: Largest overlap of two wire segments after any increment.
     """
 
     translation_mm: float
@@ -240,6 +291,15 @@ class RodStepResult:
     clamped: bool = False
     iterations: int = 0
     nonfinite: int = 0
+    nonconverged_increments: int = 0
+    increment_iterations: tuple[int, ...] = ()
+    max_residual_n: float = 0.0
+    self_penetration_mm: float = 0.0
+
+    @property
+    def converged(self) -> bool:
+        """Every increment met the tolerances."""
+        return self.nonconverged_increments == 0 and self.nonfinite == 0
 
 
 def _unit(v: np.ndarray, name: str) -> np.ndarray:
@@ -248,6 +308,12 @@ def _unit(v: np.ndarray, name: str) -> np.ndarray:
     if not (math.isfinite(n) and n > 1e-12):
         raise ValueError(f"{name} must be a finite nonzero 3-vector, got {v!r}")
     return v / n
+
+
+#: Increments whose iteration counts a step result reports at most.
+_MAX_RECORDED_INCREMENTS = 1024
+#: Segment pairs the self-contact tracks at most.
+_MAX_SELF_PAIRS = 4096
 
 
 class Guidewire:
@@ -283,18 +349,28 @@ class Guidewire:
         self._uref = ref / np.linalg.norm(ref)
         seg = cfg.segment_length_mm
         cap = int(math.ceil(cfg.max_inserted_mm / seg)) + 6
+        self._cap = cap
         self._pos = np.zeros((cap, 3))
         self._lam = np.zeros(cap)
-        self._x0 = np.zeros((cap, 3))
-        self._bk_lam = np.zeros(cap)
+        self._mult = np.zeros(cap)
+        self._anchor = np.zeros((cap, 3))
+        self._nlag = np.zeros((cap, 3))
+        self._backup = np.zeros((cap, 10))
+        self._trial = np.zeros((cap, 3))
+        self._ext = np.zeros((cap, 3))
+        self._pairs = np.zeros((_MAX_SELF_PAIRS, 2), dtype=np.int64)
         self._cvec = np.zeros((cap, 3))
         self._mvec = np.zeros((cap, 3))
         self._hb = np.zeros((3 * cap, 9))
+        self._hb0 = np.zeros((3 * cap, 9))
+        self._g0 = np.zeros(3 * cap)
+        self._act = np.zeros(cap)
         self._grad = np.zeros(3 * cap)
         self._phi = np.zeros(cap)
         self._nrm = np.zeros((cap, 3))
         self._scal = np.zeros(2)  # inserted length (mm), base rotation (rad)
         self._out = np.zeros(_k.N_OUT)
+        self._inc_its = np.zeros(_MAX_RECORDED_INCREMENTS, dtype=np.int64)
         self._kbw, self._rest_kb, self._rest_turn = self._material_profile(cap)
         self._prm = self._pack_params()
         self.reset()
@@ -331,32 +407,76 @@ class Guidewire:
         prm[_e.P_KC] = cfg.contact_stiffness_n_per_mm
         prm[_e.P_MU] = cfg.friction_coefficient
         prm[_e.P_EPSV] = cfg.friction_smoothing_mm
-        prm[_e.P_LOOK] = cfg.contact_lookahead_mm
+        prm[_e.P_OUTER] = cfg.multiplier_updates
         prm[_e.P_TRUST] = cfg.trust_region_mm
         prm[_e.P_TOL] = cfg.tolerance_mm
+        prm[_e.P_TOLF] = cfg.force_tolerance_n
+        prm[_e.P_PENTOL] = cfg.penetration_tolerance_mm
         prm[_e.P_DAMP] = cfg.damping_n_per_mm
         prm[_e.P_ITERS] = cfg.max_iterations
         prm[_e.P_TINC] = cfg.translation_increment_mm
         prm[_e.P_RINC] = math.radians(cfg.rotation_increment_deg)
+        prm[_e.P_TINCFREE] = cfg.free_translation_increment_mm
+        prm[_e.P_RINCFREE] = math.radians(cfg.free_rotation_increment_deg)
         prm[_e.P_MININC] = cfg.min_increment_mm
         prm[_e.P_FPUSH] = cfg.max_push_force_n
         prm[_e.P_PENSTALL] = cfg.stall_penetration_mm
-        prm[_e.P_CLEAN] = cfg.cleanup_passes
-        prm[_e.P_PENTOL] = cfg.penetration_tolerance_mm
         prm[_e.P_MINLEN] = cfg.min_inserted_mm
         prm[_e.P_MAXLEN] = cfg.max_inserted_mm
         prm[_e.P_STRSTALL] = cfg.stall_strain
-        prm[_e.P_EXTRA] = cfg.extra_iterations
-        prm[_e.P_PENEXTRA] = cfg.extra_iteration_penetration_mm
-        prm[_e.P_LSEARCH] = cfg.line_search_steps
+        prm[_e.P_SELF] = 1.0 if cfg.self_contact else 0.0
+        prm[_e.P_SELFSKIP] = cfg.self_contact_skip_segments
+        prm[_e.P_KSELF] = cfg.self_contact_stiffness_n_per_mm
+        prm[_e.P_GEOC] = 1.0 if cfg.compressive_geometric_stiffness else 0.0
+        prm[_e.P_LMTRIES] = cfg.damping_retries + 1
+        prm[_e.P_CURVI] = 1.0 if cfg.curvilinear_update else 0.0
+        prm[_e.P_CURVIMIN] = cfg.curvilinear_min_step_mm
+        # The curved tip is carried rigidly by the predictors: nodes up to the first one
+        # behind the curve.
+        prm[_e.P_TIPN] = int(math.ceil(cfg.tip_curve_length_mm / cfg.segment_length_mm)) + 1
         return prm
+
+    def _result(
+        self, tip0: np.ndarray, dir0: np.ndarray, translation_mm: float, rotation_deg: float
+    ) -> RodStepResult:
+        out = self._out
+        n_inc = int(out[_k.O_NINC])
+        return RodStepResult(
+            translation_mm=translation_mm,
+            rotation_deg=rotation_deg,
+            tip_advance_mm=float(np.dot(self.tip_mm - tip0, dir0)),
+            stalled=bool(out[_k.O_STALL]),
+            max_penetration_mm=max(0.0, float(out[_k.O_PEN])),
+            max_stretch=float(out[_k.O_STRETCH]),
+            n_increments=n_inc,
+            clamped=bool(out[_k.O_CLAMP]),
+            iterations=int(out[_k.O_ITERS]),
+            nonfinite=int(out[_k.O_NONFINITE]),
+            nonconverged_increments=int(out[_k.O_NONCONV]),
+            increment_iterations=tuple(
+                int(i) for i in self._inc_its[: min(n_inc, _MAX_RECORDED_INCREMENTS)]
+            ),
+            max_residual_n=float(out[_k.O_RESID]),
+            self_penetration_mm=max(0.0, float(out[_k.O_SELFPEN])),
+        )
+
+    def _settle(self, max_iterations: int) -> None:
+        nf = self.n_free
+        u0 = _e.rotate_about(self._uref, -self._d0, self._scal[1])
+        _k.settle_kernel(
+            self._pos, nf, self._lam, self._mult, self._anchor, self._nlag, self._cvec, self._mvec,
+            self._kbw, self._rest_kb, self._d0, u0, self._prm, self._sdf_v, self._sdf_o,
+            self._sdf_inv, self._hb, self._grad, self._phi, self._nrm, self._ext, self._pairs,
+            self._trial, self._hb0, self._g0, self._act, max_iterations, self._out,
+            self._inc_its,
+        )  # fmt: skip
 
     def reset(self, rotation_deg: float = 0.0, inserted_mm: float | None = None) -> None:
         """Straight shaft out of the sheath with the tip curved in the plane set by the rotation.
 
         The wire is laid out at ``min(inserted_mm, initial_inserted_mm)`` and settled against the
         wall; any further length is then fed in through the solver (so it follows the lumen).
-        If that push stalls, ``inserted_mm`` ends shorter than asked.
+        If that push stalls, ``inserted_mm`` ends shorter than asked. External forces are kept.
         """
         cfg = self.config
         want = cfg.initial_inserted_mm if inserted_mm is None else float(inserted_mm)
@@ -368,6 +488,7 @@ class Guidewire:
         self._scal[0] = first
         self._scal[1] = math.radians(float(rotation_deg))
         self._lam[:] = 0.0
+        self._nlag[:] = 0.0
         nf = _k.n_free(first, seg)
         _k.place_sheath_nodes(self._pos, first, seg, self._p0, self._d0, nf)
         u0 = _e.rotate_about(self._uref, -self._d0, self._scal[1])
@@ -377,11 +498,8 @@ class Guidewire:
             phi = self._rest_turn[k + 1]
             t, m = math.cos(phi) * t + math.sin(phi) * m, -math.sin(phi) * t + math.cos(phi) * m
             self._pos[k] = self._pos[k + 1] + seg * t
-        _k.settle_kernel(
-            self._pos, nf, self._x0, self._lam, self._cvec, self._mvec, self._kbw, self._rest_kb, self._d0,
-            u0, self._prm, self._sdf_v, self._sdf_o, self._sdf_inv, self._hb, self._grad,
-            self._phi, self._nrm, 30,
-        )  # fmt: skip
+        self._anchor[:] = self._pos
+        self._settle(max(100, cfg.max_iterations))
         if want > first + 1e-9:
             self.step(want - first, 0.0)
 
@@ -398,22 +516,49 @@ class Guidewire:
         dir0 = self.tip_direction
         out = self._out
         _k.step_kernel(
-            self._pos, self._lam, self._x0, self._bk_lam, self._cvec, self._mvec, self._kbw, self._rest_kb,
-            self._scal, self._p0, self._d0, self._uref, self._prm, self._sdf_v, self._sdf_o,
-            self._sdf_inv, self._hb, self._grad, self._phi, self._nrm, t, math.radians(r), out,
+            self._pos, self._lam, self._mult, self._anchor, self._nlag, self._backup, self._cvec,
+            self._mvec, self._kbw, self._rest_kb, self._scal, self._p0, self._d0, self._uref,
+            self._prm, self._sdf_v, self._sdf_o, self._sdf_inv, self._hb, self._grad,
+            self._phi, self._nrm, self._ext, self._pairs, self._trial, self._hb0, self._g0,
+            self._act, t, math.radians(r),
+            out, self._inc_its,
         )  # fmt: skip
-        return RodStepResult(
-            translation_mm=float(out[_k.O_TRANS]),
-            rotation_deg=math.degrees(float(out[_k.O_ROT])),
-            tip_advance_mm=float(np.dot(self.tip_mm - tip0, dir0)),
-            stalled=bool(out[_k.O_STALL]),
-            max_penetration_mm=max(0.0, float(out[_k.O_PEN])),
-            max_stretch=float(out[_k.O_STRETCH]),
-            n_increments=int(out[_k.O_NINC]),
-            clamped=bool(out[_k.O_CLAMP]),
-            iterations=int(out[_k.O_ITERS]),
-            nonfinite=int(out[_k.O_NONFINITE]),
-        )
+        return self._result(tip0, dir0, float(out[_k.O_TRANS]), math.degrees(float(out[_k.O_ROT])))
+
+    def settle(self, max_iterations: int | None = None) -> RodStepResult:
+        """Re-solve the equilibrium with the base held still (e.g. after new external forces).
+
+        Friction acts as in a step: a node in contact sticks until its load exceeds
+        ``mu`` times its normal force.
+        """
+        cap = self.config.max_iterations if max_iterations is None else int(max_iterations)
+        if cap < 1:
+            raise ValueError(f"max_iterations must be >= 1, got {max_iterations!r}")
+        tip0 = self.tip_mm
+        dir0 = self.tip_direction
+        self._settle(cap)
+        return self._result(tip0, dir0, 0.0, 0.0)
+
+    def set_external_forces(self, forces_n: np.ndarray | None) -> None:
+        """Constant forces (N) on the wire nodes, for reference cases and loads (None clears).
+
+        Args:
+            forces_n: (k, 3) forces on the material nodes ``0 .. k-1`` counted from the tip
+                (node ``i`` is ``i * segment_length_mm`` of wire behind the tip); a force
+                follows its material node as the wire is fed or pulled, and acts only while
+                that node is outside the sheath.
+        """
+        self._ext[:] = 0.0
+        if forces_n is None:
+            return
+        f = np.asarray(forces_n, dtype=np.float64)
+        if f.ndim != 2 or f.shape[1] != 3 or f.shape[0] > self._cap:
+            raise ValueError(
+                f"forces_n must have shape (k, 3) with k <= {self._cap}, got {f.shape}"
+            )
+        if not np.all(np.isfinite(f)):
+            raise ValueError("forces_n must be finite")
+        self._ext[: f.shape[0]] = f
 
     # ------------------------------------------------------------------ state
     @property
@@ -450,9 +595,21 @@ class Guidewire:
 
     @property
     def contact_forces_n(self) -> np.ndarray:
-        """(n,) wall normal force per node (N), sheath to tip, as held for friction."""
+        """(n,) converged wall normal force per free node (N), sheath to tip, as held for
+        the friction of the next increment."""
         nf = self.n_free
         return self._lam[nf - 1 :: -1].copy()
+
+    @property
+    def axial_force_n(self) -> float:
+        """Axial force in the wire at the sheath (N): positive in tension (pulling), negative
+        in compression (pushing)."""
+        nf = self.n_free
+        e = self._pos[nf - 1] - self._pos[nf]
+        return float(
+            self.config.axial_stiffness_n_per_mm
+            * (np.linalg.norm(e) - self.config.segment_length_mm)
+        )
 
     @property
     def base_direction(self) -> np.ndarray:
