@@ -2,17 +2,21 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import replace
 
 import numpy as np
 import pytest
 
-from kvd.phantom import ARCH_TYPES, ArchParams
+from kvd.phantom import ARCH_TYPES, ArchParams, Vessel
 from kvd.phantom.geometry import (
+    BOVINE_FORK_MAX_MM,
+    GAP_BCA_LCA_BOVINE_RANGE_MM,
     GAP_BCA_LCA_RANGE_MM,
     GAP_LCA_LSA_RANGE_MM,
     NAMED_PARAMS,
     build_vessels,
+    fork_height_mm,
 )
 from kvd.phantom.phantom import classify_arch, draw_params, validate_tree
 
@@ -90,15 +94,33 @@ def test_named_arch_types_follow_bca_height_rule(name):
     assert validate_tree(vessels, p, info) == []
 
 
-def test_bovine_lca_leaves_the_bca():
+def test_bovine_lca_shares_the_bca_ostium():
     p = NAMED_PARAMS["bovine"]
     vessels, info = build_vessels(p)
     lca, bca = vessels["LCA"], vessels["BCA"]
-    assert lca.parent == "BCA"
-    assert np.allclose(lca.centerline_mm[0], bca.centerline_mm[lca.ostium_index])
-    assert lca.ostium_index > bca.wall_index  # beyond the BCA's own ostium
-    assert "gap_bca_lca_mm" not in info and info["gap_bca_lsa_mm"] > 11.0
+    assert lca.parent == "aorta" and bca.parent == "aorta"
+    # One common ostium: the two ostia overlap on the aortic wall, and the carina between
+    # the two branches lies within the first centimetre past it.
+    assert GAP_BCA_LCA_BOVINE_RANGE_MM[0] <= info["gap_bca_lca_mm"] <= 0.0
+    assert 0.0 <= info["bovine_fork_mm"] <= BOVINE_FORK_MAX_MM
+    walls = [v.centerline_mm[v.wall_index] for v in (lca, bca)]
+    assert np.linalg.norm(walls[0] - walls[1]) < lca.radius_mm[lca.wall_index] + bca.radius_mm[
+        bca.wall_index
+    ]
     assert validate_tree(vessels, p, info) == []
+
+
+def test_fork_height_of_two_tubes():
+    # Two straight tubes from one point, 30 deg apart, radius 2 mm: apart (4 mm between
+    # the centerlines) once 2 * s * sin(15 deg) > 4, i.e. s > 7.7 mm from the common point.
+    s = np.arange(0.0, 30.0, 0.5)[:, None]
+    up = np.array([0.0, 1.0, 0.0])
+    side = np.array([math.sin(math.radians(30.0)), math.cos(math.radians(30.0)), 0.0])
+    a = Vessel("LCA", s * side, np.full(len(s), 2.0), "aorta", 0, 4)
+    b = Vessel("BCA", s * up, np.full(len(s), 2.0), "aorta", 0, 4)
+    # The nearest sample of the other tube, not the foot of the perpendicular: a little
+    # later than the exact 7.7 mm, and counted from the wall index (2 mm).
+    assert 7.7 - 2.0 <= fork_height_mm(a, b) <= 8.5 - 2.0
 
 
 def test_random_draw_reproducible_and_seeds_differ():
@@ -118,7 +140,8 @@ def test_thirty_random_trees_valid():
         assert validate_tree(vessels, p, info) == [], seed
         assert classify_arch(_bca_height_mm(vessels) / p.lca_diameter_mm) == p.arch_type, seed
         if p.bovine:
-            assert vessels["LCA"].parent == "BCA"
+            assert info["bovine_fork_mm"] <= BOVINE_FORK_MAX_MM, seed
+            assert info["gap_bca_lca_mm"] <= GAP_BCA_LCA_BOVINE_RANGE_MM[1], seed
             types.add("bovine")
         else:
             assert GAP_BCA_LCA_RANGE_MM[0] <= info["gap_bca_lca_mm"] <= GAP_BCA_LCA_RANGE_MM[1]

@@ -221,13 +221,17 @@ def test_centerline_path_start_to_target_inside_lumen(phantom, target):
     assert d_end.min() < 0.6  # passes through the ostium
 
 
-def test_bovine_path_goes_through_bca():
+def test_bovine_path_goes_through_the_shared_ostium():
     p = Phantom.named("bovine")
-    assert p.vessels["LCA"].parent == "BCA" and p.arch_type == "bovine"
+    assert p.arch_type == "bovine" and p.vessels["LCA"].parent == "aorta"
     path = p.centerline_path("LCA")
-    bca = p.vessels["BCA"]
-    assert np.linalg.norm(bca.centerline_mm[bca.wall_index] - path, axis=1).min() < 0.6
+    lca, bca = p.vessels["LCA"], p.vessels["BCA"]
+    # Through the LCA's half of the common ostium, inside the lumen all the way.
+    assert np.linalg.norm(lca.centerline_mm[lca.wall_index] - path, axis=1).min() < 0.6
     assert p.sdf.query(path)[0].max() < -1.5
+    # The common ostium: where the LCA crosses the aortic wall, its tube overlaps the BCA's.
+    d = np.linalg.norm(bca.centerline_mm - lca.centerline_mm[lca.wall_index], axis=1)
+    assert d.min() < bca.radius_mm[int(np.argmin(d))] + lca.radius_mm[lca.wall_index]
 
 
 def test_save_load_round_trip(phantom, tmp_path):

@@ -16,8 +16,12 @@ BRANCHES: tuple[str, ...] = ("BCA", "LCA", "LSA")
 #: Edge-to-edge ostium gaps along the outer aortic wall (mm), adult anatomy.
 GAP_BCA_LCA_RANGE_MM = (5.0, 12.0)
 GAP_LCA_LSA_RANGE_MM = (6.0, 19.0)
-#: Bovine: the LCA leaves the BCA, so the aortic wall between BCA and LSA holds no ostium.
-GAP_BCA_LSA_BOVINE_RANGE_MM = (11.0, 50.0)
+#: Bovine (common origin): edge-to-edge gap between the BCA and LCA ostia; <= 0 is one
+#: shared ostium (the two ostia overlap on the aortic wall).
+GAP_BCA_LCA_BOVINE_RANGE_MM = (-6.0, 0.5)
+#: Bovine: the carina between BCA and LCA lies at most this far past the aortic wall (the LCA
+#: shares the BCA's ostium or leaves the first centimetre of the common trunk).
+BOVINE_FORK_MAX_MM = 10.0
 #: BCA origin below the arch apex, in LCA diameters, per arch type: [lo, hi).
 ARCH_TYPE_BCA_HEIGHT = {"I": (0.0, 1.0), "II": (1.0, 2.0), "III": (2.0, math.inf)}
 
@@ -98,12 +102,17 @@ class ArchParams:
     Attributes (the less obvious ones):
         arch_type: 'I', 'II' or 'III'; must match ``bca_height_mm / lca_diameter_mm``
             (<1, 1-2, >2), which :func:`kvd.phantom.phantom.validate_tree` checks.
-        bovine: The LCA leaves the BCA ``bovine_lca_offset_mm`` past the BCA ostium (its
-            crossing of the aortic wall; a few mm in a common-origin arch); the
-            LSA then sits where it would with an aortic LCA (``gap_bca_lca_mm`` + LCA
-            ostium + ``gap_lca_lsa_mm`` from the BCA).
-        bovine_lca_angle_deg: Angle between the BCA and the bovine LCA where it leaves
-            (acute, as in the common trunk variant; 90 is a side branch).
+        bovine: The common-origin ("bovine") arch: the LCA leaves the aorta right beside the
+            BCA, its ostium ``bovine_ostium_gap_mm`` from the BCA's (edge to edge; <= 0: one
+            shared ostium), and the two diverge in a V, so the carina between them lies
+            within the first centimetre past the aortic wall (``anatomy["bovine_fork_mm"]``,
+            checked by :func:`kvd.phantom.phantom.validate_tree`). The LSA follows at
+            ``gap_lca_lsa_mm`` from the LCA. ``gap_bca_lca_mm`` is not used.
+        bovine_ostium_gap_mm: Edge-to-edge gap between the BCA and LCA ostia along the outer
+            aortic wall (bovine only; negative: the ostia overlap into one).
+        bovine_lca_angle_deg: Angle by which the LCA's first direction leans from the local
+            outward normal of the aorta toward the descending side (bovine only; the
+            opening of the V between BCA and LCA).
         bca_length_mm, lca_length_mm, lsa_length_mm: From the ostium (parent wall) to the
             closed distal end.
         bend_length_mm: Arc length over which a branch turns from leaving the parent
@@ -135,8 +144,8 @@ class ArchParams:
     bca_height_mm: float = 4.0
     gap_bca_lca_mm: float = 8.0
     gap_lca_lsa_mm: float = 10.0
-    bovine_lca_offset_mm: float = 10.0
-    bovine_lca_angle_deg: float = 50.0
+    bovine_ostium_gap_mm: float = -2.0
+    bovine_lca_angle_deg: float = 30.0
     bca_length_mm: float = 50.0
     lca_length_mm: float = 50.0
     lsa_length_mm: float = 50.0
@@ -178,8 +187,8 @@ class ArchParams:
             "bca_height_mm": (0.0, 40.0),
             "gap_bca_lca_mm": (1.0, 30.0),
             "gap_lca_lsa_mm": (1.0, 40.0),
-            "bovine_lca_offset_mm": (0.5, 30.0),
-            "bovine_lca_angle_deg": (20.0, 90.0),
+            "bovine_ostium_gap_mm": (-10.0, 10.0),
+            "bovine_lca_angle_deg": (0.0, 70.0),
             "bca_length_mm": (20.0, 90.0),
             "lca_length_mm": (20.0, 90.0),
             "lsa_length_mm": (20.0, 90.0),
@@ -246,7 +255,8 @@ NAMED_PARAMS: dict[str, ArchParams] = {
         bca_height_mm=6.0,
         lca_tilt_deg=-12.0,
         gap_lca_lsa_mm=12.0,
-        bovine_lca_offset_mm=1.0,
+        bovine_ostium_gap_mm=-2.0,
+        bovine_lca_angle_deg=30.0,
     ),
 }
 
@@ -295,10 +305,11 @@ def random_params(
         bca_height_mm=factor * lca_d,
         gap_bca_lca_mm=u(5.5, 11.5),
         gap_lca_lsa_mm=u(6.5, 18.0),
-        # Bovine (common origin): the LCA leaves the very proximal BCA, within a few mm of
-        # its ostium (the shared-ostium form is the commonest), not ~1 cm up the trunk.
-        bovine_lca_offset_mm=u(0.5, 5.0),
-        bovine_lca_angle_deg=u(40.0, 60.0),
+        # Bovine (common origin): the LCA shares the BCA's ostium (overlapping ostia, the
+        # commonest form) or leaves right beside it. One draw each, as before the bovine
+        # geometry changed, so the other arch types keep their seeds' phantoms.
+        bovine_ostium_gap_mm=u(-4.0, 0.0),
+        bovine_lca_angle_deg=u(20.0, 40.0),
         bca_length_mm=u(45.0, 60.0),
         lca_length_mm=u(45.0, 60.0),
         lsa_length_mm=u(45.0, 60.0),
@@ -441,6 +452,35 @@ def _make_branch(
     return Vessel(name, pts, r_b * flare * taper, parent.name, ostium_index, wall_index)
 
 
+def _bovine_lca(
+    aorta: Vessel,
+    tree: cKDTree,
+    outward: np.ndarray,
+    i_bca: int,
+    r_ost: dict[str, float],
+    p: ArchParams,
+) -> Vessel:
+    """The LCA of a common-origin arch: it leaves the aorta beside the BCA, leaning
+    ``bovine_lca_angle_deg`` toward the descending side, from the origin whose wall crossing
+    lies ``bovine_ostium_gap_mm`` (edge to edge) from the BCA's."""
+    centre = aorta.centerline_mm
+    tangent = _unit(np.gradient(centre, axis=0))  # toward the aortic root
+    angle = math.radians(p.bovine_lca_angle_deg)
+    r_a = aorta.radius_mm
+    bca_wall = centre[i_bca] + r_a[i_bca] * outward[i_bca]
+    want = r_ost["BCA"] + p.bovine_ostium_gap_mm + r_ost["LCA"]
+    # Walk the origin from the BCA's toward the descending side until the straight ray
+    # along d0 crosses the wall at the wanted spacing from the BCA's crossing (the spacing
+    # grows monotonically as the origin moves away).
+    i, d0 = i_bca, outward[i_bca]
+    for i in range(i_bca, 0, -1):
+        d0 = _unit(math.cos(angle) * outward[i] - math.sin(angle) * tangent[i])
+        to_wall = r_a[i] / max(float(np.linalg.norm(np.cross(d0, tangent[i]))), 0.3)
+        if float(np.linalg.norm(centre[i] + to_wall * d0 - bca_wall)) >= want:
+            break
+    return _make_branch("LCA", aorta, tree, i, d0, p)
+
+
 def _wall_arclength(aorta: Vessel, outward: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Outer-wall curve (points) and its cumulative arc length."""
     wall = aorta.centerline_mm + aorta.radius_mm[:, None] * outward
@@ -482,20 +522,16 @@ def build_vessels(p: ArchParams) -> tuple[dict[str, Vessel], dict[str, float]]:
     vessels = {"aorta": aorta}
     vessels["BCA"] = _make_branch("BCA", aorta, tree, i_bca, outward[i_bca], p)
     if p.bovine:
-        lsa_gap = p.gap_bca_lca_mm + 2.0 * r_ost["LCA"] + p.gap_lca_lsa_mm
-        i_lsa = back_along_wall(i_bca, r_ost["BCA"] + lsa_gap + r_ost["LSA"])
-        bca = vessels["BCA"]
-        s_b = bca.arclength_mm
-        i_on_bca = int(np.searchsorted(s_b, s_b[bca.wall_index] + p.bovine_lca_offset_mm))
-        t_b = _unit(np.gradient(bca.centerline_mm, axis=0)[i_on_bca])
-        side = _unit(np.array([1.0, 0.0, 0.0]) - t_b[0] * t_b)  # toward the descending side
-        angle = math.radians(p.bovine_lca_angle_deg)
-        d0 = math.cos(angle) * t_b + math.sin(angle) * side
-        vessels["LCA"] = _make_branch("LCA", bca, cKDTree(bca.centerline_mm), i_on_bca, d0, p)
+        vessels["LCA"] = _bovine_lca(aorta, tree, outward, i_bca, r_ost, p)
+        # The leaning LCA crosses the wall toward the descending side of its origin: the
+        # LSA keeps its gap from that crossing.
+        lca = vessels["LCA"]
+        i_lca_wall = int(tree.query(lca.centerline_mm[lca.wall_index or 0])[1])
+        i_lsa = back_along_wall(i_lca_wall, r_ost["LCA"] + p.gap_lca_lsa_mm + r_ost["LSA"])
     else:
         i_lca = back_along_wall(i_bca, r_ost["BCA"] + p.gap_bca_lca_mm + r_ost["LCA"])
-        i_lsa = back_along_wall(i_lca, r_ost["LCA"] + p.gap_lca_lsa_mm + r_ost["LSA"])
         vessels["LCA"] = _make_branch("LCA", aorta, tree, i_lca, outward[i_lca], p)
+        i_lsa = back_along_wall(i_lca, r_ost["LCA"] + p.gap_lca_lsa_mm + r_ost["LSA"])
     vessels["LSA"] = _make_branch("LSA", aorta, tree, i_lsa, outward[i_lsa], p)
     vessels = {k: vessels[k] for k in ("aorta", "BCA", "LCA", "LSA")}
     info = measure(vessels, p, outward)
@@ -534,9 +570,37 @@ def measure(
         i, j = vessels[a].ostium_index, vessels[b].ostium_index
         return float(abs(s_w[i] - s_w[j])) - r_ost[a] - r_ost[b]
 
-    if vessels["LCA"].parent == "aorta":
+    def crossing_gap(a: str, b: str) -> float:
+        # Edge to edge between the points where the two branches cross the aortic wall.
+        pa = vessels[a].centerline_mm[vessels[a].wall_index or 0]
+        pb = vessels[b].centerline_mm[vessels[b].wall_index or 0]
+        return float(np.linalg.norm(pa - pb)) - r_ost[a] - r_ost[b]
+
+    if p.bovine:
+        # The leaning LCA crosses the wall away from its origin's outer-wall point.
+        info["gap_bca_lca_mm"] = crossing_gap("BCA", "LCA")
+        info["gap_lca_lsa_mm"] = crossing_gap("LCA", "LSA")
+        info["gap_bca_lsa_mm"] = wall_gap("BCA", "LSA")
+        info["bovine_fork_mm"] = fork_height_mm(vessels["LCA"], vessels["BCA"])
+    else:
         info["gap_bca_lca_mm"] = wall_gap("BCA", "LCA")
         info["gap_lca_lsa_mm"] = wall_gap("LCA", "LSA")
-    else:
-        info["gap_bca_lsa_mm"] = wall_gap("BCA", "LSA")
     return info
+
+
+def fork_height_mm(branch: Vessel, other: Vessel) -> float:
+    """How far past its ostium (the parent wall) ``branch``'s tube separates from ``other``'s.
+
+    The carina of two branches that share an ostium: the arc length along ``branch`` from its
+    ``wall_index`` to its first sample whose tube no longer overlaps ``other``'s tube (0 when
+    they are apart already at the wall, inf when they never separate).
+    """
+    tree = cKDTree(other.centerline_mm)
+    dist, idx = tree.query(branch.centerline_mm)
+    apart = dist > branch.radius_mm + other.radius_mm[idx]
+    wall = branch.wall_index or 0
+    later = np.nonzero(apart[wall:])[0]
+    if len(later) == 0:
+        return math.inf
+    s = branch.arclength_mm
+    return float(s[wall + later[0]] - s[wall])

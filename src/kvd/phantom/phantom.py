@@ -15,9 +15,10 @@ from scipy.spatial import cKDTree
 from kvd.phantom.geometry import (
     ARCH_TYPE_BCA_HEIGHT,
     ARCH_TYPES,
+    BOVINE_FORK_MAX_MM,
     BRANCHES,
+    GAP_BCA_LCA_BOVINE_RANGE_MM,
     GAP_BCA_LCA_RANGE_MM,
-    GAP_BCA_LSA_BOVINE_RANGE_MM,
     GAP_LCA_LSA_RANGE_MM,
     NAMED_PARAMS,
     TARGETS,
@@ -31,6 +32,12 @@ from kvd.phantom.lumen import build_lumen_sdf, vessel_bounds
 from kvd.phantom.sdf import SDFGrid
 
 _FORMAT_VERSION = 1
+#: Version of the phantom generator (tree geometry, validation, random draws, lumen SDF). Bump
+#: it with any change to what ``Phantom.random(seed)`` builds: a phantom pool
+#: (:mod:`kvd.phantom.pool`) records it, with a fingerprint of the generator's code, and
+#: rebuilds what another version built. 2: the bovine LCA shares the BCA's ostium (it was a
+#: branch ~15 mm up the BCA).
+GENERATOR_VERSION = 2
 _MAX_RANDOM_TRIES = 50
 # Named phantoms are rebuilt often (every test, every env); keep a few built ones and hand
 # out deep copies so a caller's edits never leak into another's phantom.
@@ -151,15 +158,18 @@ class Phantom:
 
     @property
     def arch_type(self) -> str:
-        """'I', 'II' or 'III' from the measured BCA height; 'bovine' when the LCA leaves the BCA."""
-        if self.vessels["LCA"].parent == "BCA":
+        """'I', 'II' or 'III' from the measured BCA height; 'bovine' for a common-origin arch
+        (the LCA sharing the BCA's ostium; phantoms saved before the generator's version 2
+        modelled it as a branch of the BCA)."""
+        if self.params.get("bovine") or self.vessels["LCA"].parent == "BCA":
             return "bovine"
         return classify_arch(self.anatomy["bca_height_lca_diameters"])
 
     def centerline_path(self, target: str, step_mm: float = 1.0) -> np.ndarray:
         """Centerline route from the start position to a target, resampled every ``step_mm``.
 
-        Runs up the aorta to the branch's ostium (through the BCA for the bovine LCA) and
+        Runs up the aorta to the branch's ostium (through its parent when the branch leaves
+        another branch) and
         along the branch to the target. Each turn from parent into branch is rounded by a
         quadratic Bezier inside the parent lumen (half the parent radius on each side).
 
@@ -339,11 +349,12 @@ def validate_tree(
         problems.append(
             f"BCA height {info['bca_height_lca_diameters']:.2f} LCA diameters is not type {p.arch_type}"
         )
-    checks = (
-        [("gap_bca_lsa_mm", GAP_BCA_LSA_BOVINE_RANGE_MM)]
-        if p.bovine
-        else [("gap_bca_lca_mm", GAP_BCA_LCA_RANGE_MM), ("gap_lca_lsa_mm", GAP_LCA_LSA_RANGE_MM)]
-    )
+    checks = [
+        ("gap_bca_lca_mm", GAP_BCA_LCA_BOVINE_RANGE_MM if p.bovine else GAP_BCA_LCA_RANGE_MM),
+        ("gap_lca_lsa_mm", GAP_LCA_LSA_RANGE_MM),
+    ]
+    if p.bovine:
+        checks.append(("bovine_fork_mm", (0.0, BOVINE_FORK_MAX_MM)))
     for key, (lo, hi) in checks:
         if not lo <= info[key] <= hi:
             problems.append(f"{key} {info[key]:.1f} outside [{lo}, {hi}]")
