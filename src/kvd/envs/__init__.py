@@ -10,8 +10,6 @@ Registered ids (all take ``NavEnvConfig`` fields as keyword overrides, and ``pla
   (``Dict(image=..., state=...)``, not in the paper; see ``NavEnvConfig.knowledge_state``).
 """
 
-from gymnasium.envs.registration import register, registry
-
 from kvd.envs.nav_env import (
     REWARD_MODELS,
     STATE_FEATURES,
@@ -20,27 +18,9 @@ from kvd.envs.nav_env import (
     NavEnvConfig,
 )
 from kvd.envs.observations import OBSERVATION_MODELS, ExplicitMarks, explicit_observation
+from kvd.registration import ENV_IDS, register_envs
 
-ENV_IDS: dict[str, dict[str, object]] = {
-    "kvd/GuidewireNav-v0": {"observation": "explicit", "reward": "pnr"},
-    "kvd/GuidewireNavRaw-v0": {"observation": "raw", "reward": "euclidean"},
-    "kvd/GuidewireNavExplicit-v0": {"observation": "explicit", "reward": "euclidean"},
-    "kvd/GuidewireNavRawPNR-v0": {"observation": "raw", "reward": "pnr"},
-    "kvd/GuidewireNavState-v0": {
-        "observation": "explicit",
-        "reward": "pnr",
-        "knowledge_state": True,
-    },
-}
-
-for _env_id, _kwargs in ENV_IDS.items():
-    if _env_id not in registry:
-        register(
-            id=_env_id,
-            entry_point="kvd.envs.nav_env:GuidewireNavEnv",
-            kwargs=dict(_kwargs),
-            max_episode_steps=None,  # the env truncates itself (NavEnvConfig.max_episode_steps)
-        )
+register_envs()  # also done by `import kvd`; kept so importing kvd.envs alone suffices
 
 __all__ = [
     "ENV_IDS",
