@@ -1,15 +1,25 @@
 """Success of navigation policies on anatomies they were not trained on (random phantoms).
 
-Prints ``key: value`` lines: ``sr_TARGET`` (fraction of ``Phantom.random(seed)`` phantoms,
-seeds FIRST..FIRST+N-1, on which one deterministic test episode reached the target) and
-``failed_TARGET`` (the seeds missed). Default: the shipped policies, oracle tip, 612x512
-render. Run by hand: ``python -m benchmarks.generalization [--phantoms 20] [--policy-dir D]``.
+One deterministic test episode per phantom and target on ``Phantom.random(seed)``, seeds
+FIRST.. (the first N of the chosen arch types), through the same code as ``kvd eval
+--phantoms`` (:func:`kvd.evaluation.generalization.evaluate_on_phantoms`; it refuses a
+policy's training phantoms). Prints ``key: value`` lines: ``sr_T`` per target, ``sr_low_T``
+and ``sr_high_T`` (95% Wilson interval), ``sr_type_A`` per arch type, ``movement_mm_T``,
+``path_length_mm_T`` (BDA-star), ``movement_ratio_T``, ``retraction_mm_T`` (means over the
+episodes), ``failed_T`` (the seeds missed) and ``wall_s``; the report, trajectories and a
+picture of every failure go to --out.
+
+Default: the shipped `kvd demo` policies, oracle tip and segmentation, 20 phantoms from seed 0.
+Run by hand: ``python -m benchmarks.generalization --policy P --first-seed S --phantoms 100
+[--arch-types I II III] [--tip detector --segmenter frunet]``. Keep your own evaluations
+below seed 10000 (10000-99999 are reserved for independent checks).
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import time
 from pathlib import Path
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
@@ -19,41 +29,50 @@ os.environ.setdefault("NUMBA_NUM_THREADS", "1")
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--policy", type=Path, default=None, help="default: the demo's policies")
+    parser.add_argument("--policy-dir", type=Path, default=None, help="(old name of --policy)")
     parser.add_argument("--phantoms", type=int, default=20)
     parser.add_argument("--first-seed", type=int, default=0)
     parser.add_argument("--episode-seed", type=int, default=0)
-    parser.add_argument("--policy-dir", type=Path, default=None)
     parser.add_argument("--targets", nargs="+", default=["LSA", "LCA", "BCA"])
+    parser.add_argument("--arch-types", nargs="+", default=None, help="I II III bovine")
+    parser.add_argument("--tip", choices=("oracle", "detector"), default="oracle")
+    parser.add_argument("--segmenter", choices=("oracle", "frunet"), default="oracle")
+    parser.add_argument("--pool", type=Path, default=None, help="load the phantoms from a pool")
+    parser.add_argument("--out", type=Path, default=Path("kvd_out/generalization"))
     args = parser.parse_args()
 
     import torch
-    from tqdm import tqdm
 
     torch.set_num_threads(1)
-    from kvd.cli.demo import shipped_policy_path
-    from kvd.evaluation.rollout import PlatformTap, load_policy, make_run_env, run_episode
-    from kvd.phantom import Phantom
-    from kvd.sim import SimPlatform
+    from kvd.cli.demo import POLICY_SETS
+    from kvd.evaluation.generalization import evaluate_on_phantoms, policy_paths, select_seeds
+    from kvd.phantom.pool import PhantomPool
 
-    results = {}
-    for target in args.targets:
-        policy = load_policy(shipped_policy_path(target, args.policy_dir))
-        env_cfg = policy.config.env_config()
-        camera = env_cfg.camera()
-        seeds = range(args.first_seed, args.first_seed + args.phantoms)
-        failed = []
-        for seed in tqdm(seeds, desc=target, leave=False):
-            platform = SimPlatform(Phantom.random(seed), camera=camera, limits=env_cfg.limits)
-            env = make_run_env(policy, PlatformTap(platform), target=target)
-            traj = run_episode(env, policy, seed=args.episode_seed)
-            env.close()
-            if not traj.success:
-                failed.append(seed)
-        results[target] = (1.0 - len(failed) / args.phantoms, failed)
-    for target, (sr, _) in results.items():
-        print(f"sr_{target}: {sr:.2f}")
-    for target, (_, failed) in results.items():
-        print(f"failed_{target}: {' '.join(map(str, failed)) or '-'}")
+    source = args.policy or args.policy_dir or POLICY_SETS["state"]
+    paths = policy_paths(source, args.targets)
+    pool = None if args.pool is None else PhantomPool(args.pool)
+    seeds = select_seeds(args.first_seed, args.phantoms, args.arch_types, pool=pool)
+    if len(seeds) < args.phantoms:
+        print(f"note: only {len(seeds)} phantoms of types {args.arch_types} found")
+    t0 = time.perf_counter()
+    report = evaluate_on_phantoms(
+        paths,
+        seeds,
+        args.out,
+        tip=args.tip,
+        segmenter=args.segmenter,
+        episode_seed=args.episode_seed,
+        pool_dir=args.pool,
+    )
+    print(f"policy: {', '.join(dict.fromkeys(str(p) for p in paths.values()))}")
+    print(
+        f"phantoms: {len(seeds)} (seeds {seeds[0]}-{seeds[-1]}, types {args.arch_types or 'all'})"
+    )
+    for line in report.lines():
+        print(line)
+    print(f"wall_s: {time.perf_counter() - t0:.0f}")
+    print(f"report: {args.out / 'report.md'}")
 
 
 if __name__ == "__main__":

@@ -104,9 +104,10 @@ def test_bovine_lca_shares_the_bca_ostium():
     assert GAP_BCA_LCA_BOVINE_RANGE_MM[0] <= info["gap_bca_lca_mm"] <= 0.0
     assert 0.0 <= info["bovine_fork_mm"] <= BOVINE_FORK_MAX_MM
     walls = [v.centerline_mm[v.wall_index] for v in (lca, bca)]
-    assert np.linalg.norm(walls[0] - walls[1]) < lca.radius_mm[lca.wall_index] + bca.radius_mm[
-        bca.wall_index
-    ]
+    assert (
+        np.linalg.norm(walls[0] - walls[1])
+        < lca.radius_mm[lca.wall_index] + bca.radius_mm[bca.wall_index]
+    )
     assert validate_tree(vessels, p, info) == []
 
 

@@ -145,3 +145,124 @@ def load_exported(path: str | Path) -> tuple[ExportedPolicy, str]:
         policy, int(payload["num_timesteps"]), str(payload["source"]), dict(payload["evaluation"])
     )
     return exported, json.dumps(payload["config"])
+
+
+def train_command(config: Any) -> str:
+    """The ``kvd train`` command line that makes a run of ``config`` (a ``TrainConfig``), as
+    far as the CLI can say it (tiny-net test settings are not CLI options)."""
+    from kvd.cli.train import DEFAULTS
+    from kvd.envs.randomization import GROUPS, RandomizationConfig
+
+    parts = ["kvd train", f"--target {config.target}", f"--variant {config.variant}"]
+    parts.append(f"--steps {config.total_steps}")
+    parts.append(f"--seed {config.seed}")
+    options = {
+        "batch_size": config.batch_size,
+        "buffer_size": config.buffer_size,
+        "learning_starts": config.learning_starts,
+        "train_freq": config.train_freq,
+        "gradient_steps": config.gradient_steps,
+        "checkpoint_every": config.checkpoint_every,
+        "eval_every": config.eval_every,
+        "eval_episodes": config.eval_episodes,
+        "n_envs": config.n_envs,
+    }
+    for k, v in options.items():
+        if v != DEFAULTS[k]:
+            parts.append(f"--{k.replace('_', '-')} {v}")
+    env = config.env
+    if env.get("tip_source", "oracle") != "oracle":
+        parts.append(f"--tip-source {env['tip_source']}")
+    if env.get("tip_noise_px"):
+        parts.append(f"--tip-noise-px {env['tip_noise_px']:g}")
+    if env.get("phantom_seeds") is not None:
+        lo, hi = env["phantom_seeds"]
+        if env.get("phantom_pool"):
+            parts.append(f"--phantoms random:{lo}-{hi}")
+        else:
+            parts.append(f"--phantom-seeds {lo} {hi}")
+    elif env.get("phantom"):
+        parts.append(f"--phantoms {env['phantom']}")
+    rand = RandomizationConfig.from_any(env.get("randomization"))
+    if rand.enabled:
+        on = [g for g in GROUPS if rand._on(g)]
+        if rand == RandomizationConfig.groups(on):
+            parts.append("--randomize" + ("" if len(on) == len(GROUPS) else " " + " ".join(on)))
+        else:
+            parts.append("(randomization set in code: see below)")
+    if env.get("binned_noise"):
+        parts.append("--binned-noise")
+    if config.normalize_features:
+        parts.append("--normalize-features")
+    return " ".join(parts)
+
+
+def model_card(
+    config: Any, path: str | Path, *, num_timesteps: int, source: str, evaluation: dict[str, Any]
+) -> str:
+    """A markdown model card of an exported policy: what it is, how it was trained (command,
+    training targets and phantoms, domain randomization), where it came from, and the
+    metrics stored with it. Written by ``kvd export-policy`` next to the ``.pt``; add the
+    measured figures (``kvd eval``) by hand."""
+    from kvd.envs import STATE_FEATURES
+    from kvd.envs.randomization import RandomizationConfig
+
+    p = Path(path)
+    env = config.env
+    target = config.target
+    what_target = (
+        "every target (LSA, LCA, BCA: drawn per training episode, `--target any`)"
+        if target == "any"
+        else f"the {target}"
+    )
+    seeds = env.get("phantom_seeds")
+    if seeds is not None:
+        lo, hi = seeds
+        phantoms = (
+            f"`Phantom.random` seeds {lo}-{hi - 1} ({hi - lo} anatomies, one drawn per episode"
+            + (f"; pool `{env['phantom_pool']}`" if env.get("phantom_pool") else "")
+            + f"). Evaluate on other seeds: `kvd eval --policy {p.name} --phantoms "
+            f"random:A-B` refuses these."
+        )
+    else:
+        phantoms = f"the fixed phantom `{env.get('phantom', 'arch-I')}` only"
+    rand = RandomizationConfig.from_any(env.get("randomization")).describe()
+    lines = [
+        f"# {p.name}: navigation policy to {what_target} (SAC actor, `{config.variant}` variant)",
+        "",
+        f"- **What it is**: the actor of a SAC policy (stable-baselines3, {list(config.net_arch)} "
+        "ReLU, deterministic mean in test mode), input "
+        + (
+            f"the {len(STATE_FEATURES)}-entry knowledge state vector (`kvd.envs.STATE_FEATURES`)"
+            if config.variant == "state"
+            else f"the `{config.variant}` observation (encoder {config.encoder})"
+        )
+        + ", output (push/pull, rotation) in [-1, 1]^2.",
+        f"- **Command**: `{train_command(config)}`, then `kvd export-policy` of it.",
+        f"- **Trained** for {num_timesteps} steps on {phantoms}",
+        f"- **Tip source in training**: {env.get('tip_source', 'oracle')}"
+        + (f", oracle noise {env['tip_noise_px']:g} full-res px" if env.get("tip_noise_px") else "")
+        + (", binned sensor noise" if env.get("binned_noise") else ""),
+        "- **Domain randomization**: " + ("off" if not rand else "; ".join(rand)),
+        f"- **Exported from**: `{source}`",
+    ]
+    selection = evaluation.get("selection")
+    if selection:
+        lines.append(f"- **Checkpoint choice**: {json.dumps(selection)}")
+    metrics = evaluation.get("metrics")
+    if metrics:
+        sr = metrics.get("sr_pct", {}).get("mean")
+        meta = evaluation.get("meta", {})
+        lines.append(
+            f"- **Test** ({meta.get('target', '?')}, {meta.get('tip', '?')} tip, seeds "
+            f"{meta.get('seeds', '?')}): SR {sr:.0f}%"
+            if sr is not None
+            else "- **Test**: see metrics"
+        )
+    lines += [
+        "- **Figures to add**: `kvd eval --policy FILE` (its training phantom, 20 episodes per "
+        "target) and `python -m benchmarks.generalization --policy FILE --first-seed S "
+        "--phantoms 100` on unseen anatomies (seeds below 10000, outside the training range).",
+        "",
+    ]
+    return "\n".join(lines)

@@ -91,7 +91,8 @@ class TrainConfig:
     """One SAC training run.
 
     Attributes:
-        target: ``"LSA"``, ``"LCA"``, ``"BCA"`` or ``"random"``.
+        target: ``"LSA"``, ``"LCA"``, ``"BCA"`` or ``"any"`` (drawn per episode: one policy
+            for all three; ``"random"`` is the old name, stored as ``"any"``).
         variant: A key of :data:`VARIANTS`.
         total_steps: Env steps of the whole run (paper: 150k LSA, 300k LCA/BCA).
         seed: Seed of SAC and of the episode draws.
@@ -123,7 +124,10 @@ class TrainConfig:
         eval_every: Steps between evaluations; 0 disables.
         eval_episodes: Episodes per evaluation.
         n_envs: Parallel envs (SubprocVecEnv when > 1).
-        env: Extra ``NavEnvConfig`` fields (e.g. ``{"tip_source": "detector"}``).
+        env: Extra ``NavEnvConfig`` fields (e.g. ``{"tip_source": "detector"}``). Its
+            ``phantom_seeds`` are the run's training phantoms (``kvd eval --phantoms`` refuses
+            them); seeds 10000-99999 are refused (reserved for independent checks).
+            ``randomization`` is stored as a dict.
         progress: Show the tqdm bar.
     """
 
@@ -156,9 +160,11 @@ class TrainConfig:
             raise ValueError(
                 f"TrainConfig.variant must be one of {sorted(VARIANTS)}, got {self.variant!r}"
             )
-        if self.target not in (*TARGETS, "random"):
+        if self.target == "random":
+            object.__setattr__(self, "target", "any")
+        if self.target not in (*TARGETS, "any"):
             raise ValueError(
-                f"TrainConfig.target must be one of {(*TARGETS, 'random')}, got {self.target!r}"
+                f"TrainConfig.target must be one of {(*TARGETS, 'any')}, got {self.target!r}"
             )
         if self.encoder not in ENCODERS:
             raise ValueError(
@@ -191,7 +197,17 @@ class TrainConfig:
             )
         if not (0 < self.learning_rate < 1 and 0 < self.gamma <= 1):
             raise ValueError("TrainConfig.learning_rate must be in (0, 1) and gamma in (0, 1]")
-        NavEnvConfig(**self.env)  # unknown or invalid env fields fail here, not mid-run
+        env_cfg = NavEnvConfig(**self.env)  # unknown or invalid env fields fail here, not mid-run
+        if "randomization" in self.env:  # one form (a dict), so saved and new configs compare
+            env = {**self.env, "randomization": env_cfg.randomization.to_dict()}
+            object.__setattr__(self, "env", env)
+        if env_cfg.phantom_seeds is not None:
+            from kvd.phantom.pool import check_training_seeds
+
+            try:
+                check_training_seeds(*env_cfg.phantom_seeds)
+            except ValueError as exc:
+                raise ValueError(f"TrainConfig.env['phantom_seeds']: {exc}") from None
 
     def env_config(self) -> NavEnvConfig:
         """The env configuration this run trains on."""

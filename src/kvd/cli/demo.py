@@ -35,10 +35,13 @@ POLICY_SETS = {"state": MODELS_DIR, "kvd": MODELS_DIR / "kvd"}
 
 def shipped_policy_path(target: str, folder: Path | None = None, policies: str = "state") -> Path:
     """Where the navigation policy of ``target`` lives: in ``folder`` when given, else in the
-    shipped set ``policies`` (see :data:`POLICY_SETS`)."""
+    shipped set ``policies`` (see :data:`POLICY_SETS`). A folder's ``nav_any.pt`` (a policy
+    trained with ``--target any``) serves every target; else ``nav_T.pt`` serves T."""
     if folder is None and policies not in POLICY_SETS:
         raise ValueError(f"policies must be one of {sorted(POLICY_SETS)}, got {policies!r}")
-    return (folder or POLICY_SETS[policies]) / f"nav_{target}.pt"
+    base = folder or POLICY_SETS[policies]
+    generalist = base / "nav_any.pt"
+    return generalist if generalist.is_file() else base / f"nav_{target}.pt"
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -67,7 +70,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--policy-dir",
         type=Path,
         default=None,
-        help="folder with nav_LSA.pt, nav_LCA.pt, nav_BCA.pt (instead of --policies)",
+        help="folder with nav_LSA.pt, nav_LCA.pt, nav_BCA.pt, or nav_any.pt for all three "
+        "(instead of --policies)",
+    )
+    p.add_argument(
+        "--policy",
+        type=Path,
+        default=None,
+        help="one policy (.pt, .zip or `kvd train` run folder) trained with --target any, for "
+        "every target (instead of --policies)",
     )
     p.add_argument("--max-steps", type=int, default=None, help="default: the policy's (50)")
     p.add_argument("--seed", type=int, default=0, help="episode seed (start rotation, jitter)")
@@ -89,6 +100,7 @@ class DemoConfig:
     phantom: str = "arch-I"
     out: Path = Path("kvd_out/demo")
     policy_dir: Path | None = None
+    policy: Path | None = None
     policies: str = "state"
     max_steps: int | None = None
     seed: int = 0
@@ -149,8 +161,13 @@ def run_demo(cfg: DemoConfig) -> DemoResult:
             f"(default {DEMO_WIDTH_PX})"
         )
     try:
-        paths = {t: shipped_policy_path(t, cfg.policy_dir, cfg.policies) for t in cfg.targets}
-    except ValueError as exc:  # an unknown policy set
+        if cfg.policy is not None:
+            from kvd.evaluation.generalization import policy_paths
+
+            paths = policy_paths(cfg.policy, cfg.targets)
+        else:
+            paths = {t: shipped_policy_path(t, cfg.policy_dir, cfg.policies) for t in cfg.targets}
+    except (ValueError, FileNotFoundError) as exc:  # an unknown set, a single-target policy
         raise DemoError(str(exc)) from exc
     missing = [str(p) for p in paths.values() if not p.is_file()]
     if missing:
@@ -158,19 +175,22 @@ def run_demo(cfg: DemoConfig) -> DemoResult:
             "navigation policy not found: "
             + ", ".join(missing)
             + (
-                " (train one with `kvd train --variant kvd+state --target T --out runs/T` and "
-                "`kvd export-policy runs/T --out nav_T.pt`, then pass --policy-dir)"
+                " (train one with `kvd train --variant state --target T --out runs/T` and "
+                "`kvd export-policy runs/T --out nav_T.pt`, or one for all targets with "
+                "--target any exported as nav_any.pt, then pass --policy-dir)"
                 if cfg.policy_dir is not None
                 else " (a shipped file is missing: reinstall kvd)"
             )
         )
     t0 = time.perf_counter()
     policies = {}
+    by_file: dict[Path, Any] = {}  # one any-target policy file serves several targets
     for t, p in paths.items():
         try:
-            policies[t] = load_policy(p)
+            policies[t] = by_file[p] if p in by_file else load_policy(p)
         except (FileNotFoundError, ValueError) as exc:
             raise DemoError(str(exc)) from exc
+        by_file[p] = policies[t]
     sec["models"] += time.perf_counter() - t0
 
     try:
@@ -348,8 +368,20 @@ def demo_table(
 
 def _demo(args: argparse.Namespace) -> int:
     targets = TARGETS if args.target == "all" else (args.target,)
-    if args.policies is not None and args.policy_dir is not None:
-        print("kvd demo: give --policies or --policy-dir, not both", file=sys.stderr)
+    given = [
+        o
+        for o, v in (
+            ("--policies", args.policies),
+            ("--policy-dir", args.policy_dir),
+            ("--policy", args.policy),
+        )
+        if v is not None
+    ]
+    if len(given) > 1:
+        print(
+            f"kvd demo: give one of --policies, --policy-dir, --policy, not both ({' and '.join(given)})",
+            file=sys.stderr,
+        )
         return 2
     if args.max_steps is not None and not 1 <= args.max_steps <= 100_000:
         print(
@@ -361,6 +393,7 @@ def _demo(args: argparse.Namespace) -> int:
         phantom=args.phantom,
         out=args.out,
         policy_dir=args.policy_dir,
+        policy=args.policy,
         policies=args.policies or "state",
         max_steps=args.max_steps,
         seed=args.seed,

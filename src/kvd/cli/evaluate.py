@@ -21,10 +21,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
     p = subparsers.add_parser(
         "eval",
-        help="test a trained policy (deterministic, seeds 0..N-1): Table I metrics",
+        help="test a trained policy (deterministic, seeds 0..N-1): Table I metrics; "
+        "--phantoms random:LOW-HIGH: on unseen anatomies",
         description="Run N test episodes of a trained policy on the sim (reset seeds "
         "FIRST_SEED..FIRST_SEED+N-1, deterministic actions) and write metrics.json, metrics.md "
-        "and the trajectories (JSON) under --out.",
+        "and the trajectories (JSON) under --out. With --phantoms random:LOW-HIGH: one "
+        "episode per phantom Phantom.random(LOW..HIGH-1) and target (refused if the policy "
+        "trained on any of them); SR per target with a 95%% Wilson interval, SR per arch type, "
+        "movement over the BDA-star path length, retraction, and a picture of every failed "
+        "episode under --out/failures/.",
     )
     p.add_argument(
         "--policy",
@@ -33,10 +38,52 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="`kvd train` run folder, SB3 .zip, or exported .pt",
     )
     p.add_argument("--target", choices=_TARGETS, default=None, help="default: the policy's")
-    p.add_argument("--episodes", type=int, default=20)
-    p.add_argument("--first-seed", type=int, default=0)
+    p.add_argument(
+        "--targets",
+        nargs="+",
+        choices=_TARGETS,
+        default=None,
+        help="several targets (an any-target policy, or a folder of nav_T.pt files with "
+        "--phantoms); default: the policy's target, all three for an any-target policy",
+    )
+    p.add_argument("--episodes", type=int, default=None, help="default: 20 (without --phantoms)")
+    p.add_argument(
+        "--first-seed",
+        type=int,
+        default=0,
+        help="reset seed of the first episode (with --phantoms: of every episode)",
+    )
     p.add_argument("--tip", choices=("oracle", "detector"), default="oracle")
-    p.add_argument("--out", type=Path, default=None, help="default: POLICY_RUN/test")
+    p.add_argument(
+        "--segmenter",
+        choices=("oracle", "frunet"),
+        default="oracle",
+        help="vessel map: the sim's lumen mask (default) or the shipped FR-UNet",
+    )
+    p.add_argument(
+        "--phantoms",
+        metavar="random:LOW-HIGH",
+        default=None,
+        help="test on the unseen anatomies Phantom.random(LOW..HIGH-1) (or pool:DIR), one "
+        "episode per phantom and target",
+    )
+    p.add_argument(
+        "--pool", default=None, help="with --phantoms random:...: load them from this pool"
+    )
+    p.add_argument(
+        "--arch-types",
+        nargs="+",
+        choices=("I", "II", "III", "bovine"),
+        default=None,
+        help="with --phantoms: only the phantoms of these arch types",
+    )
+    p.add_argument(
+        "--out",
+        type=Path,
+        default=None,
+        help="default: POLICY_RUN/test (POLICY_RUN/test_T per target; with --phantoms: "
+        "POLICY_RUN/generalization)",
+    )
     p.add_argument(
         "--binned-noise",
         choices=("on", "off"),
@@ -123,26 +170,96 @@ def _eval(args: argparse.Namespace) -> int:
     from kvd.evaluation.reproduce import evaluate_policy
     from kvd.evaluation.tables import metrics_table
 
-    out = args.out
-    if out is None:
-        base = args.policy if args.policy.is_dir() else args.policy.parent
-        out = base / "test"
+    if args.target is not None and args.targets is not None:
+        print("kvd eval: give --target or --targets, not both", file=sys.stderr)
+        return 2
+    base = args.policy if args.policy.is_dir() else args.policy.parent
     try:
-        s = evaluate_policy(
-            args.policy,
-            out,
-            target=args.target,
-            episodes=args.episodes,
-            tip=args.tip,
-            first_seed=args.first_seed,
-            progress=not args.no_progress,
-            binned_noise=None if args.binned_noise is None else args.binned_noise == "on",
-        )
+        if args.phantoms is not None:
+            return _eval_phantoms(args, base)
+        if args.pool is not None or args.arch_types is not None:
+            raise ValueError("--pool and --arch-types belong to --phantoms")
+        targets = args.targets or ([args.target] if args.target else None)
+        if targets is None and args.policy.exists():
+            from kvd.evaluation.generalization import trained_target
+
+            targets = list(_TARGETS) if trained_target(args.policy) == "any" else [None]
+        targets = targets or [None]
+        for target in targets:
+            out = args.out or base / "test"
+            if len(targets) > 1:
+                out = (args.out or base) / f"test_{target}"
+            s = evaluate_policy(
+                args.policy,
+                out,
+                target=target,
+                episodes=20 if args.episodes is None else args.episodes,
+                tip=args.tip,
+                segmenter=args.segmenter,
+                first_seed=args.first_seed,
+                progress=not args.no_progress,
+                binned_noise=None if args.binned_noise is None else args.binned_noise == "on",
+            )
+            if len(targets) > 1:
+                print(f"## {target}")
+            print(metrics_table(s))
+            print(f"wrote {out / 'metrics.json'}, {out / 'metrics.md'} and {out / 'trajectories'}/")
     except (FileNotFoundError, ValueError) as exc:
         print(f"kvd eval: {exc}", file=sys.stderr)
         return 2
-    print(metrics_table(s))
-    print(f"wrote {out / 'metrics.json'}, {out / 'metrics.md'} and {out / 'trajectories'}/")
+    return 0
+
+
+def _eval_phantoms(args: argparse.Namespace, base: Path) -> int:
+    """``kvd eval --phantoms``: the leak-proof evaluation on unseen random phantoms."""
+    from kvd.evaluation.generalization import (
+        evaluate_on_phantoms,
+        policy_paths,
+        select_seeds,
+        trained_target,
+    )
+    from kvd.phantom.pool import RESERVED_SEEDS, PhantomPool, parse_phantoms, reserved
+
+    if args.episodes is not None:
+        raise ValueError("--phantoms runs one episode per phantom and target; drop --episodes")
+    chosen = parse_phantoms(args.phantoms, args.pool)
+    if chosen.seeds is None:
+        raise ValueError(
+            f"--phantoms {args.phantoms}: give random:LOW-HIGH or pool:DIR (for a named phantom, "
+            "run kvd eval without --phantoms)"
+        )
+    seeds = chosen.seed_list
+    if args.arch_types is not None:
+        pool = None if chosen.folder is None else PhantomPool(chosen.folder)
+        lo, hi = chosen.seeds
+        seeds = select_seeds(lo, hi - lo, args.arch_types, pool=pool, limit=hi - lo)
+        if not seeds:
+            raise ValueError(f"no phantom of types {args.arch_types} among {chosen.describe()}")
+    targets = args.targets or ([args.target] if args.target else None)
+    if targets is None:
+        single = args.policy.is_file() or (args.policy / "config.json").is_file()
+        trained = trained_target(args.policy) if single else "any"
+        targets = list(_TARGETS) if trained == "any" else [trained]
+    paths = policy_paths(args.policy, targets)
+    if reserved(seeds):
+        r0, r1 = RESERVED_SEEDS
+        print(f"note: seeds {r0}-{r1 - 1} are for independent checks only", file=sys.stderr)
+    out = args.out or base / "generalization"
+    report = evaluate_on_phantoms(
+        paths,
+        seeds,
+        out,
+        tip=args.tip,
+        segmenter=args.segmenter,
+        episode_seed=args.first_seed,
+        pool_dir=chosen.folder,
+        progress=not args.no_progress,
+        log=lambda line: print(line, file=sys.stderr),
+    )
+    print(report.markdown())
+    print(
+        f"wrote {out / 'report.md'}, {out / 'report.json'}, {out / 'trajectories'}/ and {out / 'failures'}/"
+    )
     return 0
 
 

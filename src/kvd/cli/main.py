@@ -17,6 +17,7 @@ from collections.abc import Sequence
 # (missing optional dependency) is reported only when its command is used.
 _COMMAND_MODULES: list[tuple[str, str | None, str]] = [
     ("kvd.cli.sim", "sim", "simulated bench: demo, phantoms"),
+    ("kvd.cli.phantoms", "phantoms", "phantom pools: build, info"),
     ("kvd.cli.perception_seg", "perception", "vessel segmentation and tip detection"),
     ("kvd.cli.perception_tip", "perception", "vessel segmentation and tip detection"),
     ("kvd.cli.knowledge", None, ""),

@@ -342,9 +342,12 @@ def _run_checked(args: argparse.Namespace) -> int:
     except (FileNotFoundError, ValueError) as exc:
         raise _SetupError(str(exc)) from exc
     tc = policy.config
-    target = args.target or (tc.target if tc.target != "random" else None)
+    target = args.target or (tc.target if tc.target in ("LSA", "LCA", "BCA") else None)
     if target is None:
-        raise _SetupError("the policy was trained on random targets: choose one with --target")
+        raise _SetupError(
+            "the policy was trained on any target (one policy for all three): choose one with "
+            "--target LSA|LCA|BCA"
+        )
     env_cfg = tc.env_config()
     max_steps = args.max_steps or env_cfg.max_episode_steps
     if not 1 <= max_steps <= 100_000:

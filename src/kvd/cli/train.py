@@ -22,7 +22,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         description="Train SAC on the simulated bench. Writes config.json, monitor CSV, "
         "TensorBoard logs, evaluations and checkpoints (model + replay buffer) under --out.",
     )
-    p.add_argument("--target", choices=["LSA", "LCA", "BCA", "random"], help="default: LSA")
+    p.add_argument(
+        "--target",
+        choices=["LSA", "LCA", "BCA", "any", "random"],
+        help="default: LSA; any: drawn per episode, one policy for all three (random: the same)",
+    )
     p.add_argument("--variant", choices=ALL_VARIANT_NAMES, help="default: kvd")
     p.add_argument("--steps", type=int, help="total env steps of the run (default: 150000)")
     p.add_argument("--seed", type=int, help="default: 0")
@@ -55,7 +59,32 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         type=int,
         nargs=2,
         metavar=("LOW", "HIGH"),
-        help="draw a random phantom per episode from seeds [LOW, HIGH)",
+        help="draw a random phantom per episode from seeds [LOW, HIGH), built in memory "
+        "(--phantoms random:LOW-HIGH keeps them in a pool on disk)",
+    )
+    p.add_argument(
+        "--phantoms",
+        metavar="SPEC",
+        help="training anatomies, one drawn per episode: random:LOW-HIGH (Phantom.random seeds "
+        "LOW..HIGH-1, built into the phantom pool --pool first, or read from it), pool:DIR "
+        "(every phantom of a `kvd phantoms build` pool) or a named phantom (default: arch-I). "
+        "Seeds 10000-99999 are reserved for independent checks and refused",
+    )
+    p.add_argument(
+        "--pool",
+        metavar="DIR",
+        help="phantom pool of --phantoms random:LOW-HIGH (default: $KVD_PHANTOM_POOL or "
+        "~/.cache/kvd/phantoms)",
+    )
+    p.add_argument(
+        "--randomize",
+        nargs="*",
+        choices=("wire", "start", "camera", "tip", "all"),
+        metavar="GROUP",
+        help="domain randomization drawn per episode: wire (tip angle 30-60 deg, tip length, "
+        "stiffness, friction), start (sheath pose, insertion), camera (look, pose jitter), "
+        "tip (detector noise, dropped detections), or all (the default without GROUP); "
+        "docs/generalization.md gives the ranges",
     )
     p.add_argument(
         "--binned-noise",
@@ -94,6 +123,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     x.add_argument("--float32", action="store_true", help="keep float32 weights")
     x.add_argument(
+        "--card",
+        type=Path,
+        default=None,
+        help="write the model card (training command, phantoms, randomization) here; "
+        "default: OUT with .md, unless that file exists",
+    )
+    x.add_argument(
         "--best",
         action="store_true",
         help="run folder: the checkpoint with the highest evaluation success rate "
@@ -131,6 +167,9 @@ DEFAULTS: dict[str, Any] = {
     "tip_source": "oracle",
     "tip_noise_px": 0.0,
     "phantom_seeds": None,
+    "phantoms": None,
+    "pool": None,
+    "randomize": None,
     "binned_noise": False,
     "normalize_features": False,
     "project_features": None,
@@ -141,7 +180,21 @@ _FIELD = {
     "obs_size": "obs_size_px",
     "project_features": "feature_projection",
 }
-_ENV_OPTIONS = ("tip_source", "tip_noise_px", "phantom_seeds", "binned_noise")
+_ENV_OPTIONS = (
+    "tip_source",
+    "tip_noise_px",
+    "phantom_seeds",
+    "binned_noise",
+    "phantoms",
+    "pool",
+    "randomize",
+)
+# The env keys each of the newer env options sets (absent: the NavEnvConfig default).
+_ENV_KEYS = {
+    "phantoms": ("phantom", "phantom_seeds", "phantom_pool"),
+    "pool": ("phantom_pool",),
+    "randomize": ("randomization",),
+}
 
 
 def _given(args: argparse.Namespace) -> dict[str, Any]:
@@ -158,10 +211,55 @@ def _config(args: argparse.Namespace) -> TrainConfig:
         env["phantom_seeds"] = tuple(a["phantom_seeds"])
     if a["binned_noise"]:
         env["binned_noise"] = True
+    env.update(_phantom_env(a["phantoms"], a["pool"], a["phantom_seeds"]))
+    if a["randomize"] is not None:
+        from kvd.envs.randomization import RandomizationConfig
+
+        env["randomization"] = RandomizationConfig.groups(a["randomize"] or ["all"]).to_dict()
     if a["project_features"] is None:
         a["project_features"] = 0 if a["normalize_features"] else TrainConfig.feature_projection
     fields = {_FIELD.get(k, k): v for k, v in a.items() if k not in _ENV_OPTIONS}
     return TrainConfig(**fields, env=env, progress=not args.no_progress)
+
+
+def _phantom_env(spec: str | None, pool: str | None, seeds: Any) -> dict[str, Any]:
+    """The env fields of ``--phantoms SPEC [--pool DIR]`` (empty without ``--phantoms``)."""
+    if spec is None:
+        if pool is not None:
+            raise ValueError("--pool belongs to --phantoms random:LOW-HIGH")
+        return {}
+    if seeds is not None:
+        raise ValueError("give --phantoms or --phantom-seeds, not both")
+    from kvd.phantom.pool import default_pool_dir, parse_phantoms
+
+    chosen = parse_phantoms(spec, pool)
+    if chosen.seeds is None:
+        if pool is not None:
+            raise ValueError("--pool belongs to --phantoms random:LOW-HIGH")
+        return {} if chosen.name == "arch-I" else {"phantom": chosen.name}
+    folder = chosen.folder or default_pool_dir()
+    return {"phantom_seeds": chosen.seeds, "phantom_pool": str(Path(folder).resolve())}
+
+
+def prepare_phantoms(config: TrainConfig) -> int:
+    """Build the phantoms of a run's pool that are missing (2 worker processes, a bar).
+
+    Returns 0, 130 when interrupted, 2 when a phantom failed its checks.
+    """
+    folder = config.env.get("phantom_pool")
+    if not folder:
+        return 0
+    from kvd.phantom.pool import PhantomPool
+
+    lo, hi = config.env["phantom_seeds"]
+    report = PhantomPool(folder).build(range(lo, hi), jobs=2, progress=config.progress)
+    if report.interrupted:
+        print("kvd train: interrupted while building the phantoms", file=sys.stderr)
+        return 130
+    if report.failed:
+        print(f"kvd train: phantoms failed their checks: {report.failed}", file=sys.stderr)
+        return 2
+    return 0
 
 
 def resume_config(args: argparse.Namespace) -> TrainConfig:
@@ -191,7 +289,15 @@ def resume_config(args: argparse.Namespace) -> TrainConfig:
     fields = {
         _FIELD.get(k, k): getattr(full, _FIELD.get(k, k)) for k in given if k not in _ENV_OPTIONS
     }
-    env = {**saved.env, **{k: full.env.get(k, False) for k in given if k in _ENV_OPTIONS}}
+    env = dict(saved.env)
+    for option in (k for k in given if k in _ENV_OPTIONS):
+        for key in _ENV_KEYS.get(option, (option,)):
+            if key in full.env:
+                env[key] = full.env[key]
+            elif option in _ENV_KEYS:
+                env.pop(key, None)  # back to the NavEnvConfig default
+            else:
+                env[key] = False
     try:
         return dataclasses.replace(saved, **fields, env=env, progress=full.progress)
     except ValueError as exc:
@@ -213,6 +319,13 @@ def _train(args: argparse.Namespace) -> int:
     except (ValueError, FileNotFoundError) as exc:
         print(f"kvd train: {exc}", file=sys.stderr)
         return 2
+    from kvd.envs.randomization import RandomizationConfig
+
+    for line in RandomizationConfig.from_any(config.env.get("randomization")).describe():
+        print(f"randomized per episode: {line}")
+    status = prepare_phantoms(config)
+    if status:
+        return status
     try:
         res = train(config, args.out, resume=args.resume)
     except ResumeError as exc:  # nothing to resume, or options that differ from the run's
@@ -310,4 +423,19 @@ def _export(args: argparse.Namespace) -> int:
         print(f"kvd export-policy: {exc}", file=sys.stderr)
         return 2
     print(f"wrote {out} ({out.stat().st_size / 1e6:.2f} MB) from {loaded.model_path}")
+    card = args.card or out.with_suffix(".md")
+    if args.card is None and card.exists():
+        print(f"kept the existing model card {card} (--card PATH writes a new one)")
+    else:
+        from kvd.agents.export import model_card
+
+        text = model_card(
+            loaded.config,
+            out,
+            num_timesteps=int(loaded.model.num_timesteps),
+            source=str(loaded.model_path),
+            evaluation=evaluation,
+        )
+        card.write_text(text, encoding="utf-8")
+        print(f"wrote the model card {card}")
     return 0

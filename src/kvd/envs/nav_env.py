@@ -17,6 +17,8 @@ from kvd.envs.observations import (
     explicit_observation,
     resize_gray_to_rgb,
 )
+from kvd.envs.randomization import PerturbedTipDetector, RandomizationConfig
+from kvd.envs.randomization import draw as draw_randomization
 from kvd.envs.rewards import (
     continuous_reward,
     nearest_path_point,
@@ -30,6 +32,8 @@ from kvd.platform import MotionReport, Platform
 from kvd.robot import ActionLimits
 
 TARGETS = ("LSA", "LCA", "BCA")
+#: ``NavEnvConfig.target`` values that draw the target per episode ("random" is the old name).
+ANY_TARGET = ("any", "random")
 REWARD_MODELS = ("pnr", "euclidean")
 TIP_SOURCES = ("oracle", "detector")
 #: Entries of the knowledge state vector (``NavEnvConfig.knowledge_state``), each scaled to
@@ -66,7 +70,10 @@ class NavEnvConfig:
     ``render_width_px``.
 
     Attributes:
-        target: ``"LSA"``, ``"LCA"``, ``"BCA"``, or ``"random"`` (drawn per episode).
+        target: ``"LSA"``, ``"LCA"``, ``"BCA"``, or ``"any"``: drawn per episode (uniformly;
+            ``"random"`` is an alias, stored as ``"any"``). The explicit observation marks the
+            drawn target and the state vector has the offset to it, so one policy can serve
+            all three.
         target_px: Explicit target (x, y) in frame px (bench); None takes it from the phantom.
         observation: ``"explicit"`` (paper EO) or ``"raw"`` (the frame).
         reward: ``"pnr"`` (paper path navigation reward) or ``"euclidean"`` (CathSim-style).
@@ -77,6 +84,9 @@ class NavEnvConfig:
         phantom: Named phantom of the sim platform (``Phantom.named``).
         phantom_seeds: ``(low, high)``: draw ``Phantom.random(seed)`` per episode with seed
             in ``[low, high)``; None keeps ``phantom``.
+        phantom_pool: Folder of a phantom pool (:mod:`kvd.phantom.pool`) the drawn phantoms
+            are loaded from (~0.2 s; built and saved there when missing); None builds them in
+            memory (~0.3 s each). Either way the last ``platform_cache_size`` stay loaded.
         render_width_px: Sim camera width (same field of view as the 5 MP camera).
         render_height_px: Sim camera height.
         reference_width_px: Width of the full-resolution camera the pixel parameters refer to.
@@ -118,7 +128,11 @@ class NavEnvConfig:
             0.75, ``python -m benchmarks.encoder_probe``), and they move more with sensor
             noise than with one step of the wire; the state gives these numbers exactly.
         state_lookahead_mm: How far along the path the state's path direction looks.
-        platform_cache_size: Sim platforms kept when phantoms are drawn per episode.
+        platform_cache_size: Sim platforms kept when phantoms are drawn per episode (an LRU
+            cache; each holds its phantom's lumen SDF, ~35-45 MiB, and its vessel map).
+        randomization: Domain randomization drawn per episode (wire, start pose, camera,
+            tip detection; :class:`kvd.envs.randomization.RandomizationConfig`, a dict is
+            converted). Off by default: an env without it draws what it drew before.
     """
 
     target: str = "LSA"
@@ -155,10 +169,22 @@ class NavEnvConfig:
     knowledge_state: bool = False
     state_lookahead_mm: float = 10.0
     platform_cache_size: int = 4
+    phantom_pool: str | None = None
+    randomization: RandomizationConfig = field(default_factory=RandomizationConfig)
 
     def __post_init__(self) -> None:
+        if self.target == "random":
+            object.__setattr__(self, "target", "any")
+        object.__setattr__(self, "randomization", RandomizationConfig.from_any(self.randomization))
+        if self.phantom_pool is not None:
+            if not isinstance(self.phantom_pool, str) or not self.phantom_pool:
+                raise ValueError(
+                    f"NavEnvConfig.phantom_pool must be a folder name or None, got {self.phantom_pool!r}"
+                )
+            if self.phantom_seeds is None:
+                raise ValueError("NavEnvConfig.phantom_pool needs phantom_seeds (low, high)")
         choices = {
-            "target": (*TARGETS, "random"),
+            "target": (*TARGETS, *ANY_TARGET),
             "observation": OBSERVATION_MODELS,
             "reward": REWARD_MODELS,
             "tip_source": TIP_SOURCES,
@@ -249,7 +275,9 @@ class _World:
     platform: Platform
     knowledge: Knowledge
     oracle: Any  # the OracleTipDetector whose rng is reseeded per episode, or None
-    key: tuple
+    segmenter: str  # what makes the vessel map: part of its cache key
+    perturb: PerturbedTipDetector | None = None  # tip noise / dropout (randomization)
+    base_rod: Any = None  # the platform's own RodConfig (the wire randomization's base)
 
 
 class GuidewireNavEnv(gym.Env):
@@ -299,6 +327,8 @@ class GuidewireNavEnv(gym.Env):
             raise ValueError("phantom_seeds draws sim platforms; do not pass a platform as well")
         self._worlds: OrderedDict[Any, _World] = OrderedDict()
         self._detector: Any = None
+        self._pool: Any = None
+        self.phantom_seed: int | None = None
         if platform is not None:
             self._world = self._make_world(platform, knowledge)
         else:
@@ -350,6 +380,9 @@ class GuidewireNavEnv(gym.Env):
     def _make_world(self, platform: Platform, knowledge: Knowledge | None) -> _World:
         cfg = self.config
         detector, oracle = self._tip_detector(platform)
+        perturb = PerturbedTipDetector(detector) if cfg.randomization.tip else None
+        if perturb is not None:
+            detector = perturb
         if knowledge is None:
             if cfg.segmenter_weights is None:
                 segmenter: Any = "oracle"
@@ -362,10 +395,34 @@ class GuidewireNavEnv(gym.Env):
             knowledge = Knowledge(
                 segmenter, detector, cfg.planner, platform=platform, smoothing=smoothing
             )
+        elif perturb is not None:
+            raise ValueError(
+                "NavEnvConfig.randomization: tip noise and dropout need the env to build the "
+                "knowledge stage (do not pass knowledge= as well)"
+            )
+        segmenter = "oracle" if cfg.segmenter_weights is None else str(cfg.segmenter_weights)
+        rod = getattr(platform, "rod", None)
+        return _World(platform, knowledge, oracle, segmenter, perturb, getattr(rod, "config", None))
+
+    def _map_key(self) -> tuple:
+        """Vessel-map cache key of the current view: phantom, segmenter, calibration, look."""
+        platform = self.platform
         cal = platform.calibration
         name = getattr(getattr(platform, "phantom", None), "name", type(platform).__name__)
+        look = getattr(getattr(platform, "camera", None), "appearance", None)
         key = (name, cal.mm_per_px, cal.origin_mm, cal.width_px, cal.height_px)
-        return _World(platform, knowledge, oracle, key)
+        return (*key, self._world.segmenter, look)
+
+    def _load_phantom(self, seed: int) -> Any:
+        from kvd.phantom import Phantom
+
+        if self.config.phantom_pool is None:
+            return Phantom.random(seed)
+        if self._pool is None:
+            from kvd.phantom.pool import PhantomPool
+
+            self._pool = PhantomPool(self.config.phantom_pool)
+        return self._pool.load(seed)
 
     def _sim_world(self, seed: int | None) -> _World:
         if seed in self._worlds:
@@ -375,7 +432,7 @@ class GuidewireNavEnv(gym.Env):
         from kvd.sim import SimPlatform
 
         cfg = self.config
-        phantom = Phantom.named(cfg.phantom) if seed is None else Phantom.random(seed)
+        phantom = Phantom.named(cfg.phantom) if seed is None else self._load_phantom(seed)
         platform = SimPlatform(phantom, camera=cfg.camera(), limits=cfg.limits)
         world = self._make_world(platform, None)
         self._worlds[seed] = world
@@ -399,18 +456,29 @@ class GuidewireNavEnv(gym.Env):
         cfg = self.config
         rng = self.np_random
         if cfg.phantom_seeds is not None:
-            self._world = self._sim_world(int(rng.integers(*cfg.phantom_seeds)))
-        self.target_name = cfg.target if cfg.target != "random" else str(rng.choice(TARGETS))
+            self.phantom_seed = int(rng.integers(*cfg.phantom_seeds))
+            self._world = self._sim_world(self.phantom_seed)
+        self.target_name = cfg.target if cfg.target in TARGETS else str(rng.choice(TARGETS))
+        if options and options.get("target") is not None:
+            # The episode's target chosen by the caller (e.g. one any-target policy tested on
+            # each branch); the draw above still happens, so the rest of the episode is the
+            # same as with the drawn target.
+            if options["target"] not in TARGETS:
+                raise ValueError(
+                    f"reset option target must be one of {TARGETS}, got {options['target']!r}"
+                )
+            self.target_name = str(options["target"])
         rotation = float(rng.uniform(-cfg.initial_rotation_deg, cfg.initial_rotation_deg))
         platform_seed = int(rng.integers(2**31 - 1))
         if self._world.oracle is not None:
             self._world.oracle.rng = np.random.default_rng(int(rng.integers(2**31 - 1)))
+        drawn = self._randomize(rng) if cfg.randomization.enabled else None
         self.platform.reset(seed=platform_seed, rotation_deg=rotation)
         cal = self.platform.calibration
         self._to_full = cfg.reference_width_px / cal.width_px  # frame px -> full-res px
         frame = self.platform.capture()
         self._target = self._target_px(self.target_name)
-        result = self.knowledge.reset(frame, self._target, key=self._world.key)
+        result = self.knowledge.reset(frame, self._target, key=self._map_key())
         assert result.tip is not None and result.path is not None
         self._path = result.path
         self._path_px = result.path.points_px.astype(np.float64)
@@ -425,7 +493,35 @@ class GuidewireNavEnv(gym.Env):
         info = self._measure()
         info.update(initial_rotation_deg=rotation, platform_seed=platform_seed)
         info.update(target=self.target_name, path_length_px=self._path.length_px * self._to_full)
+        info.update(path_length_mm=self._path.length_px * cal.mm_per_px)
+        phantom = getattr(self.platform, "phantom", None)
+        info.update(phantom=getattr(phantom, "name", None), phantom_seed=self.phantom_seed)
+        if drawn is not None:
+            info["randomization"] = drawn
         return self._observation(info), info
+
+    def _randomize(self, rng: np.random.Generator) -> dict[str, Any]:
+        """Draw this episode's randomization and apply it to the platform and the detector."""
+        cfg = self.config.randomization
+        world = self._world
+        platform = self.platform
+        phantom = getattr(platform, "phantom", None)
+        needs_sim = cfg.wire or cfg.start or cfg.camera
+        if needs_sim and not (hasattr(platform, "set_wire") and world.base_rod is not None):
+            raise ValueError(
+                "NavEnvConfig.randomization of the wire, start or camera needs the sim platform "
+                f"(SimPlatform), not {type(platform).__name__}"
+            )
+        d = draw_randomization(cfg, rng, base_rod=world.base_rod, phantom=phantom)
+        if d.rod is not None or d.start_position_mm is not None:
+            rod = dataclasses.replace(world.base_rod, **(d.rod or {}))
+            platform.set_wire(rod, d.start_position_mm, d.start_direction)  # type: ignore[attr-defined]
+        if d.appearance is not None:
+            platform.set_appearance(d.appearance)  # type: ignore[attr-defined]
+        if world.perturb is not None:
+            to_frame = platform.calibration.width_px / self.config.reference_width_px
+            world.perturb.begin(d.tip_noise_px * to_frame, d.tip_dropout, d.tip_seed)
+        return d.info()
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         if self._obs is None:

@@ -155,10 +155,12 @@ def plot_trajectories(
     path: str | Path,
     *,
     title: str = "",
+    paths_px: Mapping[str, np.ndarray] | None = None,
 ) -> Path:
     """Tip points of all test episodes of each variant over the camera image, one panel per
     variant (the paper's trajectory figure); success in green, failure in red, the target
-    as a cross. Writes a PNG."""
+    as a cross, and a panel's entry of ``paths_px`` ((n, 2) frame px, e.g. the BDA-star
+    path) as a blue line. Writes a PNG."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -173,6 +175,10 @@ def plot_trajectories(
     for ax, (name, trajs) in zip(axes.ravel(), panels.items(), strict=False):
         if background is not None:
             ax.imshow(background, cmap="gray", vmin=0, vmax=255)
+        planned = None if paths_px is None else paths_px.get(name)
+        if planned is not None and len(planned):
+            pp = np.asarray(planned, dtype=np.float64)
+            ax.plot(pp[:, 0], pp[:, 1], "-", color="tab:blue", lw=1.0, alpha=0.8)
         n_ok = 0
         for t in trajs:
             p = tip_points_px(t)

@@ -66,6 +66,7 @@ def evaluate_policy(
     platform_factory: PlatformFactory | None = None,
     progress: bool = True,
     binned_noise: bool | None = None,
+    segmenter: str = "oracle",
 ) -> dict[str, Any]:
     """Test a trained policy: ``episodes`` deterministic episodes with reset seeds
     ``first_seed .. first_seed + episodes - 1`` on the platform it trained on.
@@ -86,12 +87,13 @@ def evaluate_policy(
         progress: Show a tqdm bar over the episodes.
         binned_noise: Sim camera noise binned from the full-resolution sensor
             (``NavEnvConfig.binned_noise``) or not; None: as the policy trained.
+        segmenter: ``"oracle"`` (the sim's lumen mask) or ``"frunet"`` (the shipped FR-UNet).
 
     Returns:
         The summary written to ``metrics.json``.
 
     Raises:
-        ValueError: Bad ``tip``/``episodes``/target, or a policy trained on random targets
+        ValueError: Bad ``tip``/``episodes``/``segmenter``/target, or an any-target policy
             evaluated without ``target``.
     """
     from tqdm import tqdm
@@ -100,19 +102,31 @@ def evaluate_policy(
 
     if tip not in ("oracle", "detector"):
         raise ValueError(f"evaluate_policy: tip must be 'oracle' or 'detector', got {tip!r}")
+    if segmenter not in ("oracle", "frunet"):
+        raise ValueError(
+            f"evaluate_policy: segmenter must be 'oracle' or 'frunet', got {segmenter!r}"
+        )
     if not (isinstance(episodes, int) and episodes >= 1):
         raise ValueError(f"evaluate_policy: episodes must be an int >= 1, got {episodes!r}")
     policy = load_policy(policy_path)
     tc = policy.config
-    target = target or (tc.target if tc.target != "random" else None)
+    target = target or (tc.target if tc.target in TARGETS else None)
     if target not in TARGETS:
-        raise ValueError(f"evaluate_policy: target must be one of {TARGETS}, got {target!r}")
+        raise ValueError(
+            f"evaluate_policy: target must be one of {TARGETS}, got {target!r} (an any-target "
+            "policy needs a target)"
+        )
     env_cfg = tc.env_config()
     if binned_noise is not None:
         env_cfg = dataclasses.replace(env_cfg, binned_noise=binned_noise)
     platform = platform_factory() if platform_factory is not None else _sim_platform(env_cfg, tip)
     tap = PlatformTap(platform)
-    env = make_run_env(policy, tap, target=target, tip_source=tip)
+    seg_weights = None
+    if segmenter == "frunet":
+        from kvd.perception.segmentation.infer import DEFAULT_WEIGHTS
+
+        seg_weights = str(DEFAULT_WEIGHTS)
+    env = make_run_env(policy, tap, target=target, tip_source=tip, segmenter_weights=seg_weights)
     out = Path(out_dir)
     (out / "trajectories").mkdir(parents=True, exist_ok=True)
     meta = {
@@ -123,6 +137,7 @@ def evaluate_policy(
         "trained_target": tc.target,
         "target": target,
         "tip": tip,
+        "segmenter": segmenter,
         "binned_noise": env_cfg.binned_noise,
         "seeds": [first_seed, first_seed + episodes - 1],
     }

@@ -258,6 +258,7 @@ def run_episode(
     seed: int | None = None,
     max_steps: int | None = None,
     meta: dict[str, Any] | None = None,
+    options: dict[str, Any] | None = None,
 ) -> Trajectory:
     """Run ``policy`` on ``env`` for one episode (test mode) and record every step.
 
@@ -272,6 +273,7 @@ def run_episode(
         seed: Reset seed.
         max_steps: Stop after this many steps even if the env has not ended (None: the env's).
         meta: Stored in the trajectory.
+        options: Reset options (the nav env takes ``{"target": "LCA"}``).
 
     Returns:
         The trajectory; if ``on_step`` or the env raises, the exception propagates (callers
@@ -281,7 +283,7 @@ def run_episode(
     if tap is not None:
         tap.pop_elapsed_ms()
     t0 = time.perf_counter()
-    obs, info = env.reset(seed=seed)
+    obs, info = env.reset(seed=seed, options=options)
     reset_ms = 1000.0 * (time.perf_counter() - t0)
     reset_info = to_jsonable(info)
     reset_info["reset_ms"] = reset_ms
@@ -486,7 +488,8 @@ def make_run_env(policy: LoadedPolicy, platform: Platform, **env_overrides: Any)
         policy: The loaded policy (its config decides observation and encoder).
         platform: Sim or bench platform (wrap it in a :class:`PlatformTap` to record frames).
         **env_overrides: ``NavEnvConfig`` fields for the run (tip source, segmenter weights,
-            target pixel, episode length, movement range ...); ``phantom_seeds`` is cleared.
+            target pixel, episode length, movement range ...); ``phantom_seeds``,
+            ``phantom_pool`` and ``randomization`` are cleared unless given.
 
     Raises:
         ValueError: The env's observation space differs from the one the policy was trained on.
@@ -494,7 +497,14 @@ def make_run_env(policy: LoadedPolicy, platform: Platform, **env_overrides: Any)
     from kvd.agents.sac import make_env
 
     cfg = policy.config
-    env_fields = {**cfg.env, "phantom_seeds": None, **env_overrides}
+    # Test mode: the given platform, no training anatomies, no domain randomization.
+    env_fields = {
+        **cfg.env,
+        "phantom_seeds": None,
+        "phantom_pool": None,
+        "randomization": None,
+        **env_overrides,
+    }
     target = env_fields.pop("target", cfg.target)
     run_cfg = dataclasses.replace(cfg, target=target, env=env_fields)
     env = make_env(run_cfg, platform_factory=lambda: platform)

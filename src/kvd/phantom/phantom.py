@@ -169,8 +169,7 @@ class Phantom:
         """Centerline route from the start position to a target, resampled every ``step_mm``.
 
         Runs up the aorta to the branch's ostium (through its parent when the branch leaves
-        another branch) and
-        along the branch to the target. Each turn from parent into branch is rounded by a
+        another branch) and along the branch to the target. Each turn from parent into branch is rounded by a
         quadratic Bezier inside the parent lumen (half the parent radius on each side).
 
         Returns:
@@ -208,8 +207,14 @@ class Phantom:
         return self.sdf.query(points_mm)[0]
 
     # ----------------------------------------------------------------- persistence
-    def save(self, path: str | Path) -> Path:
-        """Write one compressed .npz (arrays plus JSON metadata); returns the path written."""
+    def save(self, path: str | Path, *, extra_meta: dict | None = None) -> Path:
+        """Write one compressed .npz (arrays plus JSON metadata); returns the path written.
+
+        Args:
+            path: Output file (``.npz`` is appended when missing).
+            extra_meta: JSON-able facts stored beside the phantom (e.g. the generator that
+                built it); read back by :func:`read_meta`, ignored by :meth:`load`.
+        """
         path = Path(path)
         if path.suffix != ".npz":
             path = path.with_suffix(".npz")
@@ -226,6 +231,7 @@ class Phantom:
             "start_position_mm": self.start_position_mm.tolist(),
             "start_direction": self.start_direction.tolist(),
             "sdf_spacing_mm": self.sdf.spacing_mm,
+            "extra": dict(extra_meta or {}),
         }
         arrays: dict[str, np.ndarray] = {
             "sdf_values": self.sdf.values,
@@ -292,6 +298,13 @@ class Phantom:
         return (
             f"Phantom({self.name!r}, type {self.arch_type}, sdf {shape} @ {self.sdf.spacing_mm} mm)"
         )
+
+
+def read_meta(path: str | Path) -> dict:
+    """The JSON metadata of a phantom file written by :meth:`Phantom.save`, without reading its
+    arrays (name, params, anatomy, and ``extra``)."""
+    with np.load(Path(path), allow_pickle=False) as data:
+        return json.loads(str(data["meta"]))
 
 
 def draw_params(

@@ -122,6 +122,32 @@ class SimPlatform(Platform):
         """Inserted length at the start (before this episode's jitter)."""
         return self._start_inserted_mm
 
+    def set_wire(
+        self,
+        rod: Any = None,
+        start_position_mm: np.ndarray | None = None,
+        start_direction: np.ndarray | None = None,
+    ) -> None:
+        """Replace the guidewire: a new ``kvd.sim.rod.Guidewire`` with ``rod`` (a ``RodConfig``;
+        None keeps the current one) fed from the given sheath pose (None: the phantom's).
+
+        Domain randomization uses it to draw a wire per episode; call :meth:`reset` next.
+        """
+        from kvd.sim.rod import Guidewire
+
+        phantom = self._phantom
+        position = phantom.start_position_mm if start_position_mm is None else start_position_mm
+        direction = phantom.start_direction if start_direction is None else start_direction
+        self.rod = Guidewire(phantom.sdf, position, direction, rod or self.rod.config)
+        self.rod.reset(rotation_deg=0.0)
+        self._start_inserted_mm = float(self.rod.inserted_mm)
+        self._accumulated_mm = 0.0
+
+    def set_appearance(self, appearance: Appearance) -> None:
+        """Show the bench with another look and camera pose from now on (the calibration
+        follows the appearance's shift and scale)."""
+        self.camera.set_appearance(appearance)
+
     def reset(self, seed: int | None = None, *, rotation_deg: float = 0.0) -> None:
         """Re-initialise the wire at the start with ``rotation_deg`` (plus the seed's jitter).
 
