@@ -6,7 +6,7 @@ import pytest
 from gymnasium.utils.env_checker import check_env as gym_check_env
 from stable_baselines3.common.env_checker import check_env as sb3_check_env
 
-from kvd.envs import ENV_IDS, GuidewireNavEnv, NavEnvConfig
+from kvd.envs import ENV_IDS, STATE_FEATURES, GuidewireNavEnv, NavEnvConfig
 from kvd.envs.testing import FakePlatform
 
 
@@ -96,6 +96,49 @@ def test_explicit_observation_marks_the_tip_and_target():
     assert (np.abs(eo.astype(int) - raw).sum(axis=2) > 0).mean() < 0.3
 
 
+def test_any_target_draws_all_three_and_the_observation_marks_the_drawn_one():
+    kw = dict(platform=FakePlatform(), obs_width_px=80, obs_height_px=64, knowledge_state=True)
+    env = GuidewireNavEnv(target="any", **kw)
+    raw_env = GuidewireNavEnv(observation="raw", **kw)
+    marks = env.config.marks
+    scale = np.array([80 / 160, 64 / 128])
+    plat = env.platform
+    all_px = {
+        t: plat.calibration.mm_to_px(np.asarray(plat.phantom.targets_mm[t])[:2])
+        for t in ("LSA", "LCA", "BCA")
+    }
+    drawn = {}
+    for seed in range(12):
+        obs, info = env.reset(seed=seed)
+        raw, _ = raw_env.reset(seed=seed)
+        t = info["target"]
+        drawn.setdefault(t, seed)
+        np.testing.assert_allclose(info["target_px"], all_px[t])
+        for name, px in all_px.items():
+            x, y = np.floor(px * scale).astype(int)
+            blend = np.rint(
+                (1 - marks.target_alpha) * raw["image"][y, x]
+                + marks.target_alpha * np.array(marks.target_rgb, float)
+            ).astype(np.uint8)
+            # The drawn target is marked; the other two are not.
+            assert np.array_equal(obs["image"][y, x], blend) == (name == t), (seed, name)
+        # The state vector's target offset points at the drawn target.
+        s = dict(zip(STATE_FEATURES, obs["state"], strict=True))
+        mm = plat.calibration.mm_per_px
+        want = (all_px[t] - info["tip_px"]) * mm / 100.0
+        assert (s["to_target_x"], s["to_target_y"]) == pytest.approx(tuple(want), abs=1e-5)
+    assert set(drawn) == {"LSA", "LCA", "BCA"}
+    # A reset option picks the target; the rest of the episode's draws stay the same.
+    seed = drawn["LSA"]
+    _, a = env.reset(seed=seed)
+    _, b = env.reset(seed=seed, options={"target": "BCA"})
+    assert (a["target"], b["target"]) == ("LSA", "BCA")
+    assert a["initial_rotation_deg"] == b["initial_rotation_deg"]
+    np.testing.assert_allclose(a["tip_px"], b["tip_px"])
+    with pytest.raises(ValueError, match="target"):
+        env.reset(seed=0, options={"target": "AORTA"})
+
+
 def test_boundary_penalty_terminates_without_moving():
     plat = FakePlatform()
     env = GuidewireNavEnv(platform=plat, backward_range_mm=5.0, boundary_penalty=-33.0)
@@ -156,6 +199,7 @@ def test_config_validation_names_the_field():
 
 def test_random_target_and_oracle_noise_in_frame_px():
     env = GuidewireNavEnv(platform=FakePlatform(), target="random")
+    assert env.config.target == "any"  # the old name is an alias
     names = {env.reset(seed=s)[1]["target"] for s in range(12)}
     assert names == {"LSA", "LCA", "BCA"}
     plat = FakePlatform()

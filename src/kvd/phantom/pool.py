@@ -59,7 +59,13 @@ def _code_digest(module: str) -> str:
     spec = importlib.util.find_spec(module)
     if spec is None or spec.origin is None:
         raise ImportError(f"cannot find the source of {module}")
-    tree = ast.parse(Path(spec.origin).read_text(encoding="utf-8"))
+    return source_digest(Path(spec.origin).read_text(encoding="utf-8"))
+
+
+def source_digest(source: str) -> str:
+    """sha256 of Python source without its docstrings and comments (the dump of its AST):
+    reformatting, comments and docstrings keep it, any change of the code changes it."""
+    tree = ast.parse(source)
     for node in ast.walk(tree):
         body = getattr(node, "body", None)
         if (

@@ -1,0 +1,152 @@
+"""Evaluation on unseen anatomies: Wilson intervals, policy sets, the leak check, the report."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import pytest
+
+from kvd.evaluation.generalization import (
+    GeneralizationReport,
+    EpisodeRecord,
+    check_unseen,
+    evaluate_on_phantoms,
+    policy_paths,
+    wilson_interval,
+)
+from tests.helpers import train_tiny_policy
+
+
+@pytest.mark.parametrize(
+    ("k", "n", "low", "high"),
+    [
+        # By hand: p = k/n, z = 1.96, centre = (p + z^2/2n) / (1 + z^2/n),
+        # half width = z sqrt(p(1-p)/n + z^2/4n^2) / (1 + z^2/n).
+        (0, 10, 0.0, 0.2775),
+        (5, 10, 0.2366, 0.7634),
+        (10, 10, 0.7225, 1.0),
+        (98, 100, 0.9300, 0.9945),
+        (1, 3, 0.0615, 0.7923),
+    ],
+)
+def test_wilson_interval_against_hand_computed_values(k, n, low, high):
+    lo, hi = wilson_interval(k, n)
+    assert lo == pytest.approx(low, abs=5e-5) and hi == pytest.approx(high, abs=5e-5)
+
+
+def test_wilson_interval_edges():
+    lo, hi = wilson_interval(0, 0)
+    assert lo != lo and hi != hi  # NaN without episodes
+    with pytest.raises(ValueError):
+        wilson_interval(4, 3)
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    return train_tiny_policy(tmp_path_factory.mktemp("run"))
+
+
+def _with_config(run, tmp_path, **changes):
+    """A copy of a run folder whose config.json has ``changes`` (target, env entries)."""
+    out = tmp_path / "run_copy"
+    shutil.copytree(run, out)
+    cfg = json.loads((out / "config.json").read_text())
+    env = changes.pop("env", {})
+    cfg.update(changes)
+    cfg["env"].update(env)
+    (out / "config.json").write_text(json.dumps(cfg))
+    return out
+
+
+def test_policy_sets(tiny_run, tmp_path):
+    from kvd.cli.main import main
+
+    folder = tmp_path / "set"
+    folder.mkdir()
+    assert main(["export-policy", str(tiny_run), "--out", str(folder / "nav_LSA.pt")]) == 0
+    assert (folder / "nav_LSA.md").is_file()  # the model card
+    assert policy_paths(folder, ["LSA"]) == {"LSA": folder / "nav_LSA.pt"}
+    with pytest.raises(FileNotFoundError, match="nav_LCA.pt"):
+        policy_paths(folder, ["LSA", "LCA"])
+    with pytest.raises(ValueError, match="trained on LSA only"):
+        policy_paths(tiny_run, ["LSA", "BCA"])
+    generalist = _with_config(tiny_run, tmp_path, target="any")
+    assert main(["export-policy", str(generalist), "--out", str(folder / "nav_any.pt")]) == 0
+    card = (folder / "nav_any.md").read_text()
+    assert "every target" in card and "--target any" in card and "randomization**: off" in card
+    assert policy_paths(folder, ["LSA", "BCA"]) == {
+        t: folder / "nav_any.pt" for t in ("LSA", "BCA")
+    }
+    assert set(policy_paths(generalist, ["LSA", "LCA", "BCA"])) == {"LSA", "LCA", "BCA"}
+
+
+def test_eval_refuses_the_training_phantoms(tiny_run, tmp_path, capsys):
+    from kvd.cli.main import main
+    from kvd.evaluation.rollout import load_policy
+
+    trained = _with_config(tiny_run, tmp_path, env={"phantom_seeds": [0, 3]})
+    with pytest.raises(ValueError, match="trained on phantoms random:0-3"):
+        check_unseen({"p": load_policy(trained)}, [2, 3, 4])
+    check_unseen({"p": load_policy(trained)}, [3, 4])  # outside: fine
+    rc = main(["eval", "--policy", str(trained), "--phantoms", "random:2-4", "--no-progress"])
+    assert rc == 2
+    err = capsys.readouterr().err
+    assert "trained on phantoms random:0-3" in err and err.count("\n") == 1
+
+
+def test_evaluation_report_and_failure_pictures(tiny_run, phantom_pool, tmp_path):
+    out = tmp_path / "gen"
+    report = evaluate_on_phantoms(
+        {"LSA": tiny_run, "LCA": tiny_run},
+        [1],
+        out,
+        pool_dir=phantom_pool.folder,
+        progress=False,
+    )
+    assert [(r.seed, r.target) for r in report.records] == [(1, "LSA"), (1, "LCA")]
+    for r in report.records:
+        assert (out / r.trajectory).is_file()
+        assert r.arch_type == phantom_pool.arch_types()[1]
+        assert r.path_length_mm > 50 and r.movement_ratio == pytest.approx(
+            r.movement_mm / r.path_length_mm
+        )
+        # A 40-step policy with 20-step episodes: every failure has its picture.
+        assert (r.picture is not None) == (not r.success)
+        if r.picture:
+            assert (out / r.picture).stat().st_size > 0
+    lines = dict(line.split(": ", 1) for line in report.lines())
+    for key in (
+        "sr_LSA",
+        "sr_low_LCA",
+        f"sr_type_{report.records[0].arch_type}",
+        "movement_ratio_LSA",
+        "retraction_mm_LCA",
+        "failed_LSA",
+    ):
+        assert key in lines, key
+    saved = json.loads((out / "report.json").read_text())
+    assert len(saved["episodes"]) == 2 and "SR %" in (out / "report.md").read_text()
+
+
+def test_report_summary_by_target_and_arch_type():
+    recs = [
+        EpisodeRecord(s, a, t, ok, 10, 150.0, 100.0, 1.5, r, 0.0)
+        for s, a, t, ok, r in [
+            (1, "I", "LSA", True, 0.0),
+            (2, "II", "LSA", False, 10.0),
+            (1, "I", "BCA", True, 4.0),
+            (3, "bovine", "BCA", True, 2.0),
+        ]
+    ]
+    s = GeneralizationReport(recs).summary()
+    assert s["targets"]["LSA"]["sr"] == 0.5 and s["targets"]["LSA"]["failed_seeds"] == [2]
+    assert s["targets"]["BCA"]["retraction_mm"] == 3.0
+    assert s["arch_types"]["I"] == {
+        "successes": 2,
+        "n": 2,
+        "phantoms": 1,
+        "sr": 1.0,
+        "wilson_low": pytest.approx(wilson_interval(2, 2)[0]),
+    }
+    assert "III" not in s["arch_types"]

@@ -1,0 +1,34 @@
+"""`import kvd` registers the gymnasium ids, without importing torch or the env code."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+
+def _run(code: str) -> str:
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "NUMBA_NUM_THREADS": "1"}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)
+    assert out.returncode == 0, out.stderr
+    return out.stdout
+
+
+def test_import_kvd_registers_the_ids_cheaply():
+    out = _run(
+        "import sys, gymnasium as gym, kvd\n"
+        "from kvd.registration import ENV_IDS\n"
+        "print(all(i in gym.registry for i in ENV_IDS))\n"
+        "print(sorted(m for m in ('torch', 'kvd.envs.nav_env', 'numba') if m in sys.modules))\n"
+    )
+    assert out.split("\n")[:2] == ["True", "[]"]
+
+
+def test_gym_make_after_import_kvd():
+    out = _run(
+        "import gymnasium as gym, kvd\n"
+        "env = gym.make('kvd/GuidewireNavState-v0', render_width_px=306, render_height_px=256)\n"
+        "obs, info = env.reset(seed=0)\n"
+        "print(sorted(obs), info['target'])\n"
+    )
+    assert out.strip() == "['image', 'state'] LSA"
