@@ -8,8 +8,8 @@ import shutil
 import pytest
 
 from kvd.evaluation.generalization import (
-    GeneralizationReport,
     EpisodeRecord,
+    GeneralizationReport,
     check_unseen,
     evaluate_on_phantoms,
     policy_paths,
