@@ -2,9 +2,11 @@
 
 Prints ``key: value`` lines: ``moves_arch-I_T`` and ``success_arch-I_T`` for each target on the
 default phantom (episode seeds 0..E-1, median moves), then ``sr_random_T``, ``median_moves_random_T``
-and ``failed_random_T`` over ``Phantom.random(FIRST .. FIRST+N-1)`` (one episode each).
-Run by hand: ``python -m benchmarks.scripted [--phantoms 20] [--first-seed 0]``; keep seeds
-below 10000 (10000-99999 are reserved for independent checks).
+and ``failed_random_T`` over ``Phantom.random(FIRST .. FIRST+N-1)`` (one episode each), and
+``sr_type_A_T`` per arch type A. ``--arch-types bovine`` takes the first N phantoms of those
+types from FIRST on instead. Run by hand: ``python -m benchmarks.scripted [--phantoms 20]
+[--first-seed 0] [--arch-types bovine] [--episodes 0]``; keep seeds below 10000
+(10000-99999 are reserved for independent checks).
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ def main() -> None:
     parser.add_argument("--first-seed", type=int, default=0)
     parser.add_argument("--episodes", type=int, default=5, help="episodes per target on arch-I")
     parser.add_argument("--targets", nargs="+", default=["LSA", "LCA", "BCA"])
+    parser.add_argument("--arch-types", nargs="+", default=None, help="I II III bovine")
     args = parser.parse_args()
     if args.first_seed + args.phantoms > 10000 and args.first_seed < 100000:
         raise SystemExit("seeds 10000-99999 are reserved for independent checks")
@@ -29,6 +32,7 @@ def main() -> None:
     import numpy as np
     from tqdm import tqdm
 
+    from kvd.evaluation.generalization import select_seeds
     from kvd.phantom import Phantom
     from kvd.sim import CameraConfig, SimPlatform
     from kvd.sim.scripted import drive_to_target
@@ -36,7 +40,7 @@ def main() -> None:
     camera = CameraConfig(width_px=612, height_px=512)
     t0 = time.perf_counter()
     plat = SimPlatform(Phantom.default(), camera=camera)
-    for target in args.targets:
+    for target in args.targets if args.episodes > 0 else []:
         moves, ok = [], 0
         for ep in range(args.episodes):
             plat.reset(seed=ep)
@@ -46,21 +50,29 @@ def main() -> None:
         print(f"moves_arch-I_{target}: {np.median(moves):.0f} ({' '.join(map(str, moves))})")
         print(f"success_arch-I_{target}: {ok}/{args.episodes}")
     results: dict[str, tuple[list[int], list[int]]] = {t: ([], []) for t in args.targets}
-    seeds = range(args.first_seed, args.first_seed + args.phantoms)
+    by_type: dict[tuple[str, str], list[bool]] = {}
+    seeds = select_seeds(args.first_seed, args.phantoms, args.arch_types)
     for seed in tqdm(seeds, desc="random phantoms", leave=False):
-        plat = SimPlatform(Phantom.random(seed), camera=camera)
+        phantom = Phantom.random(seed)
+        plat = SimPlatform(phantom, camera=camera)
         for target in args.targets:
             plat.reset(seed=0)
             res = drive_to_target(plat, target)
             moves, failed = results[target]
+            by_type.setdefault((phantom.arch_type, target), []).append(bool(res.success))
             if res.success:
                 moves.append(res.steps)
             else:
                 failed.append(seed)
+    print(
+        f"phantoms: {len(seeds)} (seeds {seeds[0]}-{seeds[-1]}, types {args.arch_types or 'all'})"
+    )
     for target, (moves, failed) in results.items():
-        print(f"sr_random_{target}: {1.0 - len(failed) / args.phantoms:.2f}")
+        print(f"sr_random_{target}: {1.0 - len(failed) / len(seeds):.2f}")
         print(f"median_moves_random_{target}: {np.median(moves) if moves else float('nan'):.0f}")
         print(f"failed_random_{target}: {' '.join(map(str, failed)) or '-'}")
+    for (arch, target), ok in sorted(by_type.items()):
+        print(f"sr_type_{arch}_{target}: {np.mean(ok):.2f} ({sum(ok)}/{len(ok)})")
     print(f"wall_s: {time.perf_counter() - t0:.0f}")
 
 

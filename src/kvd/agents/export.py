@@ -183,6 +183,8 @@ def train_command(config: Any) -> str:
             parts.append(f"--phantom-seeds {lo} {hi}")
     elif env.get("phantom"):
         parts.append(f"--phantoms {env['phantom']}")
+    if env.get("phantom_repeat", 1) != 1:
+        parts.append(f"--phantom-repeat {env['phantom_repeat']}")
     rand = RandomizationConfig.from_any(env.get("randomization"))
     if rand.enabled:
         on = [g for g in GROUPS if rand._on(g)]

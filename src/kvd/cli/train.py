@@ -77,6 +77,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "~/.cache/kvd/phantoms)",
     )
     p.add_argument(
+        "--phantom-repeat",
+        type=int,
+        metavar="N",
+        help="episodes in a row on one drawn phantom (default: 1; bringing in a new phantom "
+        "costs ~0.3-0.5 s at reset here, a loaded one ~0.03 s)",
+    )
+    p.add_argument(
         "--randomize",
         nargs="*",
         choices=("wire", "start", "camera", "tip", "all"),
@@ -169,6 +176,7 @@ DEFAULTS: dict[str, Any] = {
     "phantom_seeds": None,
     "phantoms": None,
     "pool": None,
+    "phantom_repeat": None,
     "randomize": None,
     "binned_noise": False,
     "normalize_features": False,
@@ -187,12 +195,14 @@ _ENV_OPTIONS = (
     "binned_noise",
     "phantoms",
     "pool",
+    "phantom_repeat",
     "randomize",
 )
 # The env keys each of the newer env options sets (absent: the NavEnvConfig default).
 _ENV_KEYS = {
     "phantoms": ("phantom", "phantom_seeds", "phantom_pool"),
     "pool": ("phantom_pool",),
+    "phantom_repeat": ("phantom_repeat",),
     "randomize": ("randomization",),
 }
 
@@ -212,6 +222,8 @@ def _config(args: argparse.Namespace) -> TrainConfig:
     if a["binned_noise"]:
         env["binned_noise"] = True
     env.update(_phantom_env(a["phantoms"], a["pool"], a["phantom_seeds"]))
+    if a["phantom_repeat"] not in (None, 1):
+        env["phantom_repeat"] = a["phantom_repeat"]
     if a["randomize"] is not None:
         from kvd.envs.randomization import RandomizationConfig
 

@@ -87,6 +87,10 @@ class NavEnvConfig:
         phantom_pool: Folder of a phantom pool (:mod:`kvd.phantom.pool`) the drawn phantoms
             are loaded from (~0.2 s; built and saved there when missing); None builds them in
             memory (~0.3 s each). Either way the last ``platform_cache_size`` stay loaded.
+        phantom_repeat: Episodes in a row on one drawn phantom (``phantom_seeds``; a reset
+            with a seed always draws). Bringing in a new phantom costs ~0.3-0.5 s at reset
+            here (load, camera background, vessel map), a loaded one ~0.02-0.05 s: with 1000
+            phantoms nearly every draw is new, so 4 cuts that cost fourfold.
         render_width_px: Sim camera width (same field of view as the 5 MP camera).
         render_height_px: Sim camera height.
         reference_width_px: Width of the full-resolution camera the pixel parameters refer to.
@@ -170,6 +174,7 @@ class NavEnvConfig:
     state_lookahead_mm: float = 10.0
     platform_cache_size: int = 4
     phantom_pool: str | None = None
+    phantom_repeat: int = 1
     randomization: RandomizationConfig = field(default_factory=RandomizationConfig)
 
     def __post_init__(self) -> None:
@@ -203,6 +208,7 @@ class NavEnvConfig:
             "obs_height_px": (16, 1024),
             "max_episode_steps": (1, 100000),
             "platform_cache_size": (1, 256),
+            "phantom_repeat": (1, 1000),
         }
         for name, (lo, hi) in ints.items():
             v = getattr(self, name)
@@ -329,6 +335,7 @@ class GuidewireNavEnv(gym.Env):
         self._detector: Any = None
         self._pool: Any = None
         self.phantom_seed: int | None = None
+        self._phantom_uses = 0  # episodes on the current drawn phantom
         if platform is not None:
             self._world = self._make_world(platform, knowledge)
         else:
@@ -456,8 +463,12 @@ class GuidewireNavEnv(gym.Env):
         cfg = self.config
         rng = self.np_random
         if cfg.phantom_seeds is not None:
-            self.phantom_seed = int(rng.integers(*cfg.phantom_seeds))
-            self._world = self._sim_world(self.phantom_seed)
+            if seed is not None or self._phantom_uses >= cfg.phantom_repeat:
+                self._phantom_uses = 0
+            if self._phantom_uses == 0:
+                self.phantom_seed = int(rng.integers(*cfg.phantom_seeds))
+                self._world = self._sim_world(self.phantom_seed)
+            self._phantom_uses += 1
         self.target_name = cfg.target if cfg.target in TARGETS else str(rng.choice(TARGETS))
         if options and options.get("target") is not None:
             # The episode's target chosen by the caller (e.g. one any-target policy tested on

@@ -286,6 +286,31 @@ def clear_cache() -> None:
     _CACHE.clear()
 
 
+# Unit Gaussian noise images of the bank, by (shape, bank size, seed): drawing them costs
+# ~60-90 ms per 612x512 bank here, and every new phantom or look needs a bank (the sigma
+# scales them). Frames above ~1.5 MP are not kept (160 MB at 5 MP).
+_UNIT_NOISE: OrderedDict[tuple, np.ndarray] = OrderedDict()
+_UNIT_NOISE_MAX_PX = 1_500_000
+
+
+def _unit_noise(shape: tuple[int, ...], n: int, seed: int) -> np.ndarray:
+    """(2 n, H, W) float32 standard normals, in the order the bank draws them (background k,
+    then wire k), from ``seed + 7919``."""
+    key = (tuple(shape), int(n), int(seed))
+    if key in _UNIT_NOISE:
+        _UNIT_NOISE.move_to_end(key)
+        return _UNIT_NOISE[key]
+    rng = np.random.default_rng(seed + 7919)
+    out = np.empty((2 * n, *shape), np.float32)
+    for i in range(2 * n):
+        out[i] = rng.standard_normal(shape, dtype=np.float32)
+    if shape[0] * shape[1] <= _UNIT_NOISE_MAX_PX:
+        _UNIT_NOISE[key] = out
+        while len(_UNIT_NOISE) > 2:
+            _UNIT_NOISE.popitem(last=False)
+    return out
+
+
 class SimCamera:
     """Renders the bench image of a phantom with a wire in it (orthographic, looking down -z).
 
@@ -436,17 +461,21 @@ class SimCamera:
 
         Per-frame noise comes from this bank instead of a fresh 5 MP randn (~60 ms) per frame.
         """
-        rng = np.random.default_rng(self.config.seed + 7919)
         sigma = self.noise_sigma
         offset = int(min(80, round(3 * sigma)))
         shape = (self.config.noise_bank_size, *clean.shape)
         bank = np.empty(shape, np.uint8)
         wire = np.zeros(shape, np.uint8)
+        unit = (
+            _unit_noise(clean.shape, self.config.noise_bank_size, self.config.seed)
+            if sigma > 0
+            else None
+        )
         for k in range(len(bank)):
-            if sigma > 0:
-                noise = rng.standard_normal(clean.shape, dtype=np.float32) * sigma
+            if unit is not None:
+                noise = unit[2 * k] * np.float32(sigma)
                 bank[k] = np.clip(clean + noise, 0, 255).astype(np.uint8)
-                wire_noise = rng.standard_normal(clean.shape, dtype=np.float32) * sigma + offset
+                wire_noise = unit[2 * k + 1] * np.float32(sigma) + offset
                 wire[k] = np.clip(wire_noise, 0, 2 * offset).astype(np.uint8)
             else:
                 bank[k] = clean
