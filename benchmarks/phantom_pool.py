@@ -87,7 +87,7 @@ def _steps_per_s(env, steps: int, episode_steps: int) -> float:
     t0 = time.perf_counter()
     done, seed = 0, 0
     while done < steps:
-        env.reset(seed=seed)
+        env.reset(seed=0 if seed == 0 else None)  # seeded once, as in training
         seed += 1
         for _ in range(episode_steps):
             _, _, term, trunc, _ = env.step(rng.uniform(-1, 1, 2).astype(np.float32))

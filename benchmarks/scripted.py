@@ -25,6 +25,11 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=5, help="episodes per target on arch-I")
     parser.add_argument("--targets", nargs="+", default=["LSA", "LCA", "BCA"])
     parser.add_argument("--arch-types", nargs="+", default=None, help="I II III bovine")
+    parser.add_argument(
+        "--randomize-wire",
+        action="store_true",
+        help="a guidewire drawn per episode from `kvd train --randomize wire`'s ranges",
+    )
     args = parser.parse_args()
     if args.first_seed + args.phantoms > 10000 and args.first_seed < 100000:
         raise SystemExit("seeds 10000-99999 are reserved for independent checks")
@@ -37,12 +42,34 @@ def main() -> None:
     from kvd.sim import CameraConfig, SimPlatform
     from kvd.sim.scripted import drive_to_target
 
+    def new_wire(plat, seed: int) -> None:
+        """Draw the episode's wire (``--randomize-wire``): the env's randomization code."""
+        if not args.randomize_wire:
+            return
+        import dataclasses
+
+        from kvd.envs.randomization import RandomizationConfig, draw
+        from kvd.sim.rod import RodConfig
+
+        base = RodConfig()  # the platforms here are built with the default wire
+        d = draw(
+            RandomizationConfig.groups(["wire"]),
+            np.random.default_rng(seed),
+            base_rod=base,
+            phantom=None,
+        )
+        plat.set_wire(dataclasses.replace(base, **d.rod))
+        wires.append(d.rod)
+
+    wires: list[dict] = []
+
     camera = CameraConfig(width_px=612, height_px=512)
     t0 = time.perf_counter()
     plat = SimPlatform(Phantom.default(), camera=camera)
     for target in args.targets if args.episodes > 0 else []:
         moves, ok = [], 0
         for ep in range(args.episodes):
+            new_wire(plat, ep)
             plat.reset(seed=ep)
             res = drive_to_target(plat, target)
             moves.append(res.steps)
@@ -55,11 +82,14 @@ def main() -> None:
     for seed in tqdm(seeds, desc="random phantoms", leave=False):
         phantom = Phantom.random(seed)
         plat = SimPlatform(phantom, camera=camera)
-        for target in args.targets:
+        for k, target in enumerate(args.targets):
+            new_wire(plat, 1000 * seed + k)
             plat.reset(seed=0)
             res = drive_to_target(plat, target)
             moves, failed = results[target]
             by_type.setdefault((phantom.arch_type, target), []).append(bool(res.success))
+            if args.randomize_wire and not res.success:
+                print(f"missed: seed {seed} {target} with {wires[-1]}")
             if res.success:
                 moves.append(res.steps)
             else:

@@ -92,6 +92,17 @@ def test_env_draws_from_the_pool_with_a_bounded_cache(phantom_pool):
         seen.add(info["phantom_seed"])
         assert len(env._worlds) <= 2 and np.isfinite(info["path_length_mm"])
     assert len(seen) >= 2
+    # phantom_repeat: a drawn phantom serves that many episodes; a reset with a seed draws.
+    env = GuidewireNavEnv(
+        phantom_seeds=(0, 3),
+        phantom_pool=str(phantom_pool.folder),
+        phantom_repeat=3,
+        render_width_px=306,
+        render_height_px=256,
+    )
+    env.reset(seed=1)
+    drawn = [env.phantom_seed] + [env.reset()[1]["phantom_seed"] for _ in range(5)]
+    assert drawn[0] == drawn[1] == drawn[2] and drawn[3] == drawn[4] == drawn[5]
 
 
 def test_training_seed_rules_and_specs(tmp_path):

@@ -242,7 +242,7 @@ class Phantom:
             arrays[f"{k}_radius_mm"] = v.radius_mm
         path.parent.mkdir(parents=True, exist_ok=True)
         arrays["meta"] = np.array(json.dumps(meta))
-        np.savez_compressed(path, **arrays)  # type: ignore[arg-type]
+        _savez_fast(path, arrays)
         return path
 
     @classmethod
@@ -298,6 +298,17 @@ class Phantom:
         return (
             f"Phantom({self.name!r}, type {self.arch_type}, sdf {shape} @ {self.sdf.spacing_mm} mm)"
         )
+
+
+def _savez_fast(path: Path, arrays: dict[str, np.ndarray]) -> None:
+    """``np.savez_compressed`` at deflate level 1 instead of NumPy's 6: ~40% less time to
+    write a phantom (most of a pool build), files ~3% larger, read the same by ``np.load``."""
+    import zipfile
+
+    with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=1) as zf:
+        for name, value in arrays.items():
+            with zf.open(f"{name}.npy", "w", force_zip64=True) as f:
+                np.lib.format.write_array(f, np.asanyarray(value), allow_pickle=False)
 
 
 def read_meta(path: str | Path) -> dict:
