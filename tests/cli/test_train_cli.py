@@ -158,3 +158,35 @@ def test_train_failures_inside_training_keep_their_traceback(tmp_path, monkeypat
     monkeypatch.setattr(kvd.agents.sac, "train", fails)
     with pytest.raises(FileNotFoundError, match="mid-run"):
         main(["train", "--out", str(tmp_path), "--variant", "state"])
+
+
+def test_phantoms_target_any_and_randomize_options(tmp_path, capsys):
+    from kvd.cli.main import main
+    from kvd.envs.randomization import RandomizationConfig
+
+    pool = tmp_path / "pool"
+    argv = ["--out", str(tmp_path / "r"), "--target", "any", "--phantoms", "random:0-50"]
+    cfg = _config(_args(*argv, "--pool", str(pool), "--randomize", "wire", "--phantom-repeat", "4"))
+    assert cfg.target == "any"
+    assert cfg.env["phantom_seeds"] == (0, 50) and cfg.env["phantom_pool"] == str(pool.resolve())
+    assert cfg.env["phantom_repeat"] == 4
+    rand = RandomizationConfig.from_any(cfg.env["randomization"])
+    assert rand.wire and not (rand.camera or rand.tip or rand.start)
+    assert _config(_args(*argv, "--randomize")).env["randomization"] == (
+        RandomizationConfig.standard().to_dict()
+    )
+    assert _config(_args("--out", str(tmp_path / "r"), "--target", "random")).target == "any"
+    # A run saved with these options resumes as itself; a changed one is kept for train() to refuse.
+    (tmp_path / "r").mkdir()
+    (tmp_path / "r" / "config.json").write_text(cfg.to_json())
+    assert resume_config(_args("--out", str(tmp_path / "r"), "--resume")) == cfg
+    other = resume_config(_args("--out", str(tmp_path / "r"), "--resume", "--phantoms", "arch-II"))
+    assert other.env.get("phantom") == "arch-II" and "phantom_seeds" not in other.env
+    for bad, message in (
+        (["--phantoms", "random:9000-10500"], "reserved for independent checks"),
+        (["--phantoms", "random:0-9", "--phantom-seeds", "0", "9"], "not both"),
+        (["--pool", str(pool)], "--pool belongs to --phantoms"),
+    ):
+        assert main(["train", "--out", str(tmp_path / "x"), *bad]) == 2
+        err = capsys.readouterr().err
+        assert message in err and err.count("\n") == 1, err
