@@ -8,8 +8,8 @@ Prints ``key: value`` lines:
   that brings in a new phantom built in memory (``Phantom.random``), one read from the pool,
   and one on a phantom already loaded (the LRU cache).
 - ``steps_per_s_single``, ``steps_per_s_pool``, ``steps_per_s_pool_repeat4``: env steps per
-  second of the ``state`` variant (oracle tip, random actions, resets included, no SAC
-  updates) on arch-I, on the pool with a phantom drawn per episode, and with one drawn every 4
+  second of the ``state`` variant (oracle tip, forward-biased random actions, resets included,
+  no SAC updates) on arch-I, on the pool with a phantom drawn per episode, and with one drawn every 4
   episodes (``phantom_repeat``); ``--episode-steps`` steps per episode.
 - ``peak_rss_mib``: peak resident memory of a separate process that trains the ``state``
   variant with ``--target any`` over the whole pool (``--train-steps`` SAC steps, episodes of
@@ -90,7 +90,10 @@ def _steps_per_s(env, steps: int, episode_steps: int) -> float:
         env.reset(seed=0 if seed == 0 else None)  # seeded once, as in training
         seed += 1
         for _ in range(episode_steps):
-            _, _, term, trunc, _ = env.step(rng.uniform(-1, 1, 2).astype(np.float32))
+            # Forward-biased random actions: episodes run their length, as a trained policy's
+            # do (uniform ones leave the movement range within a few steps).
+            action = np.array([rng.uniform(-0.25, 1.0), rng.uniform(-1.0, 1.0)], np.float32)
+            _, _, term, trunc, _ = env.step(action)
             done += 1
             if term or trunc:
                 break
