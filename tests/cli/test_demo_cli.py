@@ -88,3 +88,23 @@ def test_unknown_policy_set_is_refused():
 
     with pytest.raises(ValueError, match="policies must be one of"):
         shipped_policy_path("LSA", policies="cnn")
+
+
+def test_nav_any_serves_every_target_and_options_exclude_each_other(tmp_path, capsys):
+    from kvd.cli.demo import shipped_policy_path
+
+    (tmp_path / "nav_LSA.pt").write_bytes(b"")
+    assert shipped_policy_path("LSA", tmp_path) == tmp_path / "nav_LSA.pt"
+    (tmp_path / "nav_any.pt").write_bytes(b"")  # a generalist, trained with --target any
+    assert {shipped_policy_path(t, tmp_path) for t in ("LSA", "LCA", "BCA")} == {
+        tmp_path / "nav_any.pt"
+    }
+    argv = ["demo", "--policy", str(tmp_path / "nav_any.pt"), "--policy-dir", str(tmp_path)]
+    assert main([*argv, "--out", str(tmp_path / "o")]) == 2
+    assert "not both" in capsys.readouterr().err
+
+
+def test_demo_refuses_a_single_target_policy_for_other_targets(policy_dir, tmp_path, capsys):
+    argv = ["demo", "--policy", str(policy_dir / "nav_LCA.pt"), "--out", str(tmp_path / "o")]
+    assert main(argv) == 2
+    assert "trained on LSA only" in capsys.readouterr().err
