@@ -15,9 +15,10 @@ from scipy.spatial import cKDTree
 from kvd.phantom.geometry import (
     ARCH_TYPE_BCA_HEIGHT,
     ARCH_TYPES,
+    BOVINE_FORK_MAX_MM,
     BRANCHES,
+    GAP_BCA_LCA_BOVINE_RANGE_MM,
     GAP_BCA_LCA_RANGE_MM,
-    GAP_BCA_LSA_BOVINE_RANGE_MM,
     GAP_LCA_LSA_RANGE_MM,
     NAMED_PARAMS,
     TARGETS,
@@ -31,6 +32,12 @@ from kvd.phantom.lumen import build_lumen_sdf, vessel_bounds
 from kvd.phantom.sdf import SDFGrid
 
 _FORMAT_VERSION = 1
+#: Version of the phantom generator (tree geometry, validation, random draws, lumen SDF). Bump
+#: it with any change to what ``Phantom.random(seed)`` builds: a phantom pool
+#: (:mod:`kvd.phantom.pool`) records it, with a fingerprint of the generator's code, and
+#: rebuilds what another version built. 2: the bovine LCA shares the BCA's ostium (it was a
+#: branch ~15 mm up the BCA).
+GENERATOR_VERSION = 2
 _MAX_RANDOM_TRIES = 50
 # Named phantoms are rebuilt often (every test, every env); keep a few built ones and hand
 # out deep copies so a caller's edits never leak into another's phantom.
@@ -151,16 +158,18 @@ class Phantom:
 
     @property
     def arch_type(self) -> str:
-        """'I', 'II' or 'III' from the measured BCA height; 'bovine' when the LCA leaves the BCA."""
-        if self.vessels["LCA"].parent == "BCA":
+        """'I', 'II' or 'III' from the measured BCA height; 'bovine' for a common-origin arch
+        (the LCA sharing the BCA's ostium; phantoms saved before the generator's version 2
+        modelled it as a branch of the BCA)."""
+        if self.params.get("bovine") or self.vessels["LCA"].parent == "BCA":
             return "bovine"
         return classify_arch(self.anatomy["bca_height_lca_diameters"])
 
     def centerline_path(self, target: str, step_mm: float = 1.0) -> np.ndarray:
         """Centerline route from the start position to a target, resampled every ``step_mm``.
 
-        Runs up the aorta to the branch's ostium (through the BCA for the bovine LCA) and
-        along the branch to the target. Each turn from parent into branch is rounded by a
+        Runs up the aorta to the branch's ostium (through its parent when the branch leaves
+        another branch) and along the branch to the target. Each turn from parent into branch is rounded by a
         quadratic Bezier inside the parent lumen (half the parent radius on each side).
 
         Returns:
@@ -198,8 +207,14 @@ class Phantom:
         return self.sdf.query(points_mm)[0]
 
     # ----------------------------------------------------------------- persistence
-    def save(self, path: str | Path) -> Path:
-        """Write one compressed .npz (arrays plus JSON metadata); returns the path written."""
+    def save(self, path: str | Path, *, extra_meta: dict | None = None) -> Path:
+        """Write one compressed .npz (arrays plus JSON metadata); returns the path written.
+
+        Args:
+            path: Output file (``.npz`` is appended when missing).
+            extra_meta: JSON-able facts stored beside the phantom (e.g. the generator that
+                built it); read back by :func:`read_meta`, ignored by :meth:`load`.
+        """
         path = Path(path)
         if path.suffix != ".npz":
             path = path.with_suffix(".npz")
@@ -216,6 +231,7 @@ class Phantom:
             "start_position_mm": self.start_position_mm.tolist(),
             "start_direction": self.start_direction.tolist(),
             "sdf_spacing_mm": self.sdf.spacing_mm,
+            "extra": dict(extra_meta or {}),
         }
         arrays: dict[str, np.ndarray] = {
             "sdf_values": self.sdf.values,
@@ -226,7 +242,7 @@ class Phantom:
             arrays[f"{k}_radius_mm"] = v.radius_mm
         path.parent.mkdir(parents=True, exist_ok=True)
         arrays["meta"] = np.array(json.dumps(meta))
-        np.savez_compressed(path, **arrays)  # type: ignore[arg-type]
+        _savez_fast(path, arrays)
         return path
 
     @classmethod
@@ -284,6 +300,24 @@ class Phantom:
         )
 
 
+def _savez_fast(path: Path, arrays: dict[str, np.ndarray]) -> None:
+    """``np.savez_compressed`` at deflate level 1 instead of NumPy's 6: ~40% less time to
+    write a phantom (most of a pool build), files ~3% larger, read the same by ``np.load``."""
+    import zipfile
+
+    with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=1) as zf:
+        for name, value in arrays.items():
+            with zf.open(f"{name}.npy", "w", force_zip64=True) as f:
+                np.lib.format.write_array(f, np.asanyarray(value), allow_pickle=False)
+
+
+def read_meta(path: str | Path) -> dict:
+    """The JSON metadata of a phantom file written by :meth:`Phantom.save`, without reading its
+    arrays (name, params, anatomy, and ``extra``)."""
+    with np.load(Path(path), allow_pickle=False) as data:
+        return json.loads(str(data["meta"]))
+
+
 def draw_params(
     seed: int, arch_type: str | None = None, target_depth_mm: float | None = None
 ) -> ArchParams:
@@ -339,11 +373,12 @@ def validate_tree(
         problems.append(
             f"BCA height {info['bca_height_lca_diameters']:.2f} LCA diameters is not type {p.arch_type}"
         )
-    checks = (
-        [("gap_bca_lsa_mm", GAP_BCA_LSA_BOVINE_RANGE_MM)]
-        if p.bovine
-        else [("gap_bca_lca_mm", GAP_BCA_LCA_RANGE_MM), ("gap_lca_lsa_mm", GAP_LCA_LSA_RANGE_MM)]
-    )
+    checks = [
+        ("gap_bca_lca_mm", GAP_BCA_LCA_BOVINE_RANGE_MM if p.bovine else GAP_BCA_LCA_RANGE_MM),
+        ("gap_lca_lsa_mm", GAP_LCA_LSA_RANGE_MM),
+    ]
+    if p.bovine:
+        checks.append(("bovine_fork_mm", (0.0, BOVINE_FORK_MAX_MM)))
     for key, (lo, hi) in checks:
         if not lo <= info[key] <= hi:
             problems.append(f"{key} {info[key]:.1f} outside [{lo}, {hi}]")
