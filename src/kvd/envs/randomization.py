@@ -202,8 +202,8 @@ class RandomizationConfig:
     def standard(cls) -> RandomizationConfig:
         """The set ``kvd train --randomize`` turns on (see ``docs/generalization.md``).
 
-        Wire: tip angle 30-60 deg and length 8-16 mm, shaft and tip stiffness x0.5-2,
-        friction 0.04-0.15 (the rod's default mu 0.08 in the middle). Start: sheath +-5 mm
+        Wire: tip angle 30-60 deg over 14-26 mm (the rod default: 45 over 20), shaft and
+        tip stiffness x0.5-2, friction 0.04-0.15 (mu 0.08 in the middle). Start: sheath +-5 mm
         along the aorta, tilted up to 3 deg, +-5 mm of initial insertion. Camera: the
         perception training's look (``AppearanceConfig()`` without its pose part), +-2 mm
         of shift and +-2% of scale. Tip: noise of 0-3 full-res px (the YOLOv8 detector's p95
@@ -213,7 +213,7 @@ class RandomizationConfig:
 
         return cls(
             tip_angle_deg=(30.0, 60.0),
-            tip_length_mm=(8.0, 16.0),
+            tip_length_mm=(14.0, 26.0),
             shaft_stiffness_scale=(0.5, 2.0),
             tip_stiffness_scale=(0.5, 2.0),
             friction_coefficient=(0.04, 0.15),
