@@ -1,4 +1,4 @@
-"""Training callbacks: a tqdm progress bar with steps/s, episodes and the recent success rate."""
+"""Training callbacks: progress bar, crash-safe checkpoints and evaluations, projection fitting."""
 
 from __future__ import annotations
 
@@ -6,7 +6,9 @@ import time
 from collections import deque
 from pathlib import Path
 
-from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.callbacks import BaseCallback, EvalCallback
+
+from kvd.atomic import atomic_write, commit_temp_file
 
 
 class ProgressCallback(BaseCallback):
@@ -98,11 +100,13 @@ class ReplayCheckpointCallback(BaseCallback):
             return
         self.folder.mkdir(parents=True, exist_ok=True)
         n = self.num_timesteps
-        # Buffer first: a checkpoint counts as complete only once its model zip exists.
-        self.model.save_replay_buffer(  # type: ignore[attr-defined]
-            self.folder / f"sac_replay_buffer_{n}_steps.pkl"
-        )
-        self.model.save(self.folder / f"sac_{n}_steps.zip")
+        # Buffer first: a checkpoint counts as complete only once its model zip exists. Both
+        # are written under a temporary name and renamed, so a run killed while saving never
+        # leaves a truncated file under a checkpoint's name (kvd.atomic).
+        with atomic_write(self.folder / f"sac_replay_buffer_{n}_steps.pkl") as handle:
+            self.model.save_replay_buffer(handle)  # type: ignore[attr-defined]
+        with atomic_write(self.folder / f"sac_{n}_steps.zip") as handle:
+            self.model.save(handle)
         self._next = (n // self.save_every + 1) * self.save_every
         # Older buffers go only once the new checkpoint is complete (zip written).
         buffers = sorted(
@@ -141,3 +145,36 @@ class FitProjectionCallback(BaseCallback):
         from kvd.agents.sac import fit_projections
 
         self.fitted_on = fit_projections(self.model)
+
+
+class SafeEvalCallback(EvalCallback):
+    """SB3's ``EvalCallback`` with crash-safe files.
+
+    SB3 rewrites ``evaluations.npz`` in place (``np.savez``) at every evaluation and saves
+    ``best_model.zip`` in place: a run killed at that moment left a truncated file that broke
+    ``--resume`` and ``export-policy --best``. Here SB3 writes the evaluations to a hidden
+    temporary file that is then synced and renamed over ``evaluations.npz``, and the best model
+    goes through :func:`kvd.atomic.atomic_write`. Arguments are those of ``EvalCallback``.
+    """
+
+    def __init__(self, *args, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self.final_log_path: Path | None = None
+        if self.log_path is not None:
+            final = Path(self.log_path).with_suffix(".npz")  # SB3: <log_path>/evaluations
+            self.final_log_path = final
+            # np.savez appends ".npz"; the leading dot and ".tmp" mark it as a temporary file.
+            self.log_path = str(final.with_name(f".{final.stem}.tmp.npz"))
+        self.best_model_folder = self.best_model_save_path
+        self.best_model_save_path = None  # saved here instead, atomically
+
+    def _on_step(self) -> bool:
+        best_before = self.best_mean_reward
+        keep_going = super()._on_step()
+        partial = Path(self.log_path) if self.log_path is not None else None
+        if partial is not None and self.final_log_path is not None and partial.is_file():
+            commit_temp_file(partial, self.final_log_path)
+        if self.best_model_folder is not None and self.best_mean_reward > best_before:
+            with atomic_write(Path(self.best_model_folder) / "best_model.zip") as handle:
+                self.model.save(handle)
+        return keep_going

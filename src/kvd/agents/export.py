@@ -66,7 +66,6 @@ def export_policy(
         evaluation: Results to store beside the weights (shown by ``kvd demo``).
         half: Store float16 (halves the file; actions change by < 1e-3).
     """
-    import torch
 
     if len(model.observation_space.shape or ()) != 1:
         raise ValueError(
@@ -92,10 +91,9 @@ def export_policy(
         "source": source,
         "evaluation": evaluation or {},
     }
-    out = Path(path)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    torch.save(payload, out)
-    return out
+    from kvd.atomic import torch_save
+
+    return torch_save(payload, Path(path))  # temp name + rename: never a truncated .pt
 
 
 def _keep_float32(key: str) -> bool:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import json
+import logging
 import os
 import re
 import shutil
@@ -22,7 +23,10 @@ from torch import nn
 
 from kvd.agents.encoders import DEFAULT_ENCODER, ENCODERS, EncoderWrapper, FrozenEncoder
 from kvd.agents.variants import EXTRA_VARIANT_NAMES, VARIANT_NAMES
+from kvd.atomic import atomic_write, remove_stale_temp_files, write_text
 from kvd.envs import TARGETS, GuidewireNavEnv, NavEnvConfig
+
+logger = logging.getLogger("kvd.agents")
 
 
 @dataclass(frozen=True)
@@ -383,6 +387,9 @@ def _vec_env(config: TrainConfig, out_dir: Path, factory: PlatformFactory | None
     from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 
     (out_dir / "monitor").mkdir(parents=True, exist_ok=True)
+    if resume:  # a kill can cut the last row of a monitor CSV; appending would garble it
+        for i in range(config.n_envs):
+            trim_partial_last_line(out_dir / "monitor" / f"train_{i}.monitor.csv")
     fns: list[Callable[[], gym.Env]] = [
         functools.partial(
             make_env,
@@ -394,6 +401,37 @@ def _vec_env(config: TrainConfig, out_dir: Path, factory: PlatformFactory | None
         for i in range(config.n_envs)
     ]
     return SubprocVecEnv(fns) if config.n_envs > 1 else DummyVecEnv(fns)
+
+
+def trim_partial_last_line(path: Path) -> bool:
+    """Cut a text file back to its last newline (a row a killed process left half-written).
+
+    Returns whether anything was cut.
+    """
+    if not path.is_file():
+        return False
+    with path.open("rb+") as handle:
+        size = handle.seek(0, os.SEEK_END)
+        if size == 0:
+            return False
+        handle.seek(size - 1)
+        if handle.read(1) == b"\n":
+            return False
+        # Read back in blocks until the last newline (rows are short).
+        pos = size
+        while pos > 0:
+            start = max(0, pos - 4096)
+            handle.seek(start)
+            block = handle.read(pos - start)
+            cut = block.rfind(b"\n")
+            if cut >= 0:
+                handle.truncate(start + cut + 1)
+                break
+            pos = start
+        else:
+            handle.truncate(0)
+    logger.warning("--resume: cut a half-written last row off %s", path)
+    return True
 
 
 def make_model(config: TrainConfig, env: Any, out_dir: Path) -> Any:
@@ -422,15 +460,70 @@ def make_model(config: TrainConfig, env: Any, out_dir: Path) -> Any:
 _CKPT = re.compile(r"sac_(\d+)_steps\.zip$")
 
 
-def latest_checkpoint(out_dir: str | Path) -> tuple[int, Path, Path] | None:
-    """``(steps, model zip, replay buffer pkl)`` of the newest complete checkpoint, or None."""
+def checkpoints(out_dir: str | Path) -> list[tuple[int, Path, Path]]:
+    """``(steps, model zip, replay buffer pkl)`` of every checkpoint with both files, newest
+    first (whether they are intact is :func:`checkpoint_damage`'s question)."""
     found = []
     for p in (Path(out_dir) / "checkpoints").glob("sac_*_steps.zip"):
         m = _CKPT.search(p.name)
         buf = p.with_name(f"sac_replay_buffer_{m.group(1)}_steps.pkl") if m else None
         if m and buf is not None and buf.is_file():
             found.append((int(m.group(1)), p, buf))
-    return max(found) if found else None
+    return sorted(found, reverse=True)
+
+
+def latest_checkpoint(out_dir: str | Path) -> tuple[int, Path, Path] | None:
+    """``(steps, model zip, replay buffer pkl)`` of the newest checkpoint with both files, or
+    None (:func:`resume_checkpoint` also checks that they are intact)."""
+    found = checkpoints(out_dir)
+    return found[0] if found else None
+
+
+def checkpoint_damage(model_zip: Path, buffer_pkl: Path) -> str | None:
+    """Why a checkpoint cannot be resumed from (truncated or foreign files), or None.
+
+    Cheap checks, without loading: the zip's central directory and member CRCs
+    (``ZipFile.testzip``) with SB3's ``data`` member, and the pickle's final STOP opcode
+    (a truncated pickle lacks it). Runs written before kvd wrote checkpoints atomically
+    can hold such files under a checkpoint's name.
+    """
+    import zipfile
+
+    try:
+        with zipfile.ZipFile(model_zip) as archive:
+            bad = archive.testzip()
+            if bad is not None:
+                return f"{model_zip.name}: member {bad!r} fails its CRC"
+            if "data" not in archive.namelist():
+                return f"{model_zip.name}: truncated, or not an SB3 model (no 'data' member)"
+    except (zipfile.BadZipFile, OSError, EOFError) as exc:
+        return f"{model_zip.name}: not a complete zip ({exc})"
+    try:
+        with buffer_pkl.open("rb") as handle:
+            size = handle.seek(0, os.SEEK_END)
+            if size < 2:
+                return f"{buffer_pkl.name}: empty"
+            handle.seek(-1, os.SEEK_END)
+            if handle.read(1) != b".":  # pickle's STOP opcode ends every complete pickle
+                return f"{buffer_pkl.name}: truncated (no pickle STOP at the end)"
+    except OSError as exc:
+        return f"{buffer_pkl.name}: {exc}"
+    return None
+
+
+def resume_checkpoint(out_dir: str | Path) -> tuple[tuple[int, Path, Path] | None, list[str]]:
+    """The newest intact checkpoint of a run, and what was wrong with the newer ones skipped.
+
+    Returns:
+        ``((steps, model zip, replay buffer pkl) or None, [one line per skipped checkpoint])``.
+    """
+    skipped: list[str] = []
+    for ckpt in checkpoints(out_dir):
+        damage = checkpoint_damage(ckpt[1], ckpt[2])
+        if damage is None:
+            return ckpt, skipped
+        skipped.append(f"checkpoint at {ckpt[0]} steps is damaged, skipped: {damage}")
+    return None, skipped
 
 
 def evaluated_checkpoints(out_dir: str | Path) -> list[tuple[int, Path, float, float]]:
@@ -488,12 +581,15 @@ class TrainResult:
         num_timesteps: Steps done in total (including those before a resume).
         resumed_from: Step count of the checkpoint resumed from, or None.
         final_model: Path of the saved final model.
+        skipped_checkpoints: Newer checkpoints a resume skipped because they were damaged,
+            one line each (also logged as warnings when found).
     """
 
     out_dir: Path
     num_timesteps: int
     resumed_from: int | None
     final_model: Path
+    skipped_checkpoints: tuple[str, ...] = ()
 
 
 def restore_evaluations(evaluator: Any, npz: Path, upto_step: int, n_envs: int = 1) -> int:
@@ -514,12 +610,22 @@ def restore_evaluations(evaluator: Any, npz: Path, upto_step: int, n_envs: int =
     evaluator.n_calls = upto_step // max(n_envs, 1)
     if not npz.is_file():
         return 0
-    with np.load(npz) as f:
-        d = {k: np.asarray(f[k]) for k in f.files}
+    import zipfile
+
+    aside = npz.with_name("evaluations_before_resume.npz")
+    try:
+        with np.load(npz) as f:
+            d = {k: np.asarray(f[k]) for k in f.files}
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:  # cut short in place
+        shutil.move(npz, aside)
+        warnings.warn(
+            f"{npz} is unreadable ({exc}); moved to {aside}, the evaluations start anew",
+            stacklevel=2,
+        )
+        return 0
     ts = d.get("timesteps", np.zeros(0))
     names = ("results", "ep_lengths", "successes")
     if any(k not in d or len(d[k]) != len(ts) for k in names):
-        aside = npz.with_name("evaluations_before_resume.npz")
         shutil.move(npz, aside)
         warnings.warn(
             f"{npz}: arrays { ({k: len(d[k]) for k in d}) } do not line up; moved to {aside}, "
@@ -567,17 +673,17 @@ def train(
             below the newest checkpoint.
     """
     import torch
-    from stable_baselines3 import SAC
-    from stable_baselines3.common.callbacks import EvalCallback
 
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     torch.set_num_threads(1)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     cfg_file = out / "config.json"
-    ckpt = latest_checkpoint(out) if resume else None
+    ckpt, skipped = resume_checkpoint(out) if resume else (None, [])
+    for line in skipped:
+        logger.warning("--resume: %s", line)
     if resume:
-        if ckpt is None:
+        if ckpt is None and not skipped:
             raise ResumeError(
                 f"--resume: no checkpoint (model + replay buffer) in {out}/checkpoints"
             )
@@ -587,17 +693,24 @@ def train(
             raise ResumeError(
                 f"--resume: the run in {out} was started with another config: {saved}"
             )
+        if ckpt is None:
+            raise ResumeError(
+                f"--resume: no intact checkpoint (model + replay buffer) in {out}/checkpoints "
+                f"({len(skipped)} damaged: {'; '.join(skipped)})"
+            )
         if config.total_steps < ckpt[0]:
             raise ResumeError(
                 f"--resume: total_steps={config.total_steps} is below the newest checkpoint "
                 f"({ckpt[0]} steps) of the run in {out}: the run is already past it"
             )
-    cfg_file.write_text(config.to_json())
+    write_text(cfg_file, config.to_json())
+    if resume:
+        for folder in (out / "checkpoints", out / "eval"):
+            for stale in remove_stale_temp_files(folder):
+                logger.warning("--resume: removed %s, left by a write that was cut short", stale)
     env = _vec_env(config, out, platform_factory, resume)
     if ckpt is not None:
-        steps, model_zip, buffer_pkl = ckpt
-        model = SAC.load(model_zip, env=env, device="cpu")
-        model.load_replay_buffer(buffer_pkl)
+        model, ckpt = _load_checkpoint(out, env, ckpt, skipped)
         # New episode draws after the resume point, reproducible from (seed, step).
         env.seed(config.seed + model.num_timesteps)
     else:
@@ -607,6 +720,7 @@ def train(
         FitProjectionCallback,
         ProgressCallback,
         ReplayCheckpointCallback,
+        SafeEvalCallback,
     )
 
     callbacks.append(ProgressCallback(config.total_steps, disable=not config.progress))
@@ -621,7 +735,7 @@ def train(
             [functools.partial(make_env, config, platform_factory=platform_factory)]
         )
         eval_env.seed(10_000 + config.seed)  # evaluation episodes differ from training ones
-        evaluator = EvalCallback(
+        evaluator = SafeEvalCallback(
             eval_env,
             eval_freq=max(config.eval_every // config.n_envs, 1),
             n_eval_episodes=config.eval_episodes,
@@ -643,6 +757,41 @@ def train(
             tb_log_name="sac",
         )
     final = out / "final_model.zip"
-    model.save(final)
+    with atomic_write(final) as handle:
+        model.save(handle)
     env.close()
-    return TrainResult(out, int(model.num_timesteps), None if ckpt is None else ckpt[0], final)
+    return TrainResult(
+        out,
+        int(model.num_timesteps),
+        None if ckpt is None else ckpt[0],
+        final,
+        tuple(skipped),
+    )
+
+
+def _load_checkpoint(
+    out: Path, env: Any, ckpt: tuple[int, Path, Path], skipped: list[str]
+) -> tuple[Any, tuple[int, Path, Path]]:
+    """SAC model and replay buffer of ``ckpt``; a checkpoint that fails to load (damage the
+    cheap checks of :func:`checkpoint_damage` missed) is reported in ``skipped`` and the next
+    older intact one is tried.
+
+    Raises:
+        ResumeError: No checkpoint loads.
+    """
+    from stable_baselines3 import SAC
+
+    candidates = [c for c in checkpoints(out) if c[0] <= ckpt[0]]
+    for steps, model_zip, buffer_pkl in candidates:
+        if steps != ckpt[0] and checkpoint_damage(model_zip, buffer_pkl) is not None:
+            continue  # already reported by resume_checkpoint
+        try:
+            model = SAC.load(model_zip, env=env, device="cpu")
+            model.load_replay_buffer(buffer_pkl)
+        except Exception as exc:  # SB3 / pickle / torch raise a zoo of errors for broken files
+            line = f"checkpoint at {steps} steps does not load, skipped: {exc!r}"
+            logger.warning("--resume: %s", line)
+            skipped.append(line)
+            continue
+        return model, (steps, model_zip, buffer_pkl)
+    raise ResumeError(f"--resume: no checkpoint in {out}/checkpoints loads: {'; '.join(skipped)}")

@@ -10,7 +10,6 @@ the recorded trajectories.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from dataclasses import dataclass, field
@@ -284,13 +283,13 @@ def run_demo(cfg: DemoConfig) -> DemoResult:
     tap.reset(seed=cfg.seed)
     background = tap.capture()
     table = demo_table(res, summaries, {t: policies[t].config.variant for t in cfg.targets})
-    (out / "metrics.md").write_text(
+    from kvd.atomic import write_json, write_text
+
+    write_text(
+        out / "metrics.md",
         f"# kvd demo on {phantom.name} ({cfg.tip} tip, {cfg.segmenter} segmentation)\n\n" + table,
-        encoding="utf-8",
     )
-    (out / "metrics.json").write_text(
-        json.dumps({t: summaries[t] for t in cfg.targets}, indent=2), encoding="utf-8"
-    )
+    write_json(out / "metrics.json", {t: summaries[t] for t in cfg.targets}, indent=2)
     res.files["metrics"] = out / "metrics.md"
     res.files["trajectories"] = plot_trajectories(
         {t: [res.trajectories[t]] for t in cfg.targets},

@@ -98,7 +98,9 @@ def _eval(args: argparse.Namespace) -> int:
     for key, value in metrics.items():
         print(f"{key}: {value:.4f}")
     if args.json is not None:
-        args.json.write_text(json.dumps(metrics, indent=2) + "\n")
+        from kvd.atomic import write_text
+
+        write_text(args.json, json.dumps(metrics, indent=2) + "\n")
         print(f"wrote {args.json}")
     return 0
 

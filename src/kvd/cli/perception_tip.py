@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 import math
 from pathlib import Path
 
@@ -103,6 +102,8 @@ def _eval(args: argparse.Namespace) -> int:
         print(f"{k}: {v:.4g}")
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(res, indent=1))
+        from kvd.atomic import write_json
+
+        write_json(args.json, res, indent=1)
         print(f"wrote {args.json}")
     return 0

@@ -213,6 +213,7 @@ def _train(args: argparse.Namespace) -> int:
     except (ValueError, FileNotFoundError) as exc:
         print(f"kvd train: {exc}", file=sys.stderr)
         return 2
+    _report_warnings()
     try:
         res = train(config, args.out, resume=args.resume)
     except ResumeError as exc:  # nothing to resume, or options that differ from the run's
@@ -223,6 +224,21 @@ def _train(args: argparse.Namespace) -> int:
         f"trained {res.num_timesteps} steps{start}; wrote {res.out_dir} (final: {res.final_model})"
     )
     return 0
+
+
+def _report_warnings() -> None:
+    """Show the training's warnings (a damaged checkpoint a resume skipped, a file a kill
+    cut short) on stderr as they happen, as ``kvd train: ...`` lines."""
+    import logging
+
+    class StderrLines(logging.Handler):
+        def emit(self, record: logging.LogRecord) -> None:
+            print(f"kvd train: {record.getMessage()}", file=sys.stderr)  # sys.stderr of now
+
+    log = logging.getLogger("kvd.agents")
+    if not any(type(h).__name__ == "StderrLines" for h in log.handlers):
+        log.addHandler(StderrLines(logging.WARNING))
+    log.setLevel(logging.WARNING)
 
 
 def _export(args: argparse.Namespace) -> int:

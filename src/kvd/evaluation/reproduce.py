@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from kvd.agents.variants import ALL_VARIANT_NAMES, VARIANT_NAMES
+from kvd.atomic import write_json, write_text
 from kvd.evaluation.metrics import episode_metrics, summarize
 from kvd.evaluation.plots import load_monitor, plot_training_curves, plot_trajectories
 from kvd.evaluation.rollout import PlatformTap, Trajectory, to_jsonable
@@ -148,9 +149,9 @@ def evaluate_policy(
         env.close()
     summary = summarize([episode_metrics(t) for t in trajs])
     summary["meta"] = meta
-    (out / "metrics.json").write_text(json.dumps(to_jsonable(summary), indent=1), "utf-8")
+    write_json(out / "metrics.json", to_jsonable(summary), indent=1)
     title = f"# {tc.variant} on {target} ({tip} tip, {episodes} episodes)\n\n"
-    (out / "metrics.md").write_text(title + metrics_table(summary), encoding="utf-8")
+    write_text(out / "metrics.md", title + metrics_table(summary))
     return summary
 
 
@@ -711,8 +712,8 @@ def remake_table(out_dir: str | Path, *, quiet: bool = True) -> list[Path]:
         "",
     ]
     table = out / "table.md"
-    table.write_text("\n".join(lines), encoding="utf-8")
-    (out / "results.json").write_text(json.dumps(to_jsonable(results), indent=1), "utf-8")
+    write_text(table, "\n".join(lines))
+    write_json(out / "results.json", to_jsonable(results), indent=1)
     if not quiet:
         print("\n".join(lines))
     _log(f"wrote {table} and {out / 'results.json'}")

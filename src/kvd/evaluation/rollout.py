@@ -223,10 +223,9 @@ class Trajectory:
 
     def save(self, path: str | Path) -> Path:
         """Write the trajectory (with its summary) as JSON."""
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(json.dumps(self.to_dict(), indent=1), encoding="utf-8")
-        return path
+        from kvd.atomic import write_json
+
+        return write_json(path, self.to_dict(), indent=1)
 
     @classmethod
     def load(cls, path: str | Path) -> Trajectory:

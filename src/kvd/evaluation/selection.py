@@ -15,6 +15,8 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
+from kvd.atomic import write_json
+
 #: First reset seed of the validation episodes: apart from the test (0..) and the periodic
 #: training evaluations (10000..).
 VALIDATION_FIRST_SEED = 20_000
@@ -168,8 +170,7 @@ def select_checkpoint(
         "chosen": chosen.to_dict(),
         "candidates": [c.to_dict() for c in scores],
     }
-    folder.mkdir(parents=True, exist_ok=True)
-    (folder / "selection.json").write_text(json.dumps(record, indent=1), "utf-8")
+    write_json(folder / "selection.json", record, indent=1)
     return chosen, scores
 
 

@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial import cKDTree
 
+from kvd.atomic import atomic_write
 from kvd.phantom.geometry import (
     ARCH_TYPE_BCA_HEIGHT,
     ARCH_TYPES,
@@ -224,9 +225,9 @@ class Phantom:
         for k, v in self.vessels.items():
             arrays[f"{k}_centerline_mm"] = v.centerline_mm
             arrays[f"{k}_radius_mm"] = v.radius_mm
-        path.parent.mkdir(parents=True, exist_ok=True)
         arrays["meta"] = np.array(json.dumps(meta))
-        np.savez_compressed(path, **arrays)  # type: ignore[arg-type]
+        with atomic_write(path) as handle:  # temp name + rename: never a truncated .npz
+            np.savez_compressed(handle, **arrays)  # type: ignore[arg-type]
         return path
 
     @classmethod

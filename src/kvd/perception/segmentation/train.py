@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
@@ -14,6 +13,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from kvd.atomic import atomic_write, torch_save, write_text
 from kvd.perception.segmentation.dataset import (
     REFERENCE_WIDTH_PX,
     PatchConfig,
@@ -158,15 +158,8 @@ def save_weights(
         "state_dict": state,
         "meta": meta or {},
     }
-    _atomic_save(payload, path)
+    torch_save(payload, path)
     return path
-
-
-def _atomic_save(obj: object, path: Path) -> None:
-    # Write then rename, so a run killed mid-write never leaves a truncated checkpoint.
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
 
 
 def _cosine(total: int) -> Callable[[int], float]:
@@ -190,7 +183,8 @@ def _training_data(
     pairs = [to_working(f, m, config.working_width_px) for f, m in frames]
     images = np.stack([img for img, _ in pairs]).astype(np.float32)
     targets = np.stack([tgt for _, tgt in pairs if tgt is not None]).astype(np.float32)
-    np.savez_compressed(cache, images=images, targets=targets, seeds=np.array(seeds))
+    with atomic_write(cache) as handle:  # a killed run must not leave a truncated cache
+        np.savez_compressed(handle, images=images, targets=targets, seeds=np.array(seeds))
     return list(images), list(targets)
 
 
@@ -272,7 +266,7 @@ def train_segmenter(
         )
         seconds += time.perf_counter() - t0
         history.append(float(np.mean(losses)))
-        _atomic_save(
+        torch_save(
             {
                 "config": config.to_dict(),
                 "model": model.state_dict(),
@@ -315,5 +309,5 @@ def train_segmenter(
         summary.update(metrics)
         meta["eval"] = metrics
         save_weights(model, weights, config.working_width_px, meta)
-    (out / "eval.json").write_text(json.dumps(summary, indent=2) + "\n")
+    write_text(out / "eval.json", json.dumps(summary, indent=2) + "\n")
     return summary
