@@ -10,6 +10,7 @@ robot:
   poll_interval_ms: 50   # STAT heartbeat while a motor runs
   watchdog_ms: 300       # no reply for this long during a motion: STOP and raise
   retries: 1             # resends of a garbled / lost reply before STOP and raise
+  protocol: KVD2         # frame version: KVD2 (CRC-16) | KVD1 (CRC-8, older firmware)
   motor:                 # T_P = 60000 S / (2 pi rpm d (r + eps)), T_R = 60000 theta / (360 rpm d c)
     push_rpm: 1000.0
     rotate_rpm: 1000.0
@@ -21,6 +22,9 @@ robot:
 console:
   host: 127.0.0.1
   port: 5555
+  key_file: null         # KVDC2 key (`kvd bench keygen --out bench.key`, relative to this file); driver: console needs it
+  insecure_kvdc1: false  # true: unauthenticated KVDC1 for a console that cannot do KVDC2 (warns on every connect)
+  max_auth_failures: 3   # console replies failing authentication before the link is closed for good
   connect_timeout_s: 2.0
   reply_timeout_s: 2.0
   move_timeout_s: 30.0

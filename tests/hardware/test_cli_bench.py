@@ -49,6 +49,34 @@ def test_check_and_eps_calibration_against_the_emulators(emulated_config, capsys
     assert eps == pytest.approx(8.2 * 1.05 - 8.0, abs=1e-3)
 
 
+def test_check_over_the_authenticated_console(emulated_config, capsys):
+    import dataclasses
+
+    from kvd.hardware.config import save_bench_config
+
+    config = load_bench_config(emulated_config)
+    key = config.console.key_file
+    assert key is not None and oct(os.stat(key).st_mode & 0o777) == "0o600"
+    console = dataclasses.replace(config, driver="console")
+    path = save_bench_config(console, emulated_config.with_name("console.yaml"))
+    assert main(["bench", "check", "--config", str(path)]) == 0
+    assert "check ok" in capsys.readouterr().out
+    os.chmod(key, 0o644)
+    assert main(["bench", "check", "--config", str(path)]) == 1
+    assert "chmod 600" in capsys.readouterr().out
+
+
+def test_keygen_writes_a_private_key_and_keeps_an_existing_one(tmp_path, capsys):
+    key = tmp_path / "bench.key"
+    assert main(["bench", "keygen", "--out", str(key)]) == 0
+    assert oct(key.stat().st_mode & 0o777) == "0o600" and len(key.read_text().strip()) == 64
+    first = key.read_text()
+    assert main(["bench", "keygen", "--out", str(key)]) == 2
+    assert "--force" in capsys.readouterr().err and key.read_text() == first
+    assert main(["bench", "keygen", "--out", str(key), "--force"]) == 0
+    assert key.read_text() != first
+
+
 def test_check_reports_an_unreachable_robot(tmp_path, capsys):
     path = tmp_path / "b.yaml"
     path.write_text(f"robot:\n  port: {tmp_path / 'ttyNONE'}\ncamera:\n  kind: none\n")

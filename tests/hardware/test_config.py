@@ -25,11 +25,29 @@ def test_example_config_loads():
 
 
 def test_round_trip(tmp_path):
+    key = str(tmp_path / "bench.key")
     config = bench_config_from_dict(
-        {"driver": "console", "console": {"port": 6000}, "camera": {"kind": "replay", "path": "x"}}
+        {
+            "driver": "console",
+            "console": {"port": 6000, "key_file": key},
+            "camera": {"kind": "replay", "path": "x"},
+            "robot": {"protocol": "KVD1"},
+        }
     )
     again = load_bench_config(save_bench_config(config, tmp_path / "b.yaml"))
     assert again == config
+
+
+def test_console_driver_needs_a_key_file_or_the_explicit_kvdc1_option(tmp_path):
+    with pytest.raises(ValueError, match="console.key_file is required.*kvd bench keygen"):
+        bench_config_from_dict({"driver": "console"})
+    insecure = bench_config_from_dict({"driver": "console", "console": {"insecure_kvdc1": True}})
+    assert insecure.console.protocol == "KVDC1"
+    # A relative key file is found next to the bench.yaml, wherever kvd runs.
+    (tmp_path / "cfg").mkdir()
+    path = tmp_path / "cfg" / "b.yaml"
+    path.write_text("driver: console\nconsole:\n  key_file: bench.key\n")
+    assert load_bench_config(path).console.key_file == str(tmp_path / "cfg" / "bench.key")
 
 
 @pytest.mark.parametrize(
@@ -41,6 +59,7 @@ def test_round_trip(tmp_path):
         ({"driver": "usb"}, "BenchConfig.driver"),
         ({"calibration": {"mm_per_px": 0}}, "CalibrationConfig.mm_per_px"),
         ({"camera": {"kind": "replay"}}, "BenchCameraConfig.path"),
+        ({"robot": {"protocol": "KVD3"}}, "RobotConfig.protocol"),
     ],
 )
 def test_invalid_values_name_the_key(data, match):

@@ -87,12 +87,16 @@ def test_fault_is_typed(console, console_emulator):
     assert console.move(1.0, 0.0).translation_mm == pytest.approx(1.0)
 
 
-def test_unreachable_console_gives_up_after_backoff():
+def test_unreachable_console_gives_up_after_backoff(console_key):
     with socket.socket() as s:  # a port nobody listens on
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
     config = ConsoleConfig(
-        port=port, reconnect_attempts=3, backoff_initial_s=0.01, backoff_max_s=0.02
+        port=port,
+        key_file=str(console_key),
+        reconnect_attempts=3,
+        backoff_initial_s=0.01,
+        backoff_max_s=0.02,
     )
     assert backoff_delays_s(config) == [0.01, 0.02]
     with pytest.raises(PortNotFoundError, match="3 attempts"):

@@ -98,11 +98,10 @@ def test_capture_checks_the_calibration_size(tmp_path, emulator):
         bench.capture()
 
 
-def test_console_bench(tmp_path):
-    with ConsoleEmulator(time_scale=0.01) as emu:
-        config = _config(
-            tmp_path, driver="console", console=ConsoleConfig(port=emu.port, reply_timeout_s=0.5)
-        )
+def test_console_bench(tmp_path, console_key):
+    with ConsoleEmulator(key_file=console_key, time_scale=0.01) as emu:
+        console = ConsoleConfig(port=emu.port, reply_timeout_s=0.5, key_file=str(console_key))
+        config = _config(tmp_path, driver="console", console=console)
         with BenchPlatform(config) as bench:
             bench.move(10.0, -20.0)
             bench.move(10.0, 0.0)

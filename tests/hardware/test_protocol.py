@@ -1,6 +1,8 @@
-"""KVD1 frames: encoding, checksum, decoding, and the stream reader's resync."""
+"""KVD2 / KVD1 frames: encoding, checksums, decoding, and the stream reader's resync."""
 
 from __future__ import annotations
+
+import itertools
 
 import pytest
 
@@ -13,14 +15,63 @@ def test_crc8_matches_the_smbus_check_value():
     assert proto.crc8(b"123456789") == 0xF4
 
 
-def test_round_trip_keeps_command_seq_and_fields():
-    raw = proto.encode_frame("MOVE", 42, -12.5, 745.123)
-    assert raw.startswith(b"$KVD1,MOVE,42,-12.500,745.123*") and raw.endswith(b"\n")
-    frame = proto.decode_frame(raw)
-    assert (frame.command, frame.seq) == ("MOVE", 42)
+@pytest.mark.parametrize(
+    "data, crc",
+    [(b"123456789", 0x29B1), (b"", 0xFFFF), (b"A", 0xB915)],  # the CCITT-FALSE catalogue
+)
+def test_crc16_ccitt_false_known_answers(data, crc):
+    assert proto.crc16(data) == crc
+
+
+def test_two_bit_errors_crc8_misses_crc16_catches():
+    # The issue's figure: every 2-bit error of this 27-byte payload, against CRC-8 and CRC-16.
+    payload = b"KVD1,MOVE,42,12.500,300.000"
+    bits = 8 * len(payload)
+    missed8, missed16 = [], 0
+    for i, j in itertools.combinations(range(bits), 2):
+        bad = bytearray(payload)
+        bad[i // 8] ^= 1 << (i % 8)
+        bad[j // 8] ^= 1 << (j % 8)
+        missed8 += [bytes(bad)] if proto.crc8(bytes(bad)) == proto.crc8(payload) else []
+        missed16 += proto.crc16(bytes(bad)) == proto.crc16(payload)
+    assert len(missed8) == 89 and missed16 == 0
+    # One of them is a valid MOVE frame of another seq: KVD1 takes it, KVD2 refuses it.
+    bad = b"KVD1,MOVE,52,12.500,300.002"
+    assert bad in missed8
+    kvd1 = proto.encode_frame("MOVE", 42, 12.5, 300.0, version="KVD1")
+    assert proto.decode_frame(kvd1.replace(payload, bad), "KVD1").seq == 52
+    kvd2 = proto.encode_frame("MOVE", 42, 12.5, 300.0)
+    flipped = kvd2.replace(b"MOVE,42", b"MOVE,52").replace(b"300.000", b"300.002")
+    with pytest.raises(ChecksumError, match="checksum mismatch"):
+        proto.decode_frame(flipped)
+
+
+@pytest.mark.parametrize("version, digits", [("KVD2", 4), ("KVD1", 2)])
+def test_round_trip_keeps_command_seq_and_fields(version, digits):
+    raw = proto.encode_frame("MOVE", 42, -12.5, 745.123, version=version)
+    head = f"${version},MOVE,42,-12.500,745.123*".encode()
+    assert raw.startswith(head) and raw.endswith(b"\n") and len(raw) == len(head) + digits + 1
+    frame = proto.decode_frame(raw, version)
+    assert (frame.command, frame.seq, frame.version) == ("MOVE", 42, version)
     assert frame.float_field(0) == pytest.approx(-12.5)
     assert frame.float_field(1) == pytest.approx(745.123)
     assert frame.encode() == raw
+
+
+def test_a_link_refuses_the_other_version_and_says_which_it_got():
+    with pytest.raises(ChecksumError, match="device speaks KVD1.*robot.protocol"):
+        proto.decode_frame(proto.encode_frame("ACK", 1, version="KVD1"))
+    with pytest.raises(ChecksumError, match="device speaks KVD2"):
+        proto.decode_frame(proto.encode_frame("ACK", 1), "KVD1")
+    with pytest.raises(ValueError, match="protocol version"):
+        proto.encode_frame("ACK", 1, version="KVD9")
+
+
+@pytest.mark.parametrize("text", ["nan", "inf", "1e3", "1_0", " 1", "", "0x10", "--1"])
+def test_numeric_fields_are_plain_decimals(text):
+    frame = proto.Frame("MOVE", 1, (text, "1"))
+    with pytest.raises(ChecksumError, match="not a number"):
+        frame.float_field(0)
 
 
 def test_separators_inside_a_field_cannot_shift_fields():
@@ -33,7 +84,7 @@ def test_separators_inside_a_field_cannot_shift_fields():
     [
         lambda b: b.replace(b"MOVE", b"MOVF"),  # body changed, crc kept
         lambda b: b[:-3] + b"00\n" if not b.endswith(b"00\n") else b[:-3] + b"01\n",
-        lambda b: b.replace(b"KVD1", b"KVD2"),
+        lambda b: b.replace(b"KVD2", b"KVD1"),
         lambda b: b[1:],  # no '$'
         lambda b: b.split(b"*")[0] + b"\n",  # no checksum
     ],
@@ -45,21 +96,22 @@ def test_corrupt_frames_are_rejected(mutate):
 
 
 def test_other_protocol_version_is_rejected_even_with_valid_crc():
-    body = b"KVD2,PING,1"
-    raw = b"$" + body + b"*" + f"{proto.crc8(body):02X}".encode() + b"\n"
+    body = b"KVD3,PING,1"
+    raw = b"$" + body + b"*" + f"{proto.crc16(body):04X}".encode() + b"\n"
     with pytest.raises(ChecksumError, match="version"):
         proto.decode_frame(raw)
 
 
-def test_every_single_bit_flip_is_detected():
-    raw = proto.encode_frame("DONE", 7, 582.274, 10.0, 0)
-    for i in range(1, len(raw) - 4):  # body bytes
+@pytest.mark.parametrize("version", proto.VERSIONS)
+def test_every_single_bit_flip_is_detected(version):
+    raw = proto.encode_frame("DONE", 7, 582.274, 10.0, 0, version=version)
+    for i in range(1, len(raw) - 1):  # everything but '$' and the newline
         for bit in range(8):
             bad = raw[:i] + bytes([raw[i] ^ (1 << bit)]) + raw[i + 1 :]
             if bad[i : i + 1] in (b"$", b"\n"):
                 continue  # those re-frame the stream; the reader test covers them
             with pytest.raises(ChecksumError):
-                proto.decode_frame(bad)
+                proto.decode_frame(bad, version)
 
 
 def test_reader_resyncs_after_garbage_and_partial_frames():

@@ -256,3 +256,49 @@ def test_config_validation_names_the_field():
         RobotConfig(baud=12)
     with pytest.raises(ValueError, match="watchdog_ms"):
         RobotConfig(watchdog_ms=10.0, poll_interval_ms=50.0)
+
+
+def test_firmware_refuses_an_80_mm_move_when_the_host_guard_is_bypassed(robot, robot_emulator):
+    robot.guard.check = lambda *args: None  # a host bug: no step or range check at all
+    executed = robot_emulator.executed
+    with pytest.raises(RobotFaultError) as info:
+        robot.move(80.0, 0.0)
+    assert info.value.code == proto.CODE_LIMIT
+    # A MOVE within S whose motor time would run 80 mm is refused just the same.
+    with pytest.raises(RobotFaultError, match="motor time"):
+        robot._run_motor("MOVE", 10.0, translation_time_ms(80.0, robot.config.motor))
+    with pytest.raises(RobotFaultError):
+        robot.move(0.0, 200.0)  # rotation above R
+    assert robot_emulator.executed == executed and robot_emulator.refused_limits == 3
+    assert robot_emulator.wire.inserted_mm == pytest.approx(0.0)
+    # The firmware's own movement range: d_f = 400 mm from where it was zeroed.
+    robot_emulator.position_mm = 395.0
+    with pytest.raises(RobotFaultError, match="range"):
+        robot.move(10.0, 0.0)
+    assert robot_emulator.executed == executed
+
+
+def test_a_kvd1_robot_is_driven_with_protocol_kvd1():
+    with RobotEmulator(time_scale=0.01, protocol="KVD1") as emu:
+        robot = SerialRobot(RobotConfig(port=emu.port, protocol="KVD1", **FAST))
+        robot.connect()
+        assert robot.move(5.0, 10.0).translation_mm == pytest.approx(5.0, abs=1e-3)
+        assert emu.received[-1].version == "KVD1"
+        robot.disconnect()
+    with RobotEmulator(time_scale=0.01, protocol="KVD1") as emu:
+        robot = SerialRobot(RobotConfig(port=emu.port, **FAST))  # KVD2 host, KVD1 firmware
+        with pytest.raises(ChecksumError, match="device speaks KVD1"):
+            robot.connect()
+        robot.disconnect()
+        assert emu.executed == 0
+
+
+def test_noise_on_the_command_line_never_executes_a_corrupted_frame(robot, robot_emulator):
+    for k in range(20):
+        robot_emulator.garble_rx_next = 1
+        try:
+            robot.move(1.0 if k % 2 == 0 else -1.0, 0.0)
+        except (ChecksumError, ReplyTimeoutError, RobotFaultError):
+            pass  # a NAK or a lost command, retried; stopped after the last retry
+    assert robot_emulator.rx_garbled == 20
+    assert robot_emulator.garbled_executed == 0

@@ -3,14 +3,25 @@
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 from pathlib import Path
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    """Add ``emulate``, ``check`` and ``calibrate`` to the ``kvd bench`` group."""
+    """Add ``keygen``, ``emulate``, ``check`` and ``calibrate`` to the ``kvd bench`` group."""
+    keygen = subparsers.add_parser(
+        "keygen",
+        help="make the bench's KVDC2 console key (256 random bits, file mode 0600)",
+        description="Write a new pre-shared console key for KVDC2. Give the same file to the "
+        "console and to kvd (console.key_file in bench.yaml); keep it readable by its owner only.",
+    )
+    keygen.add_argument("--out", type=Path, required=True, help="key file to write")
+    keygen.add_argument("--force", action="store_true", help="replace an existing key file")
+    keygen.set_defaults(func=_keygen)
+
     emulate = subparsers.add_parser(
-        "emulate", help="run the robot (pty) and console (TCP) emulators"
+        "emulate", help="run the robot (pty) and console (TCP, KVDC2) emulators"
     )
     emulate.add_argument("--time-scale", type=float, default=1.0, help="wall time per motor time")
     emulate.add_argument(
@@ -21,6 +32,24 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     emulate.add_argument(
         "--duration-s", type=float, default=None, help="stop after this long (default: Ctrl-C)"
+    )
+    emulate.add_argument(
+        "--host", default="127.0.0.1", help="console address to bind (default: 127.0.0.1 only)"
+    )
+    emulate.add_argument("--port", type=int, default=0, help="console port (default: any free)")
+    emulate.add_argument(
+        "--key-file",
+        type=Path,
+        help="the console's KVDC2 key (default: a new one, beside --write-config or in a "
+        "private temporary folder)",
+    )
+    emulate.add_argument(
+        "--robot-protocol", choices=("KVD2", "KVD1"), default="KVD2", help="serial frame version"
+    )
+    emulate.add_argument(
+        "--insecure-kvdc1",
+        action="store_true",
+        help="console speaks the unauthenticated KVDC1 (a warning on every connect)",
     )
     emulate.set_defaults(func=_emulate)
 
@@ -57,27 +86,79 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     calibrate.set_defaults(func=_calibrate)
 
 
+def _keygen(args: argparse.Namespace) -> int:
+    from kvd.hardware.auth import generate_key_file
+
+    try:
+        path = generate_key_file(args.out, overwrite=args.force)
+    except FileExistsError:
+        print(f"kvd bench keygen: {args.out} exists (--force replaces it)", file=sys.stderr)
+        return 2
+    print(f"wrote {path} (256-bit key, mode 0600): set console.key_file: {path} in bench.yaml")
+    return 0
+
+
+def _emulator_key(args: argparse.Namespace) -> Path | None:
+    """The key file the console emulator uses: --key-file, or a new one."""
+    import tempfile
+
+    from kvd.hardware.auth import generate_key_file
+
+    if args.insecure_kvdc1:
+        return None
+    if args.key_file is not None:
+        return args.key_file
+    if args.write_config:
+        path = args.write_config.with_suffix(".key")
+    else:  # mkdtemp makes the folder 0700
+        path = Path(tempfile.mkdtemp(prefix="kvd-emulator-")) / "console.key"
+    return generate_key_file(path, overwrite=True)
+
+
 def _emulate(args: argparse.Namespace) -> int:
     from kvd.hardware.camera import BenchCameraConfig
     from kvd.hardware.config import BenchConfig, CalibrationConfig, save_bench_config
     from kvd.hardware.console import ConsoleConfig
     from kvd.hardware.emulators import ConsoleEmulator, KinematicWire, RobotEmulator, SimWire
+    from kvd.hardware.errors import KeyFileError
     from kvd.hardware.robot import RobotConfig
 
     robot_wire = SimWire.default() if args.sim else KinematicWire()
     console_wire = SimWire.default() if args.sim else KinematicWire()
-    with (
-        RobotEmulator(robot_wire, time_scale=args.time_scale) as robot,
-        ConsoleEmulator(console_wire, time_scale=args.time_scale) as console,
-    ):
-        print(f"robot tty: {robot.port}")
-        print(f"console tcp: {console.host}:{console.port}")
+    try:
+        key_file = _emulator_key(args)
+        console_emulator = ConsoleEmulator(
+            console_wire,
+            key_file=key_file,
+            insecure_kvdc1=args.insecure_kvdc1,
+            time_scale=args.time_scale,
+            host=args.host,
+            port=args.port,
+        )
+    except KeyFileError as exc:
+        print(f"kvd bench emulate: {exc}", file=sys.stderr)
+        return 2
+    robot_emulator = RobotEmulator(
+        robot_wire, time_scale=args.time_scale, protocol=args.robot_protocol
+    )
+    with robot_emulator as robot, console_emulator as console:
+        print(f"robot tty: {robot.port} ({robot.protocol})")
+        print(f"console tcp: {console.host}:{console.port} ({console.protocol})")
+        if key_file is not None:
+            print(f"console key: {key_file}")
+        else:
+            print("WARNING: the console speaks KVDC1: unauthenticated", file=sys.stderr)
         if args.write_config:
             cal = robot_wire.calibration
             config = BenchConfig(
-                robot=RobotConfig(port=robot.port),
+                robot=RobotConfig(port=robot.port, protocol=robot.protocol),
                 camera=BenchCameraConfig(kind="none"),
-                console=ConsoleConfig(host=console.host, port=console.port),
+                console=ConsoleConfig(
+                    host=console.host,
+                    port=console.port,
+                    key_file=None if key_file is None else str(key_file.resolve()),
+                    insecure_kvdc1=args.insecure_kvdc1,
+                ),
                 calibration=CalibrationConfig(
                     cal.mm_per_px, cal.origin_mm, cal.width_px, cal.height_px
                 ),
@@ -99,7 +180,11 @@ def _check(args: argparse.Namespace) -> int:
     from kvd.hardware.errors import HardwareError
     from kvd.hardware.platform import BenchPlatform
 
-    config = load_bench_config(args.config)
+    try:
+        config = load_bench_config(args.config)
+    except (ValueError, FileNotFoundError) as exc:
+        print(f"kvd bench check: {exc}", file=sys.stderr)
+        return 2
     where = (
         config.robot.port
         if config.driver == "robot"

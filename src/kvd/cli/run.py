@@ -160,7 +160,14 @@ def _start_emulators(
         config = dataclasses.replace(config, limits=limits)
     if config.driver == "console":
         console = stack.enter_context(
-            emulators.ConsoleEmulator(wire, config.robot.motor, time_scale=args.time_scale)
+            emulators.ConsoleEmulator(
+                wire,
+                config.robot.motor,
+                time_scale=args.time_scale,
+                key_file=config.console.key_file,  # the emulated console holds the bench key
+                insecure_kvdc1=config.console.insecure_kvdc1,
+                limits=config.limits,
+            )
         )
         link = dataclasses.replace(config.console, host=console.host, port=console.port)
         config = dataclasses.replace(config, console=link)
@@ -172,6 +179,8 @@ def _start_emulators(
                 config.robot.motor,
                 time_scale=args.time_scale,
                 watchdog_ms=_EMULATED_WATCHDOG_MS,
+                protocol=config.robot.protocol,
+                limits=config.limits,
             )
         )
         timeouts = {

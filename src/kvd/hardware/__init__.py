@@ -14,10 +14,12 @@ from kvd.hardware.camera import (
 from kvd.hardware.config import BenchConfig, CalibrationConfig, load_bench_config, save_bench_config
 from kvd.hardware.console import ConsoleClient, ConsoleConfig
 from kvd.hardware.errors import (
+    AuthenticationError,
     ChecksumError,
     EndOfReplayError,
     FrameTimeoutError,
     HardwareError,
+    KeyFileError,
     PortNotFoundError,
     ReplyTimeoutError,
     RobotFaultError,
@@ -27,6 +29,7 @@ from kvd.hardware.platform import BenchPlatform
 from kvd.hardware.robot import RobotConfig, SerialRobot, wheel_correction_from_measurement
 
 __all__ = [
+    "AuthenticationError",
     "BenchCameraConfig",
     "BenchConfig",
     "BenchPlatform",
@@ -41,6 +44,7 @@ __all__ = [
     "FrameSource",
     "FrameTimeoutError",
     "HardwareError",
+    "KeyFileError",
     "MotionDriver",
     "OpenCVFrameSource",
     "PortNotFoundError",

@@ -109,6 +109,14 @@ class BenchConfig:
         tol = self.start_tip_tolerance_px
         if not (isinstance(tol, (int, float)) and math.isfinite(tol) and tol > 0):
             raise ValueError(f"BenchConfig.start_tip_tolerance_px must be > 0, got {tol!r}")
+        if self.driver == "console" and self.console.key_file is None:
+            if not self.console.insecure_kvdc1:
+                raise ValueError(
+                    "BenchConfig.console.key_file is required with driver: console (KVDC2): "
+                    "make the bench's key with `kvd bench keygen --out bench.key` and set "
+                    "console.key_file: bench.key (or console.insecure_kvdc1: true for a console "
+                    "that only speaks the unauthenticated KVDC1)"
+                )
 
     def target_px(self, name: str) -> tuple[float, float]:
         """The target pixel of a branch.
@@ -201,6 +209,8 @@ def bench_config_to_dict(config: BenchConfig) -> dict[str, Any]:
 def load_bench_config(path: str | Path) -> BenchConfig:
     """Read and validate ``bench.yaml``.
 
+    A relative ``console.key_file`` is taken relative to the config file's folder.
+
     Raises:
         FileNotFoundError: No such file.
         ValueError: Invalid content (the message names the key and the allowed range).
@@ -209,18 +219,29 @@ def load_bench_config(path: str | Path) -> BenchConfig:
 
     path = Path(path)
     with path.open(encoding="utf-8") as handle:
-        data = yaml.safe_load(handle)
+        try:
+            data = yaml.safe_load(handle)
+        except yaml.YAMLError as exc:
+            raise ValueError(f"{path}: not valid YAML: {exc}") from exc
     try:
-        return bench_config_from_dict(data or {})
-    except ValueError as exc:
+        config = bench_config_from_dict(data if data is not None else {})
+    except (ValueError, TypeError) as exc:
         raise ValueError(f"{path}: {exc}") from exc
+    key_file = config.console.key_file
+    if key_file is not None and not Path(key_file).expanduser().is_absolute():
+        # A key file next to its bench.yaml is found from wherever kvd runs.
+        resolved = str((path.parent / Path(key_file).expanduser()).resolve())
+        config = dataclasses.replace(
+            config, console=dataclasses.replace(config.console, key_file=resolved)
+        )
+    return config
 
 
 def save_bench_config(config: BenchConfig, path: str | Path) -> Path:
     """Write a config as YAML (comments of a hand-written file are not kept)."""
     import yaml
 
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(yaml.safe_dump(bench_config_to_dict(config), sort_keys=False), encoding="utf-8")
-    return path
+    from kvd.atomic import write_text
+
+    text = yaml.safe_dump(bench_config_to_dict(config), sort_keys=False)
+    return write_text(Path(path), text)  # `calibrate --write` never leaves half a config

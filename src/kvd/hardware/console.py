@@ -1,13 +1,21 @@
-"""TCP line-protocol client for a master-slave console (as the paper drove the ALLVAS robot)."""
+"""TCP client for a master-slave console (as the paper drove the ALLVAS robot): KVDC2, or KVDC1.
+
+KVDC2 (the default) authenticates both ends with the bench's pre-shared key and every line
+with an HMAC (:mod:`kvd.hardware.auth`); KVDC1 has no authentication and is only spoken when
+``ConsoleConfig.insecure_kvdc1`` says so, with a warning on every connect.
+"""
 
 from __future__ import annotations
 
 import math
 import secrets
 import socket
+import sys
 import time
 from dataclasses import dataclass
 
+from kvd.hardware import auth
+from kvd.hardware import protocol as proto
 from kvd.hardware.base import (
     CommandLog,
     DriverStatus,
@@ -17,8 +25,10 @@ from kvd.hardware.base import (
     logger,
 )
 from kvd.hardware.errors import (
+    AuthenticationError,
     ChecksumError,
     HardwareError,
+    KeyFileError,
     PortNotFoundError,
     ReplyTimeoutError,
     RobotFaultError,
@@ -28,19 +38,30 @@ from kvd.robot import ActionLimits
 
 CONSOLE_PROTOCOL = "KVDC1"
 MAX_LINE_BYTES = 256
+KVDC1_WARNING = (
+    "WARNING: console link {where} speaks KVDC1: no authentication, no integrity check; "
+    "anyone who can reach the port can move the wire. Use KVDC2 (console.key_file)."
+)
+
+
+def _field_text(value: object) -> str:
+    text = f"{value:.3f}" if isinstance(value, float) else str(value)
+    return text.replace(" ", "_").replace("\n", "_").replace("\r", "_")
+
+
+def encode_payload(command: str, *fields: object) -> str:
+    """``<command> [<field> ...]``; floats with 3 decimals, no spaces inside fields."""
+    text = " ".join([command, *(_field_text(f) for f in fields)])
+    return text.encode("ascii", errors="replace").decode("ascii")
 
 
 def encode_console_line(command: str, seq: int, *fields: object) -> bytes:
-    """``KVDC1 <command> <seq> [<field> ...]\\n``; floats with 3 decimals, no spaces in fields."""
-    parts = [CONSOLE_PROTOCOL, command, str(seq)]
-    for value in fields:
-        text = f"{value:.3f}" if isinstance(value, float) else str(value)
-        parts.append(text.replace(" ", "_").replace("\n", "_"))
-    return (" ".join(parts) + "\n").encode("ascii", errors="replace")
+    """KVDC1: ``KVDC1 <command> <seq> [<field> ...]\\n``."""
+    return f"{CONSOLE_PROTOCOL} {encode_payload(command, seq, *fields)}\n".encode("ascii")
 
 
 def parse_console_line(line: bytes) -> tuple[str, int, tuple[str, ...]]:
-    """Split one line into (command, seq, fields).
+    """KVDC1: split one line into (command, seq, fields).
 
     Raises:
         ChecksumError: Not a ``KVDC1`` line or malformed.
@@ -51,42 +72,75 @@ def parse_console_line(line: bytes) -> tuple[str, int, tuple[str, ...]]:
         raise ChecksumError(f"console line is not ASCII: {line!r}") from exc
     if len(parts) < 3 or parts[0] != CONSOLE_PROTOCOL:
         raise ChecksumError(f"not a {CONSOLE_PROTOCOL} line: {line!r}")
-    try:
-        seq = int(parts[2])
-    except ValueError as exc:
-        raise ChecksumError(f"console line seq is not an integer: {line!r}") from exc
-    return parts[1], seq, tuple(parts[3:])
+    return parts[1], _seq(parts[2], line), tuple(parts[3:])
+
+
+def parse_payload(payload: str) -> tuple[str, int, tuple[str, ...]]:
+    """KVDC2 replies: ``OK|ERR <request seq> [<field> ...]`` -> (kind, request seq, fields).
+
+    Raises:
+        ChecksumError: Malformed.
+    """
+    parts = payload.split(" ")
+    if len(parts) < 2:
+        raise ChecksumError(f"console reply needs '<OK|ERR> <seq>': {payload!r}")
+    return parts[0], _seq(parts[1], payload), tuple(parts[2:])
+
+
+def _seq(text: str, line: object) -> int:
+    if not (text.isdigit() and text.isascii() and len(text) <= 12):
+        raise ChecksumError(f"console line seq is not an integer: {line!r}")
+    return int(text)
 
 
 @dataclass(frozen=True)
 class ConsoleConfig:
-    """Where the console listens and how patiently to talk to it.
+    """Where the console listens, how to authenticate, and how patiently to talk to it.
 
     Attributes:
         host: Console address.
         port: Console TCP port.
+        key_file: The bench's KVDC2 key (``kvd bench keygen``; mode 0600); relative paths in a
+            bench.yaml are relative to that file.
+        insecure_kvdc1: Speak the unauthenticated KVDC1 instead (a console that cannot do
+            KVDC2); every connect prints a warning.
         connect_timeout_s: Timeout of one connection attempt.
-        reply_timeout_s: Longest wait for a reply to HELLO / STATUS / STOP.
+        reply_timeout_s: Longest wait for a reply to HELLO / STATUS / STOP, and for each
+            handshake line.
         move_timeout_s: Longest wait for a MOVE to be executed and acknowledged.
         reconnect_attempts: Connection attempts before giving up (first one included).
         backoff_initial_s: Delay before the second attempt; doubled each time.
         backoff_max_s: Cap of the delay between attempts.
+        max_auth_failures: Console lines failing authentication (each one drops the session;
+            the client reconnects and resends) before the client closes the link for good
+            and raises :class:`AuthenticationError`.
     """
 
     host: str = "127.0.0.1"
     port: int = 5555
+    key_file: str | None = None
+    insecure_kvdc1: bool = False
     connect_timeout_s: float = 2.0
     reply_timeout_s: float = 2.0
     move_timeout_s: float = 30.0
     reconnect_attempts: int = 5
     backoff_initial_s: float = 0.1
     backoff_max_s: float = 5.0
+    max_auth_failures: int = 3
 
     def __post_init__(self) -> None:
         if not self.host:
             raise ValueError("ConsoleConfig.host must be a non-empty host name or address")
         if not 1 <= self.port <= 65535:
             raise ValueError(f"ConsoleConfig.port must be in [1, 65535], got {self.port}")
+        if self.key_file is not None and not (isinstance(self.key_file, str) and self.key_file):
+            raise ValueError(
+                f"ConsoleConfig.key_file must be a file path or null, got {self.key_file!r}"
+            )
+        if not isinstance(self.insecure_kvdc1, bool):
+            raise ValueError(
+                f"ConsoleConfig.insecure_kvdc1 must be true or false, got {self.insecure_kvdc1!r}"
+            )
         for name in ("connect_timeout_s", "reply_timeout_s", "move_timeout_s", "backoff_max_s"):
             value = getattr(self, name)
             if not (math.isfinite(value) and 0 < value <= 3600):
@@ -102,6 +156,15 @@ class ConsoleConfig:
             raise ValueError(
                 f"ConsoleConfig.reconnect_attempts must be in [1, 100], got {self.reconnect_attempts}"
             )
+        if not 1 <= self.max_auth_failures <= 100:
+            raise ValueError(
+                f"ConsoleConfig.max_auth_failures must be in [1, 100], got {self.max_auth_failures}"
+            )
+
+    @property
+    def protocol(self) -> str:
+        """``"KVDC2"``, or ``"KVDC1"`` with ``insecure_kvdc1``."""
+        return CONSOLE_PROTOCOL if self.insecure_kvdc1 else auth.PROTOCOL
 
 
 def backoff_delays_s(config: ConsoleConfig) -> list[float]:
@@ -115,11 +178,12 @@ def backoff_delays_s(config: ConsoleConfig) -> list[float]:
 class ConsoleClient(MotionDriver):
     """Sends translation/rotation commands to a master-slave console over TCP.
 
-    A MOVE is resent with the same (session, seq) after a reconnect; the console answers a seq it
-    already executed from its cache, so a dropped connection never doubles a move.
+    A MOVE carries a move id (KVDC2; the seq in KVDC1) that stays the same when it is resent
+    after a reconnect: the console answers a move it already executed from its cache, so a
+    dropped connection never doubles a move.
 
     Args:
-        config: Console address and timeouts.
+        config: Console address, key file and timeouts.
         limits: Per-step limits and movement range (the same checks as the serial robot).
         log: Where to log commands and replies.
     """
@@ -139,16 +203,39 @@ class ConsoleClient(MotionDriver):
         self._sock: socket.socket | None = None
         self._buffer = bytearray()
         self._seq = 0
+        self._move_id = 0
+        self._key: bytes | None = None
+        self._channel: auth.SecureChannel | None = None
         self.console_name = ""
         self.reconnects = 0
+        self.auth_failures = 0  # console lines refused since the client was made
+
+    @property
+    def secure(self) -> bool:
+        """Whether this client speaks KVDC2."""
+        return not self.config.insecure_kvdc1
+
+    @property
+    def _where(self) -> str:
+        return f"{self.config.host}:{self.config.port}"
 
     # -- link --------------------------------------------------------------------------------
     def connect(self) -> None:
-        """Connect with exponential backoff and say HELLO.
+        """Connect with exponential backoff, authenticate (KVDC2) and say HELLO.
 
         Raises:
+            KeyFileError: KVDC2 without a usable key file (missing, group/other-readable).
+            AuthenticationError: The console refused the key or failed to prove it holds it.
             PortNotFoundError: No connection after ``reconnect_attempts`` tries.
         """
+        if self.secure:
+            if self.config.key_file is None:
+                raise KeyFileError(
+                    "console.key_file is not set: KVDC2 needs the bench's key "
+                    f"(`{auth.KEYGEN_HINT}`), or set console.insecure_kvdc1: true for a "
+                    "console that speaks only the unauthenticated KVDC1"
+                )
+            self._key = auth.load_key(self.config.key_file)
         self._open_socket()
         self.guard.zero()
 
@@ -172,7 +259,15 @@ class ConsoleClient(MotionDriver):
             self._sock = sock
             self._buffer.clear()
             try:
+                if self.secure:
+                    self._handshake()
+                else:
+                    print(KVDC1_WARNING.format(where=self._where), file=sys.stderr)
+                    self.log.record(self.device_name, "event", "KVDC1: unauthenticated link")
                 reply = self._exchange("HELLO", (self.session,), self.config.reply_timeout_s)
+            except AuthenticationError:
+                self._close_socket()
+                raise  # a wrong key does not get better by retrying
             except (OSError, ReplyTimeoutError, ChecksumError) as exc:
                 last = exc
                 self._close_socket()
@@ -181,11 +276,60 @@ class ConsoleClient(MotionDriver):
             self.log.record(self.device_name, "event", f"connected to {self.console_name!r}")
             return
         raise PortNotFoundError(
-            f"cannot reach the console at {self.config.host}:{self.config.port} after "
-            f"{len(delays)} attempts: {last}"
+            f"cannot reach the console at {self._where} after {len(delays)} attempts: {last}"
         )
 
+    def _handshake(self) -> None:
+        """KVDC2 challenge-response; sets the session's :class:`auth.SecureChannel`."""
+        assert self._key is not None
+        deadline = time.monotonic() + self.config.reply_timeout_s
+        try:
+            first = self._read_line(deadline, "handshake", 0)
+        except ReplyTimeoutError as exc:
+            raise ReplyTimeoutError(
+                f"no {auth.PROTOCOL} CHALLENGE from the console within "
+                f"{self.config.reply_timeout_s:g} s (a console that speaks only KVDC1 needs "
+                "console.insecure_kvdc1: true)"
+            ) from exc
+        challenge = first.decode("ascii", "replace").split()
+        if len(challenge) != 3 or challenge[:2] != [auth.PROTOCOL, "CHALLENGE"]:
+            raise AuthenticationError(
+                f"the console at {self._where} did not start a {auth.PROTOCOL} handshake "
+                f"(got {' '.join(challenge)[:60]!r}); a KVDC1-only console needs "
+                "console.insecure_kvdc1: true"
+            )
+        server_nonce = challenge[2]
+        if not auth.is_hex(server_nonce, 2 * auth.NONCE_BYTES):
+            raise AuthenticationError(f"malformed {auth.PROTOCOL} challenge: {challenge}")
+        client_nonce = auth.new_nonce()
+        proof = auth.client_proof(self._key, server_nonce, client_nonce)
+        with defer_sigint():
+            assert self._sock is not None
+            self._sock.sendall(f"{auth.PROTOCOL} AUTH {client_nonce} {proof}\n".encode("ascii"))
+        deadline = time.monotonic() + self.config.reply_timeout_s
+        answer = self._read_line(deadline, "handshake", 0).decode("ascii", "replace").split()
+        if answer[:2] == [auth.PROTOCOL, "DENIED"]:
+            raise AuthenticationError(
+                f"the console at {self._where} refused the key in {self.config.key_file}: "
+                "it is not this bench's key"
+            )
+        session_key, session_id = auth.session_secrets(self._key, server_nonce, client_nonce)
+        expected = auth.server_proof(self._key, server_nonce, client_nonce, session_id)
+        if not (
+            len(answer) == 4
+            and answer[:2] == [auth.PROTOCOL, "WELCOME"]
+            and auth.proofs_match(answer[2], session_id)
+            and auth.proofs_match(answer[3], expected)
+        ):
+            raise AuthenticationError(
+                f"the console at {self._where} did not prove it holds the key "
+                f"(wrong key, or not the bench's console): {' '.join(answer)[:60]!r}"
+            )
+        self._channel = auth.SecureChannel(session_key, session_id, "C")
+        self.log.record(self.device_name, "event", f"{auth.PROTOCOL} session {session_id}")
+
     def _close_socket(self) -> None:
+        self._channel = None
         if self._sock is not None:
             try:
                 self._sock.close()
@@ -210,7 +354,7 @@ class ConsoleClient(MotionDriver):
 
         Raises:
             SafetyLimitError: Refused before anything was sent.
-            ReplyTimeoutError, RobotFaultError: After a STOP was sent.
+            ReplyTimeoutError, RobotFaultError, AuthenticationError: After a STOP was sent.
         """
         self._require_link()
         self.guard.check(translation_mm, rotation_deg)
@@ -220,7 +364,7 @@ class ConsoleClient(MotionDriver):
             )
             if len(fields) < 4:
                 raise ChecksumError(f"console MOVE reply needs 4 fields, got {fields}")
-            t_mm, r_deg, t_p, t_r = (float(f) for f in fields[:4])
+            t_mm, r_deg, t_p, t_r = (_float(f) for f in fields[:4])
         except BaseException:
             self.stop()
             raise
@@ -250,7 +394,7 @@ class ConsoleClient(MotionDriver):
         self._require_link()
         fields = self._request("STATUS", (), self.config.reply_timeout_s)
         try:
-            return DriverStatus(fields[0], float(fields[1]), float(fields[2]), int(fields[3]))
+            return DriverStatus(fields[0], _float(fields[1]), _float(fields[2]), int(fields[3]))
         except (IndexError, ValueError) as exc:
             raise ChecksumError(f"bad console STATUS reply {fields}") from exc
 
@@ -267,9 +411,14 @@ class ConsoleClient(MotionDriver):
     def _request(
         self, command: str, fields: tuple[object, ...], timeout_s: float
     ) -> tuple[str, ...]:
-        """One exchange; on a dropped connection reconnect and resend the same seq once."""
-        self._seq += 1
-        seq = self._seq
+        """One exchange; on a dropped connection reconnect and resend the same move once."""
+        seq: int | None = None
+        if self.secure and command == "MOVE":
+            self._move_id += 1
+            fields = (self._move_id, *fields)  # the console's cache key, kept on a resend
+        elif not self.secure:
+            self._seq += 1
+            seq = self._seq  # KVDC1: the seq is the cache key
         try:
             return self._exchange(command, fields, timeout_s, seq)
         except (ConnectionError, OSError) as exc:
@@ -278,16 +427,24 @@ class ConsoleClient(MotionDriver):
             self.log.record(self.device_name, "event", f"connection lost ({exc}); reconnecting")
             self.reconnects += 1
             self._open_socket()
-            return self._exchange(command, fields, timeout_s, seq)
+            try:
+                return self._exchange(command, fields, timeout_s, seq)
+            except _LinkTampered as again:
+                raise again.error from again
 
     def _exchange(
         self, command: str, fields: tuple[object, ...], timeout_s: float, seq: int | None = None
     ) -> tuple[str, ...]:
-        if seq is None:
-            self._seq += 1
-            seq = self._seq
         assert self._sock is not None
-        line = encode_console_line(command, seq, *fields)
+        if self.secure:
+            assert self._channel is not None
+            line = self._channel.seal(encode_payload(command, *fields))
+            seq = self._channel.sent_seq
+        else:
+            if seq is None:
+                self._seq += 1
+                seq = self._seq
+            line = encode_console_line(command, seq, *fields)
         with defer_sigint():
             self._sock.sendall(line)
         self.log.record(self.device_name, "tx", line.decode())
@@ -295,7 +452,14 @@ class ConsoleClient(MotionDriver):
         while True:
             reply = self._read_line(deadline, command, seq)
             try:
-                kind, rseq, rfields = parse_console_line(reply)
+                kind, rseq, rfields = self._parse_reply(reply)
+            except AuthenticationError as exc:
+                # A console line that fails authentication is never acted on. The session's
+                # sequence is broken from here on: drop it and let _request reconnect (a new
+                # session) and resend; a move already executed is answered from the cache.
+                self._refused_reply(exc)
+                self._close_socket()
+                raise _LinkTampered(exc) from exc
             except ChecksumError as exc:
                 self.log.record(self.device_name, "rx", str(exc), error="parse")
                 continue  # resync on the next line
@@ -306,17 +470,44 @@ class ConsoleClient(MotionDriver):
                 return rfields
             if kind == "ERR":
                 code = int(rfields[0]) if rfields and rfields[0].isdigit() else 0
-                raise RobotFaultError(f"console error {code}: {' '.join(rfields[1:])}", code)
+                text = " ".join(rfields[1:])
+                if code in (proto.CODE_UNAUTHENTICATED, proto.CODE_REPLAYED):
+                    raise AuthenticationError(
+                        f"the console refused {command} seq {seq}: {text}", "refused-by-console"
+                    )
+                raise RobotFaultError(f"console error {code}: {text}", code)
+
+    def _parse_reply(self, line: bytes) -> tuple[str, int, tuple[str, ...]]:
+        if not self.secure:
+            return parse_console_line(line)
+        assert self._channel is not None
+        _, payload = self._channel.open(line)
+        return parse_payload(payload)
+
+    def _refused_reply(self, exc: AuthenticationError) -> None:
+        """A console line that failed authentication: logged, counted; too many of them close
+        the link for good (:class:`AuthenticationError`)."""
+        self.auth_failures += 1
+        self.log.record(self.device_name, "rx", str(exc), error=f"auth-{exc.reason}")
+        logger.warning("console reply refused: %s", exc)
+        if self.auth_failures >= self.config.max_auth_failures:
+            self._close_socket()
+            raise AuthenticationError(
+                f"{self.auth_failures} console lines failed authentication; link closed "
+                f"(last: {exc})",
+                exc.reason,
+            )
 
     def _read_line(self, deadline: float, command: str, seq: int) -> bytes:
         assert self._sock is not None
+        limit = auth.MAX_LINE_BYTES if self.secure else MAX_LINE_BYTES
         while True:
             end = self._buffer.find(b"\n")
             if end >= 0:
                 line = bytes(self._buffer[: end + 1])
                 del self._buffer[: end + 1]
                 return line
-            if len(self._buffer) > MAX_LINE_BYTES:
+            if len(self._buffer) > limit:
                 self._buffer.clear()
             if time.monotonic() > deadline:
                 raise ReplyTimeoutError(f"no console reply to {command} seq {seq} in time")
@@ -327,3 +518,22 @@ class ConsoleClient(MotionDriver):
             if not data:
                 raise ConnectionResetError("console closed the connection")
             self._buffer.extend(data)
+
+
+class _LinkTampered(ConnectionResetError):
+    """A console reply failed authentication; the connection was dropped (internal)."""
+
+    def __init__(self, error: AuthenticationError) -> None:
+        super().__init__(str(error))
+        self.error = error
+
+
+def _float(text: str) -> float:
+    """A finite float field of a console reply; else :class:`ChecksumError`."""
+    try:
+        value = float(text)
+    except ValueError as exc:
+        raise ChecksumError(f"console reply field is not a number: {text!r}") from exc
+    if not math.isfinite(value):
+        raise ChecksumError(f"console reply field is not finite: {text!r}")
+    return value

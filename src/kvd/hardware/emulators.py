@@ -1,26 +1,32 @@
-"""Bench emulators for tests and dry runs: robot firmware on a pty, console TCP server, sim frames."""
+"""Bench emulators for tests and dry runs: robot firmware on a pty, console TCP server, sim frames.
+
+The console emulator lives in :mod:`kvd.hardware.console_emulator` and is re-exported here.
+"""
 
 from __future__ import annotations
 
 import math
 import os
+import random
 import select
-import socket
 import threading
 import time
 import tty
+from collections import deque
 from dataclasses import dataclass
 from typing import Any
 
 from kvd.hardware import protocol as proto
 from kvd.hardware.base import logger
-from kvd.hardware.console import encode_console_line, parse_console_line
+from kvd.hardware.console_emulator import ConsoleEmulator
 from kvd.hardware.errors import ChecksumError
+from kvd.hardware.faults import FaultInjection
 from kvd.hardware.wire_models import KinematicWire, SimFrameSource, SimWire, WireModel
-from kvd.robot import MotorConfig, rotation_time_ms, translation_time_ms
+from kvd.robot import ActionLimits, MotorConfig
 
 __all__ = [
     "ConsoleEmulator",
+    "FaultInjection",
     "KinematicWire",
     "RobotEmulator",
     "SimFrameSource",
@@ -39,20 +45,8 @@ class _Motion:
     duration_s: float
 
 
-class _FaultInjection:
-    """Switches the tests flip to break the link; all are read by the emulator thread."""
-
-    def __init__(self) -> None:
-        self.garble_next = 0  # corrupt the next N replies
-        self.drop_next = 0  # swallow the next N replies
-        self.mute = False  # swallow every reply
-        self.mute_during_motion = False  # swallow replies while a motor runs (DONE passes)
-        self.reply_delay_s = 0.0
-        self.split_replies = False  # write each reply in two chunks
-
-
-class RobotEmulator(_FaultInjection):
-    """The feeding-robot firmware on a pseudo-terminal, speaking KVD1 like the real board.
+class RobotEmulator(FaultInjection):
+    """The feeding-robot firmware on a pseudo-terminal, speaking KVD2 (or KVD1) like the board.
 
     Open :attr:`port` with pyserial (``SerialRobot``) exactly like a USB serial device. Motors
     run in speed mode for the commanded time (scaled by ``time_scale``); the wire moves by the
@@ -60,12 +54,23 @@ class RobotEmulator(_FaultInjection):
     distance, as on the bench. A firmware watchdog stops a motion when the host sends nothing
     for ``watchdog_ms``.
 
+    Defence in depth: the firmware checks every MOVE / ROT against its own copy of the limits
+    (S, R and the range [-d_b, d_f] of its odometry), and the distance the commanded motor time
+    would run (by the true motor parameters) against both S / R and the commanded amount, so a
+    host bug (or a host whose guard was bypassed) cannot move the wire 80 mm in one step.
+    Refusals are ``ERR`` code 6; :attr:`executed` counts the motions actually started.
+
     Args:
         wire: What the motors move (default :class:`KinematicWire`).
         motor: The robot's true motor parameters.
         time_scale: Wall time per motor time (0.01: motions run 100x faster).
         watchdog_ms: Firmware watchdog period.
         name: Firmware name returned by PING.
+        protocol: Frame version this firmware speaks, ``"KVD2"`` or ``"KVD1"``.
+        limits: The firmware's own S, R, d_f, d_b (default: the paper's).
+        travel_tolerance: How far (fraction) the distance of the motor time may exceed the
+            commanded amount, or S / R (calibration differences between host and robot).
+        seed: Seed of the random bit flips of ``garble_rx_next``.
     """
 
     def __init__(
@@ -76,10 +81,30 @@ class RobotEmulator(_FaultInjection):
         time_scale: float = 1.0,
         watchdog_ms: float = 500.0,
         name: str = "kvd-emulator-1.0",
+        protocol: str = proto.DEFAULT_VERSION,
+        limits: ActionLimits | None = None,
+        travel_tolerance: float = 0.1,
+        seed: int = 0,
     ) -> None:
         super().__init__()
         if not (math.isfinite(time_scale) and 0 < time_scale <= 10):
             raise ValueError(f"RobotEmulator.time_scale must be in (0, 10], got {time_scale!r}")
+        if not (math.isfinite(travel_tolerance) and 0 <= travel_tolerance <= 1):
+            raise ValueError(
+                f"RobotEmulator.travel_tolerance must be in [0, 1], got {travel_tolerance!r}"
+            )
+        self.protocol = proto.check_version(protocol)
+        self.limits = limits or ActionLimits()
+        self.travel_tolerance = travel_tolerance
+        self.executed = 0  # MOVE / ROT motions started
+        self.refused_limits = 0  # MOVE / ROT refused by the firmware's own limits
+        self.rx_garbled = 0  # received chunks corrupted by garble_rx_next
+        self.garbled_accepted = 0  # frames decoded from a corrupted chunk that the host never sent
+        self.garbled_executed = 0  # ... of which motions were started (must stay 0)
+        self._rng = random.Random(seed)
+        self._clean_reader = proto.FrameReader(protocol)
+        self._clean_recent: deque[proto.Frame] = deque(maxlen=16)
+        self._tainted = False
         self.wire = wire or KinematicWire()
         self.motor = motor or MotorConfig()
         self.time_scale = time_scale
@@ -94,7 +119,7 @@ class RobotEmulator(_FaultInjection):
         self._rotate_rpm = self.motor.rotate_rpm
         self._motion: _Motion | None = None
         self._cache: dict[int, bytes] = {}
-        self._reader = proto.FrameReader()
+        self._reader = proto.FrameReader(protocol)
         self._master = self._slave = -1
         self.port = ""
         self._thread: threading.Thread | None = None
@@ -143,7 +168,7 @@ class RobotEmulator(_FaultInjection):
             self.fault_code = code
             if self._motion is not None:
                 motion = self._finish_motion(time.monotonic())
-                self._reply(proto.encode_frame("ERR", motion.seq, code, "motor fault"), motion.seq)
+                self._reply(self._frame("ERR", motion.seq, code, "motor fault"), motion.seq)
 
     def commands(self, name: str) -> list[proto.Frame]:
         """Received frames of one command name (for tests)."""
@@ -159,14 +184,38 @@ class RobotEmulator(_FaultInjection):
                 time.sleep(0.002)  # no client on the slave side yet
                 data = b""
             with self._lock:
+                data = self._garble_rx(data) if data else data
                 for item in self._reader.feed(data) if data else []:
                     if isinstance(item, ChecksumError):
-                        self._reply(proto.encode_frame("NAK", 0, proto.CODE_BAD_FRAME, "bad frame"))
+                        self._reply(self._frame("NAK", 0, proto.CODE_BAD_FRAME, "bad frame"))
                     else:
                         self._last_rx_s = time.monotonic()
                         self.received.append(item)
+                        forged = self._tainted and item not in self._clean_recent
+                        self.garbled_accepted += int(forged)
+                        started = self.executed
                         self._safe(self._handle, item)
+                        self.garbled_executed += int(forged and self.executed > started)
                 self._safe(self._tick, time.monotonic())
+
+    def _garble_rx(self, data: bytes) -> bytes:
+        """Line noise on the host -> robot direction (``garble_rx_next``): flip 1-3 bits."""
+        for frame in self._clean_reader.feed(data):  # what the host really sent
+            if isinstance(frame, proto.Frame):
+                self._clean_recent.append(frame)
+        if self.garble_rx_next <= 0:
+            self._tainted = False
+            return data
+        self.garble_rx_next -= 1
+        self.rx_garbled += 1
+        self._tainted = True
+        noisy = bytearray(data)
+        for _ in range(self._rng.randint(1, 3)):
+            noisy[self._rng.randrange(len(noisy))] ^= 1 << self._rng.randrange(8)
+        return bytes(noisy)
+
+    def _frame(self, command: str, seq: int, *fields: object) -> bytes:
+        return proto.encode_frame(command, seq, *fields, version=self.protocol)
 
     def _safe(self, func: Any, arg: Any) -> None:
         # A failing wire model (e.g. the sim refusing a move) must not kill the firmware thread:
@@ -178,7 +227,7 @@ class RobotEmulator(_FaultInjection):
             self._motion = None
             self.state, self.fault_code = "F", proto.CODE_MOTOR_FAULT
             seq = arg.seq if isinstance(arg, proto.Frame) else 0
-            self._reply(proto.encode_frame("ERR", seq, proto.CODE_MOTOR_FAULT, str(exc)[:60]))
+            self._reply(self._frame("ERR", seq, proto.CODE_MOTOR_FAULT, str(exc)[:60]))
 
     def _tick(self, now: float) -> None:
         motion = self._motion
@@ -198,39 +247,46 @@ class RobotEmulator(_FaultInjection):
         )
         elapsed_ms = fraction * motion.motor_ms
         motion.motor_ms = elapsed_ms  # now the executed time
-        sign = math.copysign(1.0, motion.amount)
+        true_amount = math.copysign(self._travel(motion.command, elapsed_ms), motion.amount)
         if motion.command == "MOVE":
             self.position_mm += motion.amount * fraction
-            true_mm = (
-                sign
-                * elapsed_ms
-                * 2
-                * math.pi
-                * self._push_rpm
-                * self.motor.reduction_ratio
-                * (self.motor.wheel_radius_mm + self.motor.wheel_correction_mm)
-                / 60000.0
-            )
-            self.wire.translate(true_mm)
+            self.wire.translate(true_amount)
         else:
             self.rotation_deg += motion.amount * fraction
-            true_deg = (
-                sign
-                * elapsed_ms
-                * 360.0
-                * self._rotate_rpm
-                * self.motor.reduction_ratio
-                * (self.motor.gear_ratio)
-                / 60000.0
-            )
-            self.wire.rotate(true_deg)
+            self.wire.rotate(true_amount)
         motion.amount *= fraction
         return motion
 
+    def _travel(self, command: str, motor_ms: float) -> float:
+        """How far (mm or deg, unsigned) ``motor_ms`` of the motor moves the wire, by the true
+        motor parameters at the set rpm."""
+        m = self.motor
+        if command == "MOVE":
+            speed = 2 * math.pi * self._push_rpm * m.reduction_ratio
+            return motor_ms * speed * (m.wheel_radius_mm + m.wheel_correction_mm) / 60000.0
+        return motor_ms * 360.0 * self._rotate_rpm * m.reduction_ratio * m.gear_ratio / 60000.0
+
+    def _limit_violation(self, command: str, amount: float, motor_ms: float) -> str | None:
+        """Why the firmware's own limits refuse a motion, or None (defence in depth)."""
+        lim, tol = self.limits, self.travel_tolerance
+        step = lim.max_translation_mm if command == "MOVE" else lim.max_rotation_deg
+        unit = "mm" if command == "MOVE" else "deg"
+        travel = self._travel(command, motor_ms)
+        if abs(amount) > step * (1 + 1e-9):
+            return f"{command} {amount:.3f} {unit} exceeds the step limit {step:g}"
+        if travel > step * (1 + tol) or travel > abs(amount) * (1 + tol) + 1e-3 * step:
+            return (
+                f"{command} motor time {motor_ms:.1f} ms runs {travel:.3f} {unit}, not {amount:.3f}"
+            )
+        if command == "MOVE" and not lim.in_range(self.position_mm + amount):
+            return (
+                f"MOVE to {self.position_mm + amount:.3f} mm leaves the range "
+                f"[-{lim.backward_range_mm:g}, {lim.forward_range_mm:g}]"
+            )
+        return None
+
     def _done(self, motion: _Motion, code: int) -> None:
-        frame = proto.encode_frame(
-            "DONE", motion.seq, float(motion.motor_ms), float(motion.amount), code
-        )
+        frame = self._frame("DONE", motion.seq, float(motion.motor_ms), float(motion.amount), code)
         self._reply(frame, motion.seq)
 
     def _handle(self, frame: proto.Frame) -> None:
@@ -239,10 +295,10 @@ class RobotEmulator(_FaultInjection):
             self._reply(self._cache[seq])  # a host retry: repeat, do not move again
             return
         if cmd == "PING":
-            self._reply(proto.encode_frame("PONG", seq, self.name, proto.PROTOCOL_VERSION))
+            self._reply(self._frame("PONG", seq, self.name, self.protocol[3:]))
         elif cmd == "STAT":
             self._reply(
-                proto.encode_frame(
+                self._frame(
                     "STAT",
                     seq,
                     "M" if self._motion else self.state,
@@ -254,7 +310,7 @@ class RobotEmulator(_FaultInjection):
         elif cmd == "STOP":
             if self._motion is not None:
                 self._done(self._finish_motion(time.monotonic()), proto.CODE_STOPPED)
-            self._reply(proto.encode_frame("ACK", seq))
+            self._reply(self._frame("ACK", seq))
         elif cmd in ("MOVE", "ROT"):
             self._start_motion(frame)
         elif cmd == "SPEED":
@@ -263,24 +319,20 @@ class RobotEmulator(_FaultInjection):
             except ChecksumError:
                 push = rot = -1.0
             if self._motion is not None:
-                self._reply(proto.encode_frame("ERR", seq, proto.CODE_BUSY, "motor running"))
+                self._reply(self._frame("ERR", seq, proto.CODE_BUSY, "motor running"))
             elif not (push > 0 and rot > 0):
-                self._reply(
-                    proto.encode_frame("ERR", seq, proto.CODE_BAD_ARGUMENT, "rpm must be > 0")
-                )
+                self._reply(self._frame("ERR", seq, proto.CODE_BAD_ARGUMENT, "rpm must be > 0"))
             else:
                 self._push_rpm, self._rotate_rpm = push, rot
-                self._reply(proto.encode_frame("ACK", seq))
+                self._reply(self._frame("ACK", seq))
         elif cmd == "ZERO":
             self.position_mm = self.rotation_deg = 0.0
-            self._reply(proto.encode_frame("ACK", seq))
+            self._reply(self._frame("ACK", seq))
         elif cmd == "CLR":
             self.state, self.fault_code = "I", proto.CODE_OK
-            self._reply(proto.encode_frame("ACK", seq))
+            self._reply(self._frame("ACK", seq))
         else:
-            self._reply(
-                proto.encode_frame("ERR", seq, proto.CODE_UNKNOWN_COMMAND, f"unknown {cmd}")
-            )
+            self._reply(self._frame("ERR", seq, proto.CODE_UNKNOWN_COMMAND, f"unknown {cmd}"))
 
     def _start_motion(self, frame: proto.Frame) -> None:
         seq = frame.seq
@@ -288,24 +340,26 @@ class RobotEmulator(_FaultInjection):
             amount, motor_ms = frame.float_field(0), frame.float_field(1)
             valid = math.isfinite(amount) and 0 <= motor_ms <= 600_000
         except ChecksumError:
+            amount = motor_ms = 0.0
             valid = False
         if self.state == "F":
-            self._reply(
-                proto.encode_frame("ERR", seq, proto.CODE_FAULT_STATE, "fault latched"), seq
-            )
+            self._reply(self._frame("ERR", seq, proto.CODE_FAULT_STATE, "fault latched"), seq)
         elif self._motion is not None:
-            self._reply(proto.encode_frame("ERR", seq, proto.CODE_BUSY, "motor running"), seq)
+            self._reply(self._frame("ERR", seq, proto.CODE_BUSY, "motor running"), seq)
         elif not valid:
-            self._reply(
-                proto.encode_frame("ERR", seq, proto.CODE_BAD_ARGUMENT, "bad amount or ms"), seq
-            )
+            self._reply(self._frame("ERR", seq, proto.CODE_BAD_ARGUMENT, "bad amount or ms"), seq)
+        elif (why := self._limit_violation(frame.command, amount, motor_ms)) is not None:
+            self.refused_limits += 1
+            logger.warning("robot emulator refused %s seq %d: %s", frame.command, seq, why)
+            self._reply(self._frame("ERR", seq, proto.CODE_LIMIT, why), seq)
         else:
+            self.executed += 1
             now = time.monotonic()
             motion = _Motion(
                 seq, frame.command, amount, motor_ms, now, motor_ms / 1000.0 * self.time_scale
             )
             self._reply(
-                proto.encode_frame("ACK", seq), seq
+                self._frame("ACK", seq), seq
             )  # sent before the motor runs, so mute_during_motion lets it pass
             self._motion = motion
             self._tick(now)
@@ -335,176 +389,3 @@ class RobotEmulator(_FaultInjection):
                 os.write(self._master, frame)
         except OSError:
             pass  # the host closed the port; nothing to tell it
-
-
-class ConsoleEmulator(_FaultInjection):
-    """A master-slave console on 127.0.0.1 speaking the KVDC1 line protocol (one client at a time).
-
-    MOVE is executed synchronously (rotation, then translation) for the motor times of
-    :mod:`kvd.robot` scaled by ``time_scale``; replies to a (session, seq) already executed
-    come from a cache, so a client's resend after a reconnect does not move twice.
-
-    Args:
-        wire: What the console moves (default :class:`KinematicWire`).
-        motor: Motor parameters for the reported motor times.
-        time_scale: Wall time per motor time.
-        host: Address to bind; only 127.0.0.1 is meant for tests.
-        port: Port to bind, 0 for an ephemeral one.
-        name: Console name returned by HELLO.
-    """
-
-    def __init__(
-        self,
-        wire: WireModel | None = None,
-        motor: MotorConfig | None = None,
-        *,
-        time_scale: float = 1.0,
-        host: str = "127.0.0.1",
-        port: int = 0,
-        name: str = "kvd-console-emulator",
-    ) -> None:
-        super().__init__()
-        self.wire = wire or KinematicWire()
-        self.motor = motor or MotorConfig()
-        self.time_scale = time_scale
-        self.host, self.port, self.name = host, port, name
-        self.drop_connection_next = (
-            0  # close the connection on the next N commands, before executing
-        )
-        self.drop_after_execute_next = 0  # execute the next N MOVEs, then close without replying
-        self.received: list[str] = []
-        self.executions = 0
-        self.state, self.fault_code = "idle", 0
-        self.position_mm = self.rotation_deg = 0.0
-        self._cache: dict[tuple[str, int], bytes] = {}
-        self._server: socket.socket | None = None
-        self._thread: threading.Thread | None = None
-        self._stop = threading.Event()
-
-    def start(self) -> tuple[str, int]:
-        """Bind, listen, start the server thread; returns (host, port)."""
-        server = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-        server.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        server.bind((self.host, self.port))
-        server.listen(1)
-        server.settimeout(0.05)
-        self._server = server
-        self.port = server.getsockname()[1]
-        self._stop.clear()
-        self._thread = threading.Thread(
-            target=self._serve, name="kvd-console-emulator", daemon=True
-        )
-        self._thread.start()
-        return self.host, self.port
-
-    def close(self) -> None:
-        """Stop the server thread and close the socket."""
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout=2.0)
-            self._thread = None
-        if self._server is not None:
-            self._server.close()
-            self._server = None
-
-    def __enter__(self) -> ConsoleEmulator:
-        self.start()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
-
-    def inject_fault(self, code: int = proto.CODE_MOTOR_FAULT) -> None:
-        """Latch a fault: MOVE is answered with ERR until CLEAR."""
-        self.state, self.fault_code = "fault", code
-
-    def _serve(self) -> None:
-        assert self._server is not None
-        while not self._stop.is_set():
-            try:
-                conn, _ = self._server.accept()
-            except (TimeoutError, OSError):
-                continue
-            with conn:
-                conn.settimeout(0.05)
-                self._session(conn)
-
-    def _session(self, conn: socket.socket) -> None:
-        buffer = bytearray()
-        session = ""
-        while not self._stop.is_set():
-            try:
-                data = conn.recv(4096)
-            except TimeoutError:
-                continue
-            except OSError:
-                return
-            if not data:
-                return
-            buffer.extend(data)
-            while (end := buffer.find(b"\n")) >= 0:
-                line = bytes(buffer[: end + 1])
-                del buffer[: end + 1]
-                self.received.append(line.decode("ascii", "replace").strip())
-                if self.drop_connection_next > 0:
-                    self.drop_connection_next -= 1
-                    return
-                try:
-                    command, seq, fields = parse_console_line(line)
-                except ChecksumError:
-                    continue
-                if command == "HELLO":
-                    session = fields[0] if fields else ""
-                reply = self._answer(session, command, seq, fields)
-                if reply is None:
-                    return  # injected: executed, connection dropped before the reply
-                if self.mute or (self.drop_next > 0):
-                    self.drop_next = max(0, self.drop_next - 1)
-                    continue
-                if self.reply_delay_s > 0:
-                    time.sleep(self.reply_delay_s)
-                try:
-                    conn.sendall(reply)
-                except OSError:
-                    return
-
-    def _answer(
-        self, session: str, command: str, seq: int, fields: tuple[str, ...]
-    ) -> bytes | None:
-        key = (session, seq)
-        if command == "MOVE" and key in self._cache:
-            return self._cache[key]
-        if command == "HELLO":
-            return encode_console_line("OK", seq, self.name)
-        if command == "STOP":
-            return encode_console_line("OK", seq)
-        if command == "STATUS":
-            return encode_console_line(
-                "OK", seq, self.state, self.position_mm, self.rotation_deg, self.fault_code
-            )
-        if command == "CLEAR":
-            self.state, self.fault_code = "idle", 0
-            return encode_console_line("OK", seq)
-        if command != "MOVE":
-            return encode_console_line("ERR", seq, proto.CODE_UNKNOWN_COMMAND, f"unknown_{command}")
-        if self.state == "fault":
-            return encode_console_line("ERR", seq, proto.CODE_FAULT_STATE, "fault_latched")
-        try:
-            t_mm, r_deg = float(fields[0]), float(fields[1])
-        except (IndexError, ValueError):
-            return encode_console_line("ERR", seq, proto.CODE_BAD_ARGUMENT, "bad_fields")
-        t_p, t_r = translation_time_ms(t_mm, self.motor), rotation_time_ms(r_deg, self.motor)
-        end = time.monotonic() + (t_p + t_r) / 1000.0 * self.time_scale
-        while time.monotonic() < end and not self._stop.is_set():
-            time.sleep(0.002)
-        r_exec = self.wire.rotate(r_deg)
-        t_exec = self.wire.translate(t_mm)
-        self.executions += 1
-        self.position_mm += t_exec
-        self.rotation_deg += r_exec
-        reply = encode_console_line("OK", seq, float(t_exec), float(r_exec), float(t_p), float(t_r))
-        self._cache[key] = reply
-        if self.drop_after_execute_next > 0:
-            self.drop_after_execute_next -= 1
-            return None
-        return reply

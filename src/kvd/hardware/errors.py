@@ -19,6 +19,24 @@ class ChecksumError(HardwareError):
     """A received frame failed its checksum or could not be parsed."""
 
 
+class AuthenticationError(HardwareError):
+    """A console line or handshake failed authentication (KVDC2): wrong key, forged, replayed,
+    reordered or malformed. Nothing it carried was executed.
+
+    Attributes:
+        reason: ``"handshake"``, ``"forged"``, ``"replayed"``, ``"out-of-order"`` or
+            ``"malformed"``.
+    """
+
+    def __init__(self, message: str, reason: str = "handshake") -> None:
+        super().__init__(message)
+        self.reason = reason
+
+
+class KeyFileError(HardwareError, ValueError):
+    """The console key file is missing, malformed, or readable by group / others."""
+
+
 class RobotFaultError(HardwareError):
     """The robot or console reported a fault; the motors have been stopped.
 

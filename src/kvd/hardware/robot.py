@@ -1,4 +1,4 @@
-"""Serial driver of the custom feeding robot (push-pull + rotation motor) over the KVD1 frame protocol."""
+"""Serial driver of the custom feeding robot (push-pull + rotation motor) over the KVD2 / KVD1 frames."""
 
 from __future__ import annotations
 
@@ -45,6 +45,8 @@ class RobotConfig:
         poll_interval_ms: Period of the STAT heartbeat polls sent while a motor runs.
         watchdog_ms: During a motion, no valid reply for this long stops the motors.
         retries: Resends of a command whose reply was garbled or lost before giving up.
+        protocol: Frame version the firmware speaks: ``"KVD2"`` (CRC-16, the default) or
+            ``"KVD1"`` (CRC-8, firmware from before KVD2).
     """
 
     port: str = "/dev/ttyUSB0"
@@ -55,8 +57,13 @@ class RobotConfig:
     poll_interval_ms: float = 50.0
     watchdog_ms: float = 300.0
     retries: int = 1
+    protocol: str = proto.DEFAULT_VERSION
 
     def __post_init__(self) -> None:
+        if self.protocol not in proto.VERSIONS:
+            raise ValueError(
+                f"RobotConfig.protocol must be one of {proto.VERSIONS}, got {self.protocol!r}"
+            )
         if not self.port:
             raise ValueError("RobotConfig.port must be a non-empty device path")
         if not 300 <= self.baud <= 4_000_000:
@@ -130,7 +137,8 @@ class SerialRobot(MotionDriver):
         self.guard = SafetyGuard(limits or ActionLimits())
         self.log = log or CommandLog()
         self._serial: Any = None  # serial.Serial once connected (pyserial is optional)
-        self._reader = proto.FrameReader()
+        self._reader = proto.FrameReader(config.protocol)
+        self.frames_sent = 0
         self._pending: deque[proto.Frame] = deque()
         self._seq = 0
         self.firmware = ""
@@ -238,7 +246,7 @@ class SerialRobot(MotionDriver):
         for _ in range(self.config.retries + 1):
             try:
                 seq = self._next_seq()
-                self._write(proto.encode_frame("STOP", seq))
+                self._write(self._frame("STOP", seq))
                 self._await(seq, {"ACK"}, self.config.reply_timeout_ms)
                 return True
             except Exception as exc:  # stop is the last line of defence: log, try again
@@ -310,11 +318,15 @@ class SerialRobot(MotionDriver):
         self._seq = self._seq % proto.MAX_SEQ + 1  # 0 is reserved for unsolicited NAKs
         return self._seq
 
+    def _frame(self, command: str, seq: int, *fields: object) -> bytes:
+        return proto.encode_frame(command, seq, *fields, version=self.config.protocol)
+
     def _write(self, frame: bytes) -> None:
         assert self._serial is not None
         with defer_sigint():
             self._serial.write(frame)
             self._serial.flush()
+        self.frames_sent += 1
         self.log.record(self.device_name, "tx", frame.decode("ascii", "replace"))
 
     def _read_frames(self, timeout_s: float) -> None:
@@ -372,7 +384,7 @@ class SerialRobot(MotionDriver):
         """Send one command, resend it (same seq, so the firmware does not redo it) on a
         garbled or missing reply, then stop the motors and raise."""
         seq = self._next_seq() if seq is None else seq
-        frame = proto.encode_frame(command, seq, *fields)
+        frame = self._frame(command, seq, *fields)
         error: HardwareError | None = None
         for attempt in range(self.config.retries + 1):
             try:
@@ -426,10 +438,11 @@ class SerialRobot(MotionDriver):
                 if frame.seq == seq and frame.command == "DONE":
                     return frame.float_field(0), frame.float_field(1), frame.int_field(2)
                 if frame.seq == seq and frame.command == "ERR":
+                    code = frame.int_field(0) if frame.fields else 0
                     raise RobotFaultError(
-                        f"robot fault {frame.fields[0]} during {command}: "
+                        f"robot fault {code} during {command}: "
                         f"{frame.fields[1] if len(frame.fields) > 1 else ''}",
-                        int(frame.fields[0]) if frame.fields else 0,
+                        code,
                     )
                 if frame.command == "STAT" and frame.fields and frame.fields[0] != "M":
                     if frame.fields[0] == "F":
@@ -440,9 +453,7 @@ class SerialRobot(MotionDriver):
                         # Motor idle but no DONE seen (garbled or lost): the same seq makes the
                         # firmware repeat its cached DONE instead of moving again.
                         resent = True
-                        self._write(
-                            proto.encode_frame(command, seq, float(amount), float(motor_ms))
-                        )
+                        self._write(self._frame(command, seq, float(amount), float(motor_ms)))
             now = time.monotonic()
             if now - last_rx > cfg.watchdog_ms / 1000.0:
                 raise ReplyTimeoutError(
@@ -453,7 +464,7 @@ class SerialRobot(MotionDriver):
                     f"no DONE for {command} seq {seq} within {motor_ms + cfg.done_margin_ms:.0f} ms; motors stopped"
                 )
             if now >= next_poll:
-                self._write(proto.encode_frame("STAT", self._next_seq()))
+                self._write(self._frame("STAT", self._next_seq()))
                 next_poll = now + cfg.poll_interval_ms / 1000.0
             self._read_frames(min(0.01, max(0.0, next_poll - now)))
 
