@@ -40,3 +40,11 @@ def train_tiny_policy(out: Path, max_episode_steps: int = 20, variant: str = "kv
     )
     train(cfg, out, platform_factory=FakePlatform)
     return out
+
+
+def fuzz_examples(share: float) -> int:
+    """Examples for a fuzz test: ``share`` of the hypothesis profile's ``max_examples``
+    (default profile 100, ``HYPOTHESIS_PROFILE=slow`` 5000; tests/conftest.py)."""
+    from hypothesis import settings
+
+    return max(5, round(share * settings().max_examples))

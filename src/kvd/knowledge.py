@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from collections import OrderedDict
 from collections.abc import Hashable
 from dataclasses import dataclass
@@ -11,6 +12,80 @@ import numpy as np
 
 from kvd.perception.tip import TipDetection, TipDetector, TipTracker, TrackerSmoothing
 from kvd.planning import BDAStarPlanner, PlannedPath, PlannerConfig
+
+MIN_FRAME_PX = 8
+
+
+class KnowledgeInputError(ValueError):
+    """A frame, target or scale the knowledge stage cannot work from (wrong dtype or shape,
+    empty, not finite); nothing was computed from it."""
+
+
+class NoTipError(RuntimeError):
+    """No guidewire tip in the first frame of an episode: nothing to plan from."""
+
+
+def check_frame(frame: Any) -> np.ndarray:
+    """``frame`` as the mono uint8 (H, W) image the knowledge stage reads.
+
+    Raises:
+        KnowledgeInputError: Not a numpy array, not 2-D, smaller than 8x8 px, or not uint8
+            (the message says how to convert a colour or float frame).
+    """
+    if not isinstance(frame, np.ndarray):
+        raise KnowledgeInputError(f"frame must be a numpy array, got {type(frame).__name__}")
+    if frame.ndim == 3 and frame.shape[2] in (3, 4):
+        raise KnowledgeInputError(
+            f"frame must be mono (H, W), got a colour frame of shape {frame.shape}: convert it "
+            "with kvd.hardware.camera.to_mono8"
+        )
+    if frame.ndim != 2:
+        raise KnowledgeInputError(f"frame must be a mono (H, W) image, got shape {frame.shape}")
+    if min(frame.shape) < MIN_FRAME_PX:
+        raise KnowledgeInputError(
+            f"frame must be at least {MIN_FRAME_PX}x{MIN_FRAME_PX} px, got {frame.shape[1]}x"
+            f"{frame.shape[0]}"
+        )
+    if frame.dtype != np.uint8:
+        raise KnowledgeInputError(
+            f"frame must be uint8 (0-255 gray levels), got {frame.dtype}: convert it with "
+            "kvd.hardware.camera.to_mono8"
+        )
+    return frame
+
+
+def check_point(name: str, point: Any) -> np.ndarray:
+    """A pixel position as 2 finite float64 numbers (within a million px of the frame).
+
+    Raises:
+        KnowledgeInputError: Not 2 finite numbers, or absurdly far off.
+    """
+    try:
+        p = np.asarray(point, dtype=np.float64).reshape(-1)
+    except (TypeError, ValueError) as exc:
+        raise KnowledgeInputError(f"{name} must be 2 numbers (x, y) px, got {point!r}") from exc
+    if p.shape != (2,) or not np.isfinite(p).all() or np.abs(p).max() > 1e6:
+        raise KnowledgeInputError(f"{name} must be 2 finite numbers (x, y) px, got {point!r}")
+    return p
+
+
+def check_scale(mm_per_px: float | None) -> float | None:
+    """``mm_per_px`` if it is None or a finite number > 0.
+
+    Raises:
+        KnowledgeInputError: NaN, infinite, zero or negative (a calibration gone wrong).
+    """
+    if mm_per_px is None:
+        return None
+    try:
+        value = float(mm_per_px)
+    except (TypeError, ValueError) as exc:
+        raise KnowledgeInputError(f"mm_per_px must be a number, got {mm_per_px!r}") from exc
+    if not (math.isfinite(value) and value > 0):
+        raise KnowledgeInputError(
+            f"mm_per_px must be a finite number > 0, got {mm_per_px!r}: check the calibration"
+        )
+    return value
 
 
 class Segmenter(Protocol):
@@ -109,6 +184,7 @@ def build_vessel_map(
         planner_config: BDA-star settings.
         key: Cache key (sim: phantom name and calibration; bench: the session); None: no cache.
     """
+    frame = check_frame(frame)
     config = planner_config or PlannerConfig()
     full_key = None if key is None else (key, np.shape(frame)[:2], config)
     if full_key is not None and full_key in _MAP_CACHE:
@@ -149,10 +225,11 @@ def knowledge_for_frame(
     Returns:
         The result; ``tip`` and ``path`` are None when no tip is known.
     """
+    mm_per_px = check_scale(mm_per_px)
+    target = check_point("target_px", target_px)
     vessels = build_vessel_map(frame, segmenter, planner_config, key=key)
-    target = np.asarray(target_px, dtype=np.float64).reshape(2)
     if tip_px is not None:
-        tip: TipDetection | None = TipDetection(np.asarray(tip_px, dtype=np.float64), 1.0)
+        tip: TipDetection | None = TipDetection(check_point("tip_px", tip_px), 1.0)
     elif tip_detector is not None:
         tip = tip_detector.detect(frame)
     else:
@@ -212,18 +289,25 @@ class Knowledge:
         """Start an episode: vessel map (cached by ``key``), tip, path from the tip to the target.
 
         Raises:
-            RuntimeError: No tip found in the first frame (nothing to plan from).
+            KnowledgeInputError: A frame, target or scale it cannot work from.
+            NoTipError: No tip found in the first frame (nothing to plan from; a RuntimeError).
             kvd.planning.PlanningError: Tip or target off the vessels, or not connected.
         """
+        mm_per_px = check_scale(mm_per_px)
+        target = check_point("target_px", target_px)
         self.vessels = build_vessel_map(frame, self.segmenter, self.planner_config, key=key)
-        self.target_px = np.asarray(target_px, dtype=np.float64).reshape(2)
+        self.target_px = target
         self.tracker.reset()
         tip = self.tracker.update(frame)
         if tip is None:
-            raise RuntimeError("no guidewire tip found in the first frame of the episode")
+            raise NoTipError("no guidewire tip found in the first frame of the episode")
         self.path = self.vessels.planner.plan(tip.tip_px, self.target_px, mm_per_px=mm_per_px)
         return KnowledgeResult(self.vessels, tip, self.path, self.target_px)
 
     def update(self, frame: np.ndarray) -> TipDetection | None:
-        """Locate the tip in a new frame (tracked); None when the track is lost."""
-        return self.tracker.update(frame)
+        """Locate the tip in a new frame (tracked); None when the track is lost.
+
+        Raises:
+            KnowledgeInputError: Not a mono uint8 frame.
+        """
+        return self.tracker.update(check_frame(frame))

@@ -119,6 +119,9 @@ def load_exported(path: str | Path) -> tuple[ExportedPolicy, str]:
     p = Path(path)
     if not p.is_file():
         raise FileNotFoundError(f"policy file not found: {p}")
+    from kvd.atomic import check_zip
+
+    check_zip(p, "kvd policy file")  # torch.load alone takes flipped bits as weights
     try:
         payload = torch.load(p, map_location="cpu", weights_only=True)
     except Exception as exc:  # pickle / zip errors vary
@@ -126,20 +129,31 @@ def load_exported(path: str | Path) -> tuple[ExportedPolicy, str]:
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:
         found = payload.get("format") if isinstance(payload, dict) else type(payload).__name__
         raise ValueError(f"{p} is not a {FORMAT} policy file (format: {found!r})")
-    obs_space = gym.spaces.Box(-np.inf, np.inf, tuple(payload["observation_shape"]), np.float32)
-    act_space = gym.spaces.Box(
-        np.asarray(payload["action_low"], np.float32),
-        np.asarray(payload["action_high"], np.float32),
-        dtype=np.float32,
-    )
     from kvd.agents.sac import TrainConfig, policy_kwargs
 
-    config = TrainConfig.from_json(json.dumps(payload["config"]))
-    policy = SACPolicy(obs_space, act_space, lambda _: 0.0, **policy_kwargs(config))
-    weights = {k: v.float() if v.is_floating_point() else v for k, v in payload["actor"].items()}
-    policy.actor.load_state_dict(weights)
+    try:  # a damaged or hand-edited file: missing keys, wrong shapes, another config
+        obs_space = gym.spaces.Box(
+            -np.inf, np.inf, tuple(int(n) for n in payload["observation_shape"]), np.float32
+        )
+        act_space = gym.spaces.Box(
+            np.asarray(payload["action_low"], np.float32),
+            np.asarray(payload["action_high"], np.float32),
+            dtype=np.float32,
+        )
+        config = TrainConfig.from_json(json.dumps(payload["config"]))
+        policy = SACPolicy(obs_space, act_space, lambda _: 0.0, **policy_kwargs(config))
+        weights = {
+            k: v.float() if v.is_floating_point() else v for k, v in payload["actor"].items()
+        }
+        policy.actor.load_state_dict(weights)
+        config_json = json.dumps(payload["config"])
+        exported = ExportedPolicy(
+            policy,
+            int(payload["num_timesteps"]),
+            str(payload["source"]),
+            dict(payload["evaluation"]),
+        )
+    except (KeyError, TypeError, ValueError, AttributeError, RuntimeError) as exc:
+        raise ValueError(f"{p} is a damaged {FORMAT} policy file: {exc!r}") from exc
     policy.set_training_mode(False)
-    exported = ExportedPolicy(
-        policy, int(payload["num_timesteps"]), str(payload["source"]), dict(payload["evaluation"])
-    )
-    return exported, json.dumps(payload["config"])
+    return exported, config_json

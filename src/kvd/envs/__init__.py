@@ -16,6 +16,7 @@ from kvd.envs.nav_env import (
     REWARD_MODELS,
     STATE_FEATURES,
     TARGETS,
+    ActionError,
     GuidewireNavEnv,
     NavEnvConfig,
 )
@@ -44,6 +45,7 @@ for _env_id, _kwargs in ENV_IDS.items():
 
 __all__ = [
     "ENV_IDS",
+    "ActionError",
     "OBSERVATION_MODELS",
     "REWARD_MODELS",
     "STATE_FEATURES",

@@ -242,6 +242,42 @@ class NavEnvConfig:
         )
 
 
+class ActionError(ValueError):
+    """An action outside the env's action space (not 2 finite numbers in [-1, 1]); the env
+    refused it before anything moved."""
+
+
+# Float round-off of a policy's tanh-squashed output must not count as out of range.
+_ACTION_TOLERANCE = 1e-6
+
+
+def checked_action(action: Any) -> np.ndarray:
+    """The action as 2 float64 numbers in [-1, 1] (round-off beyond the bounds clipped).
+
+    Raises:
+        ActionError: Not 2 numbers, not finite, or outside [-1, 1] by more than round-off.
+            A NaN or an out-of-range action is a policy or scaling bug: clipping it silently
+            would still move the wire, so it is refused and nothing is sent to the platform.
+    """
+    try:
+        a = np.asarray(action, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise ActionError(f"action must be 2 numbers in [-1, 1], got {action!r}") from exc
+    if a.size != 2:
+        raise ActionError(
+            f"action must be 2 numbers (translation, rotation) in [-1, 1], got shape {a.shape}"
+        )
+    a = a.reshape(2)
+    if not np.isfinite(a).all():
+        raise ActionError(f"action must be finite, got {a.tolist()}: nothing was moved")
+    if np.abs(a).max() > 1.0 + _ACTION_TOLERANCE:
+        raise ActionError(
+            f"action {a.tolist()} is outside the action space [-1, 1]^2 (it is scaled to S and "
+            "R inside the env): nothing was moved"
+        )
+    return np.clip(a, -1.0, 1.0)
+
+
 @dataclass
 class _World:
     """One platform with the knowledge stage bound to it (one per phantom)."""
@@ -431,7 +467,7 @@ class GuidewireNavEnv(gym.Env):
         if self._obs is None:
             raise RuntimeError("call reset() before step()")
         cfg = self.config
-        a = np.clip(np.asarray(action, dtype=np.float64).reshape(2), -1.0, 1.0)
+        a = checked_action(action)
         t_mm, r_deg = float(a[0] * cfg.max_translation_mm), float(a[1] * cfg.max_rotation_deg)
         # Algorithm 1: a move that would leave [-d_b, d_f] ends the episode with R_bp; it is
         # not executed. The range is the env's (config); a platform refusal also ends it.

@@ -466,10 +466,13 @@ def load_policy(path: str | Path) -> LoadedPolicy:
 
     try:
         config = TrainConfig.from_json(cfg_path.read_text(encoding="utf-8"))
-    except (ValueError, TypeError, KeyError) as exc:
+    except (ValueError, TypeError, KeyError, AttributeError) as exc:
         raise ValueError(f"{cfg_path} is not a valid `kvd train` config.json: {exc}") from exc
     from stable_baselines3 import SAC
 
+    from kvd.atomic import check_zip
+
+    check_zip(model_path, "SB3 model")
     try:
         model = SAC.load(model_path, device="cpu")
     except Exception as exc:  # SB3 raises a zoo of errors for a foreign or broken zip

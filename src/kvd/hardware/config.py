@@ -146,24 +146,60 @@ _SECTIONS: dict[str, type] = {
 
 
 def _coerce(where: str, type_text: str, value: Any) -> Any:
-    if value is None or isinstance(value, bool):
-        return value
-    if type_text.startswith("dict") and isinstance(value, dict):  # targets_px: {LSA: [x, y]}
-        return {str(k): _coerce(f"{where}.{k}", "tuple[float, float]", v) for k, v in value.items()}
-    if type_text.startswith("dict"):
-        raise ValueError(f"{where} must be a mapping, got {value!r}")
-    if "tuple" in type_text and isinstance(value, list):
-        return tuple(float(v) if isinstance(v, int) else v for v in value)
-    if type_text.startswith("float") and isinstance(value, int):  # YAML writes 1000.0 as 1000
-        return float(value)
-    base = type_text.replace(" | None", "")
-    numeric = base in ("float", "int")
-    if numeric and not isinstance(value, (int, float)):
+    """``value`` checked against a field's annotation (``float``, ``int | None``,
+    ``tuple[float, float]``, ``dict[str, tuple[float, float]]`` ...), as the dataclass expects
+    it; ``ValueError`` naming the key otherwise. YAML writes 1000.0 as 1000 and tuples as
+    lists, so ints become floats and lists tuples where the annotation says so."""
+    options = [t.strip() for t in type_text.split(" | ")]
+    if value is None:
+        if "None" in options:
+            return None
+        raise ValueError(f"{where} must be set ({type_text}), got null")
+    errors = []
+    for option in (o for o in options if o != "None"):
+        try:
+            return _coerce_one(where, option, value)
+        except ValueError as exc:
+            errors.append(exc)
+    if len(errors) == 1:
+        raise errors[0]
+    raise ValueError(f"{where} must be {type_text.replace(' | None', ' or null')}, got {value!r}")
+
+
+def _number(where: str, value: Any) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise ValueError(f"{where} must be a number, got {value!r}")
-    if base == "int" and isinstance(value, float):
-        if not value.is_integer():
+    try:
+        return float(value)
+    except OverflowError:
+        raise ValueError(f"{where} is too large, got {value!r}") from None
+
+
+def _coerce_one(where: str, option: str, value: Any) -> Any:
+    if option.startswith("dict"):  # targets_px: {LSA: [x, y]}
+        if not isinstance(value, dict):
+            raise ValueError(f"{where} must be a mapping, got {value!r}")
+        return {str(k): _coerce(f"{where}.{k}", "tuple[float, float]", v) for k, v in value.items()}
+    if option.startswith("tuple"):
+        n = option.count(",") + 1
+        if not isinstance(value, (list, tuple)) or len(value) != n:
+            raise ValueError(f"{where} must be a list of {n} numbers, got {value!r}")
+        return tuple(_number(f"{where}[{k}]", v) for k, v in enumerate(value))
+    if option == "float":
+        return _number(where, value)
+    if option == "int":
+        number = _number(where, value)
+        if not number.is_integer():
             raise ValueError(f"{where} must be an integer, got {value!r}")
         return int(value)
+    if option == "bool":
+        if not isinstance(value, bool):
+            raise ValueError(f"{where} must be true or false, got {value!r}")
+        return value
+    if option == "str":
+        if not isinstance(value, str):
+            raise ValueError(f"{where} must be text, got {value!r}")
+        return value
     return value
 
 
@@ -173,7 +209,7 @@ def _build(prefix: str, data: Any) -> Any:
     if not isinstance(data, dict):
         raise ValueError(f"{name} must be a mapping, got {type(data).__name__}")
     fields = {f.name: f for f in dataclasses.fields(cls)}
-    unknown = sorted(set(data) - set(fields))
+    unknown = sorted(str(k) for k in set(data) - set(fields))
     if unknown:
         raise ValueError(f"unknown key(s) {unknown} in {name}; allowed: {sorted(fields)}")
     kwargs = {}

@@ -39,6 +39,9 @@ def load_weights(path: str | Path, device: str = "cpu") -> tuple[FRUNet, dict]:
             f"FR-UNet weights not found at {path}; train them with "
             f"`kvd perception train-seg --out DIR` and pass DIR/frunet.pt"
         )
+    from kvd.atomic import check_zip
+
+    check_zip(path, "FR-UNet weights file")  # torch.load does not check the zip's CRCs
     payload = torch.load(path, map_location="cpu", weights_only=True)
     if not isinstance(payload, dict) or payload.get("format") != WEIGHTS_FORMAT:
         raise ValueError(f"{path} is not a kvd FR-UNet weights file")
