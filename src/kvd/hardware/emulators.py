@@ -98,6 +98,7 @@ class RobotEmulator(FaultInjection):
         self.travel_tolerance = travel_tolerance
         self.executed = 0  # MOVE / ROT motions started
         self.refused_limits = 0  # MOVE / ROT refused by the firmware's own limits
+        self.replies_garbled = 0  # replies corrupted by garble_next
         self.rx_garbled = 0  # received chunks corrupted by garble_rx_next
         self.garbled_accepted = 0  # frames decoded from a corrupted chunk that the host never sent
         self.garbled_executed = 0  # ... of which motions were started (must stay 0)
@@ -376,6 +377,7 @@ class RobotEmulator(FaultInjection):
             return
         if self.garble_next > 0:
             self.garble_next -= 1
+            self.replies_garbled += 1
             middle = len(frame) // 2
             frame = frame[:middle] + bytes([frame[middle] ^ 0x01]) + frame[middle + 1 :]
         if self.reply_delay_s > 0:
