@@ -351,13 +351,20 @@ class SerialRobot(MotionDriver):
     def _await(self, seq: int, expect: set[str], timeout_ms: float) -> proto.Frame:
         """The reply to ``seq`` with a command in ``expect``; ERR raises RobotFaultError."""
         deadline = time.monotonic() + timeout_ms / 1000.0
+        nak = None
         while True:
             while self._pending:
                 frame = self._pending.popleft()
-                if frame.command in ("GARBLED", "NAK"):
+                if frame.command == "GARBLED":
                     raise ChecksumError(
                         f"garbled reply while waiting for seq {seq}: {frame.fields}"
                     )
+                if frame.command == "NAK":
+                    # The firmware could not decode a frame: this command, or (one burst of
+                    # line noise can cut a frame in two) the previous try of it. Its seq is 0,
+                    # so wait for the real reply; none in time means this one was lost.
+                    nak = frame
+                    continue
                 if frame.seq != seq:
                     continue  # a late reply to an earlier command
                 if frame.command == "ERR":
@@ -367,6 +374,8 @@ class SerialRobot(MotionDriver):
                 if frame.command in expect:
                     return frame
             remaining = deadline - time.monotonic()
+            if remaining <= 0 and nak is not None:
+                raise ChecksumError(f"the robot could not decode seq {seq} (NAK {nak.fields})")
             if remaining <= 0:
                 raise ReplyTimeoutError(
                     f"no {'/'.join(sorted(expect))} reply to seq {seq} within {timeout_ms:.0f} ms"
