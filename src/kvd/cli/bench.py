@@ -40,8 +40,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     emulate.add_argument(
         "--key-file",
         type=Path,
-        help="the console's KVDC2 key (default: a new one, beside --write-config or in a "
-        "private temporary folder)",
+        help="the console's KVDC2 key (default: <config>.key beside --write-config, made if "
+        "missing, else a new one in a private temporary folder)",
     )
     emulate.add_argument(
         "--robot-protocol", choices=("KVD2", "KVD1"), default="KVD2", help="serial frame version"
@@ -110,9 +110,11 @@ def _emulator_key(args: argparse.Namespace) -> Path | None:
         return args.key_file
     if args.write_config:
         path = args.write_config.with_suffix(".key")
+        if path.exists():
+            return path  # reused, never overwritten: it may be a real bench's key
     else:  # mkdtemp makes the folder 0700
         path = Path(tempfile.mkdtemp(prefix="kvd-emulator-")) / "console.key"
-    return generate_key_file(path, overwrite=True)
+    return generate_key_file(path)
 
 
 def _emulate(args: argparse.Namespace) -> int:
