@@ -472,11 +472,12 @@ def load_policy(path: str | Path) -> LoadedPolicy:
 
     from kvd.atomic import check_zip
 
-    check_zip(model_path, "SB3 model")
     try:
+        check_zip(model_path, "SB3 model")  # SB3 would load flipped bits as weights
         model = SAC.load(model_path, device="cpu")
     except Exception as exc:  # SB3 raises a zoo of errors for a foreign or broken zip
-        raise ValueError(f"{model_path} is not a loadable SB3 SAC model: {exc}") from exc
+        reason = str(exc).replace(f"{model_path} is ", "")  # the path said once, in front
+        raise ValueError(f"{model_path} is not a loadable SB3 SAC model: {reason}") from exc
     return LoadedPolicy(model=model, config=config, model_path=model_path, run_dir=cfg_path.parent)
 
 
