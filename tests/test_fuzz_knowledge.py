@@ -20,6 +20,7 @@ from kvd.planning import PlanningError
 from tests.helpers import fuzz_examples
 
 TYPED = (KnowledgeInputError, PlanningError, NoTipError)
+SLOW = pytest.mark.slow
 
 
 class ThresholdSegmenter:
@@ -113,8 +114,9 @@ def test_fuzz_knowledge_episode(first, later, target, mm_per_px):
 @pytest.mark.parametrize(
     "frame, error",
     [
-        (np.zeros((64, 80), np.uint8), (PlanningError, NoTipError)),  # all black
-        (np.full((64, 80), 255, np.uint8), (PlanningError, NoTipError)),  # all white
+        # all black, all white: an FR-UNet forward pass each (~2-5 s on 2 cores)
+        pytest.param(np.zeros((64, 80), np.uint8), (PlanningError, NoTipError), marks=SLOW),
+        pytest.param(np.full((64, 80), 255, np.uint8), (PlanningError, NoTipError), marks=SLOW),
         (np.zeros((64, 80), np.float32), KnowledgeInputError),
         (np.zeros((64, 80, 3), np.uint8), KnowledgeInputError),
         (np.zeros((0, 0), np.uint8), KnowledgeInputError),

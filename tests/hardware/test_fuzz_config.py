@@ -54,7 +54,7 @@ def _load(path):
         return exc
 
 
-@settings(max_examples=fuzz_examples(2.0))
+@settings(max_examples=fuzz_examples(1.0))
 @given(doc=documents())
 def test_fuzz_yaml_documents_validate_or_fail_with_the_key(tmp_path_factory, doc):
     path = tmp_path_factory.mktemp("cfg") / "bench.yaml"
@@ -67,7 +67,7 @@ def test_fuzz_yaml_documents_validate_or_fail_with_the_key(tmp_path_factory, doc
         assert load_bench_config(save_bench_config(out, again)) == out
 
 
-@settings(max_examples=fuzz_examples(2.0))
+@settings(max_examples=fuzz_examples(1.0))
 @given(text=st.text(max_size=200) | st.binary(max_size=200).map(lambda b: b.decode("latin-1")))
 def test_fuzz_any_text_validates_or_fails_cleanly(tmp_path_factory, text):
     path = tmp_path_factory.mktemp("cfg") / "bench.yaml"

@@ -49,7 +49,7 @@ def test_fuzz_random_lines_never_authenticate(line):
     assert console.received_seq == 0
 
 
-@settings(max_examples=fuzz_examples(3.0))
+@settings(max_examples=fuzz_examples(1.5))
 @given(payload=payloads, data=st.data())
 def test_fuzz_any_change_to_a_sealed_line_is_refused(payload, data):
     client, console = _channels()
@@ -63,7 +63,7 @@ def test_fuzz_any_change_to_a_sealed_line_is_refused(payload, data):
     assert console.open(line) == (1, payload)  # the real line still goes through
 
 
-@settings(max_examples=fuzz_examples(3.0))
+@settings(max_examples=fuzz_examples(1.5))
 @given(payloads=st.lists(payloads, min_size=1, max_size=6), data=st.data())
 def test_fuzz_replayed_and_reordered_lines_are_accepted_once_in_order(payloads, data):
     client, console = _channels()

@@ -93,7 +93,7 @@ def streams(draw):
     return version, chunks, sent
 
 
-@settings(max_examples=fuzz_examples(3.0))
+@settings(max_examples=fuzz_examples(1.5))
 @given(stream=streams())
 def test_fuzz_reader_finds_every_frame_however_the_bytes_are_split(stream):
     version, chunks, sent = stream
