@@ -14,6 +14,7 @@ from kvd.envs.nav_env import (
     REWARD_MODELS,
     STATE_FEATURES,
     TARGETS,
+    ActionError,
     GuidewireNavEnv,
     NavEnvConfig,
 )
@@ -24,6 +25,7 @@ register_envs()  # also done by `import kvd`; kept so importing kvd.envs alone s
 
 __all__ = [
     "ENV_IDS",
+    "ActionError",
     "OBSERVATION_MODELS",
     "REWARD_MODELS",
     "STATE_FEATURES",

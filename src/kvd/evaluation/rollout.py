@@ -223,10 +223,9 @@ class Trajectory:
 
     def save(self, path: str | Path) -> Path:
         """Write the trajectory (with its summary) as JSON."""
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(json.dumps(self.to_dict(), indent=1), encoding="utf-8")
-        return path
+        from kvd.atomic import write_json
+
+        return write_json(path, self.to_dict(), indent=1)
 
     @classmethod
     def load(cls, path: str | Path) -> Trajectory:
@@ -469,14 +468,18 @@ def load_policy(path: str | Path) -> LoadedPolicy:
 
     try:
         config = TrainConfig.from_json(cfg_path.read_text(encoding="utf-8"))
-    except (ValueError, TypeError, KeyError) as exc:
+    except (ValueError, TypeError, KeyError, AttributeError) as exc:
         raise ValueError(f"{cfg_path} is not a valid `kvd train` config.json: {exc}") from exc
     from stable_baselines3 import SAC
 
+    from kvd.atomic import check_zip
+
     try:
+        check_zip(model_path, "SB3 model")  # SB3 would load flipped bits as weights
         model = SAC.load(model_path, device="cpu")
     except Exception as exc:  # SB3 raises a zoo of errors for a foreign or broken zip
-        raise ValueError(f"{model_path} is not a loadable SB3 SAC model: {exc}") from exc
+        reason = str(exc).replace(f"{model_path} is ", "")  # the path said once, in front
+        raise ValueError(f"{model_path} is not a loadable SB3 SAC model: {reason}") from exc
     return LoadedPolicy(model=model, config=config, model_path=model_path, run_dir=cfg_path.parent)
 
 

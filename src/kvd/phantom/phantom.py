@@ -8,10 +8,12 @@ import math
 from collections import OrderedDict
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from scipy.spatial import cKDTree
 
+from kvd.atomic import atomic_write
 from kvd.phantom.geometry import (
     ARCH_TYPE_BCA_HEIGHT,
     ARCH_TYPES,
@@ -240,9 +242,9 @@ class Phantom:
         for k, v in self.vessels.items():
             arrays[f"{k}_centerline_mm"] = v.centerline_mm
             arrays[f"{k}_radius_mm"] = v.radius_mm
-        path.parent.mkdir(parents=True, exist_ok=True)
         arrays["meta"] = np.array(json.dumps(meta))
-        _savez_fast(path, arrays)
+        with atomic_write(path) as handle:  # temp name + rename: never a truncated .npz
+            _savez_fast(handle, arrays)
         return path
 
     @classmethod
@@ -300,12 +302,13 @@ class Phantom:
         )
 
 
-def _savez_fast(path: Path, arrays: dict[str, np.ndarray]) -> None:
+def _savez_fast(file: Any, arrays: dict[str, np.ndarray]) -> None:
     """``np.savez_compressed`` at deflate level 1 instead of NumPy's 6: ~40% less time to
-    write a phantom (most of a pool build), files ~3% larger, read the same by ``np.load``."""
+    write a phantom (most of a pool build), files ~3% larger, read the same by ``np.load``.
+    ``file`` is a path or an open binary file."""
     import zipfile
 
-    with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=1) as zf:
+    with zipfile.ZipFile(file, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=1) as zf:
         for name, value in arrays.items():
             with zf.open(f"{name}.npy", "w", force_zip64=True) as f:
                 np.lib.format.write_array(f, np.asanyarray(value), allow_pickle=False)
