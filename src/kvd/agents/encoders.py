@@ -169,9 +169,13 @@ class FrozenEncoder(nn.Module):
     Args:
         name: Registry name (see :data:`ENCODERS`).
         weights: Weights file; None looks it up (resnets) or uses the shipped one.
+        device: Torch device the backbone runs on (``kvd.device.resolve_device``); images come
+            in and features go out as NumPy arrays on the host either way.
     """
 
-    def __init__(self, name: str = DEFAULT_ENCODER, weights: str | Path | None = None) -> None:
+    def __init__(
+        self, name: str = DEFAULT_ENCODER, weights: str | Path | None = None, device: str = "cpu"
+    ) -> None:
         super().__init__()
         if name not in ENCODERS:
             raise ValueError(f"unknown encoder {name!r}; choose one of {sorted(ENCODERS)}")
@@ -184,6 +188,8 @@ class FrozenEncoder(nn.Module):
         for p in self.parameters():
             p.requires_grad_(False)
         # channels_last: 20-35% faster convolutions on this CPU (FINDINGS.md).
+        self.device = torch.device(device)
+        self.to(self.device)
         self.to(memory_format=torch.channels_last)
         self.eval()
         self._traced: dict[tuple[int, ...], Callable[[torch.Tensor], torch.Tensor]] = {}
@@ -206,8 +212,8 @@ class FrozenEncoder(nn.Module):
     @torch.inference_mode()
     def encode(self, image_uint8_hwc: np.ndarray) -> np.ndarray:
         """One (H, W, 3) uint8 image -> (feature_dim,) float32."""
-        x = torch.from_numpy(np.ascontiguousarray(image_uint8_hwc))[None]
-        return self._fast(x)(x)[0].numpy().astype(np.float32)
+        x = torch.from_numpy(np.ascontiguousarray(image_uint8_hwc))[None].to(self.device)
+        return self._fast(x)(x)[0].cpu().numpy().astype(np.float32)
 
     def _fast(self, x: torch.Tensor) -> Callable[[torch.Tensor], torch.Tensor]:
         """A traced and frozen copy for inputs shaped like ``x`` (BatchNorm folded into the
@@ -243,6 +249,7 @@ class EncoderWrapper(gym.ObservationWrapper):
             and a flat float ``state``.
         encoder: A :class:`FrozenEncoder` or a registry name.
         weights: Weights file when ``encoder`` is a name.
+        device: Torch device when ``encoder`` is a name.
     """
 
     def __init__(
@@ -250,6 +257,7 @@ class EncoderWrapper(gym.ObservationWrapper):
         env: gym.Env,
         encoder: FrozenEncoder | str = DEFAULT_ENCODER,
         weights: str | None = None,
+        device: str = "cpu",
     ) -> None:
         super().__init__(env)
         space = env.observation_space
@@ -267,7 +275,9 @@ class EncoderWrapper(gym.ObservationWrapper):
         ):
             raise ValueError(f"EncoderWrapper needs (H, W, 3) uint8 observations, got {space}")
         self.encoder = (
-            encoder if isinstance(encoder, FrozenEncoder) else FrozenEncoder(encoder, weights)
+            encoder
+            if isinstance(encoder, FrozenEncoder)
+            else FrozenEncoder(encoder, weights, device=device)
         )
         d = self.encoder.feature_dim + self._state_dim
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, (d,), dtype=np.float32)

@@ -107,8 +107,9 @@ def is_exported_policy(path: str | Path) -> bool:
     return Path(path).suffix == ".pt"
 
 
-def load_exported(path: str | Path) -> tuple[ExportedPolicy, str]:
-    """``(policy, config JSON)`` of an exported policy file.
+def load_exported(path: str | Path, device: str = "cpu") -> tuple[ExportedPolicy, str]:
+    """``(policy, config JSON)`` of an exported policy file, the actor on ``device``
+    (the file loads on any device, whichever it was exported from).
 
     Raises:
         FileNotFoundError: No such file.
@@ -140,6 +141,7 @@ def load_exported(path: str | Path) -> tuple[ExportedPolicy, str]:
     policy = SACPolicy(obs_space, act_space, lambda _: 0.0, **policy_kwargs(config))
     weights = {k: v.float() if v.is_floating_point() else v for k, v in payload["actor"].items()}
     policy.actor.load_state_dict(weights)
+    policy.to(device)
     policy.set_training_mode(False)
     exported = ExportedPolicy(
         policy, int(payload["num_timesteps"]), str(payload["source"]), dict(payload["evaluation"])

@@ -9,7 +9,7 @@ import os
 import re
 import shutil
 import warnings
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -351,6 +351,7 @@ def make_env(
     platform_factory: PlatformFactory | None = None,
     monitor_file: str | Path | None = None,
     append_monitor: bool = False,
+    device: str = "cpu",
 ) -> gym.Env:
     """The training env of a run: nav env, optional frozen encoder, SB3 Monitor (CSV).
 
@@ -359,18 +360,20 @@ def make_env(
         platform_factory: Builds the platform (tests: a fake); None: the sim from config.
         monitor_file: Monitor CSV path (``.monitor.csv`` appended by SB3); None: no file.
         append_monitor: Continue an existing CSV (resume).
+        device: Torch device of the frozen encoder and of the env's FR-UNet / YOLOv8.
     """
     import torch
     from stable_baselines3.common.monitor import Monitor
 
     torch.set_num_threads(1)  # one thread per process: two OpenMP threads thrash here
     platform = None if platform_factory is None else platform_factory()
-    env: gym.Env = GuidewireNavEnv(config.env_config(), platform=platform)
+    env: gym.Env = GuidewireNavEnv(config.env_config(), platform=platform, device=device)
     variant = VARIANTS[config.variant]
     if not variant.image:
         env = StateOnlyWrapper(env)
     elif variant.pretrained_cnn:
-        env = EncoderWrapper(env, FrozenEncoder(config.encoder, config.encoder_weights))
+        encoder = FrozenEncoder(config.encoder, config.encoder_weights, device=device)
+        env = EncoderWrapper(env, encoder)
     return Monitor(
         env,
         filename=None if monitor_file is None else str(monitor_file),
@@ -379,7 +382,13 @@ def make_env(
     )
 
 
-def _vec_env(config: TrainConfig, out_dir: Path, factory: PlatformFactory | None, resume: bool):
+def _vec_env(
+    config: TrainConfig,
+    out_dir: Path,
+    factory: PlatformFactory | None,
+    resume: bool,
+    device: str = "cpu",
+):
     from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 
     (out_dir / "monitor").mkdir(parents=True, exist_ok=True)
@@ -390,14 +399,16 @@ def _vec_env(config: TrainConfig, out_dir: Path, factory: PlatformFactory | None
             platform_factory=factory,
             monitor_file=out_dir / "monitor" / f"train_{i}",
             append_monitor=resume,
+            device=device,
         )
         for i in range(config.n_envs)
     ]
     return SubprocVecEnv(fns) if config.n_envs > 1 else DummyVecEnv(fns)
 
 
-def make_model(config: TrainConfig, env: Any, out_dir: Path) -> Any:
-    """A fresh SAC for ``env`` with the run's settings (TensorBoard under ``out_dir/tb``)."""
+def make_model(config: TrainConfig, env: Any, out_dir: Path, device: str = "cpu") -> Any:
+    """A fresh SAC for ``env`` with the run's settings (TensorBoard under ``out_dir/tb``), its
+    networks on ``device``."""
     from stable_baselines3 import SAC
 
     v = VARIANTS[config.variant]
@@ -414,7 +425,7 @@ def make_model(config: TrainConfig, env: Any, out_dir: Path) -> Any:
         policy_kwargs=policy_kwargs(config),
         tensorboard_log=str(out_dir / "tb"),
         seed=config.seed,
-        device="cpu",
+        device=device,
         verbose=0,
     )
 
@@ -545,6 +556,8 @@ def train(
     *,
     resume: bool = False,
     platform_factory: PlatformFactory | None = None,
+    device: str = "cpu",
+    extra_callbacks: Sequence[Any] = (),
 ) -> TrainResult:
     """Train (or resume) one SAC run; files go under ``out_dir``.
 
@@ -560,6 +573,10 @@ def train(
             count and the evaluations made up to it (:func:`restore_evaluations`); only the
             steps since that checkpoint are lost.
         platform_factory: Platform builder for tests; None: the sim.
+        device: Torch device of SAC, the frozen encoder and the env's networks (a resolved
+            string, :func:`kvd.device.resolve_device`); not part of the run's config, so a
+            run started on a GPU can be resumed on the CPU and the other way round.
+        extra_callbacks: More SB3 callbacks for the run (``kvd reproduce``'s progress file).
 
     Raises:
         ResumeError: ``resume`` without a checkpoint in ``out_dir``, with a config that
@@ -593,16 +610,16 @@ def train(
                 f"({ckpt[0]} steps) of the run in {out}: the run is already past it"
             )
     cfg_file.write_text(config.to_json())
-    env = _vec_env(config, out, platform_factory, resume)
+    env = _vec_env(config, out, platform_factory, resume, device)
     if ckpt is not None:
         steps, model_zip, buffer_pkl = ckpt
-        model = SAC.load(model_zip, env=env, device="cpu")
+        model = SAC.load(model_zip, env=env, device=device)
         model.load_replay_buffer(buffer_pkl)
         # New episode draws after the resume point, reproducible from (seed, step).
         env.seed(config.seed + model.num_timesteps)
     else:
-        model = make_model(config, env, out)
-    callbacks: list[Any] = []
+        model = make_model(config, env, out, device)
+    callbacks: list[Any] = list(extra_callbacks)
     from kvd.agents.callbacks import (
         FitProjectionCallback,
         ProgressCallback,
@@ -618,7 +635,7 @@ def train(
         from stable_baselines3.common.vec_env import DummyVecEnv
 
         eval_env = DummyVecEnv(
-            [functools.partial(make_env, config, platform_factory=platform_factory)]
+            [functools.partial(make_env, config, platform_factory=platform_factory, device=device)]
         )
         eval_env.seed(10_000 + config.seed)  # evaluation episodes differ from training ones
         evaluator = EvalCallback(

@@ -78,6 +78,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--video-width-px", type=int, default=612, help="width of the video frames")
     p.add_argument("--gif", action="store_true", help="write demo.gif instead of demo.mp4")
     p.add_argument("--quiet", action="store_true", help="no progress line per step")
+    from kvd.cli.options import add_device_option
+
+    add_device_option(p)
     p.set_defaults(func=_demo)
 
 
@@ -99,6 +102,7 @@ class DemoConfig:
     video_width_px: int = 612
     gif: bool = False
     verbose: bool = True
+    device: str = "cpu"  # a resolved torch device (kvd.device.resolve_device)
 
 
 @dataclass
@@ -168,7 +172,7 @@ def run_demo(cfg: DemoConfig) -> DemoResult:
     policies = {}
     for t, p in paths.items():
         try:
-            policies[t] = load_policy(p)
+            policies[t] = load_policy(p, cfg.device)
         except (FileNotFoundError, ValueError) as exc:
             raise DemoError(str(exc)) from exc
     sec["models"] += time.perf_counter() - t0
@@ -211,7 +215,7 @@ def run_demo(cfg: DemoConfig) -> DemoResult:
 
             overrides["segmenter_weights"] = str(DEFAULT_WEIGHTS)
         t0 = time.perf_counter()
-        env = make_run_env(policy, tap, **overrides)
+        env = make_run_env(policy, tap, device=cfg.device, **overrides)
         sec["models"] += time.perf_counter() - t0
         max_steps = cfg.max_steps or env_cfg.max_episode_steps
         rec.trail = []
@@ -356,6 +360,11 @@ def _demo(args: argparse.Namespace) -> int:
             f"kvd demo: --max-steps must be in [1, 100000], got {args.max_steps}", file=sys.stderr
         )
         return 2
+    from kvd.cli.options import device_or_exit
+
+    device = device_or_exit(args, "demo")
+    if device is None:
+        return 2
     cfg = DemoConfig(
         targets=targets,
         phantom=args.phantom,
@@ -371,6 +380,7 @@ def _demo(args: argparse.Namespace) -> int:
         video_width_px=args.video_width_px,
         gif=args.gif,
         verbose=not args.quiet,
+        device=device,
     )
     try:
         res = run_demo(cfg)

@@ -9,6 +9,8 @@ from pathlib import Path
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add the segmentation subcommands to the ``kvd perception`` group."""
+    from kvd.cli.options import add_device_option
+
     p = subparsers.add_parser(
         "train-seg",
         help="train FR-UNet on sim frames of random phantoms (resumes from --out)",
@@ -28,6 +30,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--working-width", type=int, default=612, help="working width in px")
     p.add_argument("--eval-frames", type=int, default=20)
     p.add_argument("--frame-scale", type=float, default=1.0, help="render at this x 2448x2048")
+    add_device_option(p)
     p.set_defaults(func=_train)
 
     e = subparsers.add_parser(
@@ -42,6 +45,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         action="store_true",
         help="keep every DTI component (default: only the largest, the connected vessel tree)",
     )
+    add_device_option(e)
     e.set_defaults(func=_eval)
 
     s = subparsers.add_parser("segment", help="segment one image file, write the mask as PNG")
@@ -60,6 +64,11 @@ def _set_torch_threads() -> None:
 
 
 def _train(args: argparse.Namespace) -> int:
+    from kvd.cli.options import device_or_exit
+
+    device = device_or_exit(args, "perception train-seg")
+    if device is None:
+        return 2
     _set_torch_threads()
     from kvd.perception.segmentation.dataset import PatchConfig
     from kvd.perception.segmentation.train import SegTrainConfig, train_segmenter
@@ -77,7 +86,7 @@ def _train(args: argparse.Namespace) -> int:
         eval_frames=args.eval_frames,
         frame_scale=args.frame_scale,
     )
-    summary = train_segmenter(config, args.out)
+    summary = train_segmenter(config, args.out, device=device)
     for key in ("seg_dice", "seg_cldice", "seg_dice_min", "seg_ms", "final_epoch_loss"):
         if key in summary:
             print(f"{key}: {summary[key]:.4f}")
@@ -86,11 +95,18 @@ def _train(args: argparse.Namespace) -> int:
 
 
 def _eval(args: argparse.Namespace) -> int:
+    from kvd.cli.options import device_or_exit
+
+    device = device_or_exit(args, "perception eval-seg")
+    if device is None:
+        return 2
     _set_torch_threads()
     from kvd.perception.segmentation.dataset import eval_seeds
     from kvd.perception.segmentation.infer import VesselSegmenter, evaluate_segmentation
 
-    seg = VesselSegmenter(args.weights, keep_largest_component=not args.all_components)
+    seg = VesselSegmenter(
+        args.weights, device=device, keep_largest_component=not args.all_components
+    )
     metrics = evaluate_segmentation(
         seg, seeds=eval_seeds(args.frames), frame_scale=args.frame_scale, progress=True
     )

@@ -14,6 +14,8 @@ EVAL_PHANTOM_SEED0 = 90_000
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add ``train-tip`` and ``eval-tip`` to the ``perception`` group."""
+    from kvd.cli.options import add_device_option
+
     p = subparsers.add_parser(
         "train-tip", help="record sim frames on random phantoms and train the YOLOv8 tip model"
     )
@@ -30,6 +32,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--dataset", type=Path, default=None, help="reuse this data.yaml instead of recording"
     )
+    add_device_option(p)
     p.set_defaults(func=_train)
 
     e = subparsers.add_parser("eval-tip", help="tip error and miss rate on held-out phantoms")
@@ -45,10 +48,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="move the box centre to the dark wire-ridge end (off by default: measured worse)",
     )
     e.add_argument("--json", type=Path, default=None, help="also write the figures here")
+    add_device_option(e)
     e.set_defaults(func=_eval)
 
 
 def _train(args: argparse.Namespace) -> int:
+    from kvd.cli.options import device_or_exit
+
+    device = device_or_exit(args, "perception train-tip")
+    if device is None:
+        return 2
     from kvd.perception.tip.dataset import (
         CropConfig,
         SimDriveConfig,
@@ -76,7 +85,12 @@ def _train(args: argparse.Namespace) -> int:
         )
     print(f"dataset: {data_yaml}")
     cfg = TrainConfig(
-        epochs=args.epochs, imgsz=args.imgsz, batch=args.batch, seed=args.seed, time_h=args.hours
+        epochs=args.epochs,
+        imgsz=args.imgsz,
+        batch=args.batch,
+        seed=args.seed,
+        time_h=args.hours,
+        device=device,
     )
     weights = train_tip_model(data_yaml, out, cfg)
     print(f"weights: {weights}")
@@ -84,11 +98,16 @@ def _train(args: argparse.Namespace) -> int:
 
 
 def _eval(args: argparse.Namespace) -> int:
+    from kvd.cli.options import device_or_exit
+
+    device = device_or_exit(args, "perception eval-tip")
+    if device is None:
+        return 2
     from kvd.perception.tip.dataset import SimDriveConfig, sim_episodes
     from kvd.perception.tip.train import evaluate_tip_detector
     from kvd.perception.tip.yolo import YoloTipConfig, YoloTipDetector
 
-    det = YoloTipDetector(args.weights, YoloTipConfig(refine=args.refine))
+    det = YoloTipDetector(args.weights, YoloTipConfig(refine=args.refine, device=device))
     seed0 = EVAL_PHANTOM_SEED0 + 1000 * args.seed
     drive = SimDriveConfig(
         phantom_seeds=tuple(range(seed0, seed0 + args.phantoms)),

@@ -92,6 +92,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--no-frames", action="store_true", help="write no frames/ and no MP4")
     p.add_argument("--video-width-px", type=int, default=612, help="width of frames and MP4")
+    from kvd.cli.options import add_device_option
+
+    add_device_option(p)
     p.set_defaults(func=_run)
 
 
@@ -337,8 +340,14 @@ def _run_checked(args: argparse.Namespace) -> int:
         raise _SetupError("--emulate belongs to --platform bench")
     if args.platform == "bench" and (args.tip == "oracle" or args.segmenter == "oracle"):
         raise _SetupError("--tip oracle / --segmenter oracle need the simulator (--platform sim)")
+    from kvd.device import DeviceError, resolve_device
+
     try:
-        policy = load_policy(args.policy)
+        device = resolve_device(args.device)
+    except DeviceError as exc:
+        raise _SetupError(f"--{exc}") from exc
+    try:
+        policy = load_policy(args.policy, device)
     except (FileNotFoundError, ValueError) as exc:
         raise _SetupError(str(exc)) from exc
     tc = policy.config
@@ -364,7 +373,7 @@ def _run_checked(args: argparse.Namespace) -> int:
             platform, bench_config = _bench_platform(args, stack, out, env_cfg, target, overrides)
         tap = PlatformTap(platform)
         try:
-            env = make_run_env(policy, tap, **overrides)
+            env = make_run_env(policy, tap, device=device, **overrides)
         except ValueError as exc:
             raise _SetupError(str(exc)) from exc
         stack.callback(env.close)

@@ -15,6 +15,7 @@ if TYPE_CHECKING:
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add the top-level ``kvd train`` command."""
     from kvd.agents.variants import ALL_VARIANT_NAMES
+    from kvd.cli.options import add_device_option
 
     p = subparsers.add_parser(
         "train",
@@ -79,6 +80,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "fitted when learning starts (pre-trained-CNN variants; default 128; 0: off)",
     )
     p.add_argument("--no-progress", action="store_true")
+    add_device_option(p)  # not part of the run's config: a run may resume on another device
     p.set_defaults(func=_train)
 
     x = subparsers.add_parser(
@@ -205,7 +207,12 @@ def _train(args: argparse.Namespace) -> int:
     from kvd.agents.sac import VARIANTS, ResumeError, train
 
     # The user's mistakes end in one line; anything raised once training runs keeps its
-    # traceback. So the weights file is checked here, before train() starts.
+    # traceback. So the weights file and the device are checked here, before train() starts.
+    from kvd.cli.options import device_or_exit
+
+    device = device_or_exit(args, "train")
+    if device is None:
+        return 2
     try:
         config = resume_config(args) if args.resume else _config(args)
         if VARIANTS[config.variant].pretrained_cnn:
@@ -214,7 +221,7 @@ def _train(args: argparse.Namespace) -> int:
         print(f"kvd train: {exc}", file=sys.stderr)
         return 2
     try:
-        res = train(config, args.out, resume=args.resume)
+        res = train(config, args.out, resume=args.resume, device=device)
     except ResumeError as exc:  # nothing to resume, or options that differ from the run's
         print(f"kvd train: {exc}", file=sys.stderr)
         return 2

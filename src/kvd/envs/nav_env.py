@@ -274,6 +274,7 @@ class GuidewireNavEnv(gym.Env):
         platform: Platform to drive; None builds a :class:`kvd.sim.SimPlatform` from config.
         knowledge: Knowledge stage for ``platform``; None builds one from config.
         render_mode: None or ``"rgb_array"`` (the current observation image).
+        device: Torch device of the FR-UNet segmenter and the YOLOv8 tip detector.
         **overrides: Replace fields of ``config`` (e.g. ``target="BCA"``), for ``gym.make``.
     """
 
@@ -286,9 +287,11 @@ class GuidewireNavEnv(gym.Env):
         platform: Platform | None = None,
         knowledge: Knowledge | None = None,
         render_mode: str | None = None,
+        device: str = "cpu",
         **overrides: Any,
     ) -> None:
         config = config or NavEnvConfig()
+        self._device = device
         if overrides:
             config = dataclasses.replace(config, **overrides)
         self.config = config
@@ -343,8 +346,11 @@ class GuidewireNavEnv(gym.Env):
             return oracle, oracle
         if self._detector is None:
             from kvd.perception.tip import YoloTipDetector
+            from kvd.perception.tip.yolo import YoloTipConfig
 
-            self._detector = YoloTipDetector(cfg.detector_weights)
+            self._detector = YoloTipDetector(
+                cfg.detector_weights, YoloTipConfig(device=self._device)
+            )
         return self._detector, None
 
     def _make_world(self, platform: Platform, knowledge: Knowledge | None) -> _World:
@@ -356,7 +362,7 @@ class GuidewireNavEnv(gym.Env):
             else:
                 from kvd.perception.segmentation import VesselSegmenter
 
-                segmenter = VesselSegmenter(cfg.segmenter_weights)
+                segmenter = VesselSegmenter(cfg.segmenter_weights, device=self._device)
             # The oracle is exact: smoothing would only make the tip lag behind small moves.
             smoothing = 1.0 if oracle is not None else TrackerSmoothing()
             knowledge = Knowledge(

@@ -385,7 +385,7 @@ class LoadedPolicy:
     """A trained SAC policy with the training configuration that says how to observe.
 
     Attributes:
-        model: The stable-baselines3 SAC model (CPU), or the
+        model: The stable-baselines3 SAC model (on the device it was loaded to), or the
             :class:`kvd.agents.export.ExportedPolicy` of an exported ``.pt`` file.
         config: The run's :class:`kvd.agents.sac.TrainConfig` (variant, encoder, observation).
         model_path: The ``.zip`` loaded.
@@ -448,9 +448,10 @@ def resolve_policy_files(path: str | Path) -> tuple[Path, Path]:
     )
 
 
-def load_policy(path: str | Path) -> LoadedPolicy:
-    """Load a trained policy on the CPU: a run folder, an SB3 ``.zip`` with its
-    ``config.json``, or an exported policy file (``.pt``, :mod:`kvd.agents.export`).
+def load_policy(path: str | Path, device: str = "cpu") -> LoadedPolicy:
+    """Load a trained policy onto ``device``: a run folder, an SB3 ``.zip`` with its
+    ``config.json``, or an exported policy file (``.pt``, :mod:`kvd.agents.export`). Files
+    saved on a GPU load on the CPU and the other way round.
 
     Raises:
         FileNotFoundError: See :func:`resolve_policy_files`.
@@ -460,7 +461,7 @@ def load_policy(path: str | Path) -> LoadedPolicy:
     from kvd.agents.sac import TrainConfig
 
     if is_exported_policy(path):
-        exported, cfg_text = load_exported(path)
+        exported, cfg_text = load_exported(path, device)
         p = Path(path)
         return LoadedPolicy(exported, TrainConfig.from_json(cfg_text), p, p.parent)
     model_path, cfg_path = resolve_policy_files(path)
@@ -472,19 +473,22 @@ def load_policy(path: str | Path) -> LoadedPolicy:
     from stable_baselines3 import SAC
 
     try:
-        model = SAC.load(model_path, device="cpu")
+        model = SAC.load(model_path, device=device)
     except Exception as exc:  # SB3 raises a zoo of errors for a foreign or broken zip
         raise ValueError(f"{model_path} is not a loadable SB3 SAC model: {exc}") from exc
     return LoadedPolicy(model=model, config=config, model_path=model_path, run_dir=cfg_path.parent)
 
 
-def make_run_env(policy: LoadedPolicy, platform: Platform, **env_overrides: Any) -> Any:
+def make_run_env(
+    policy: LoadedPolicy, platform: Platform, *, device: str = "cpu", **env_overrides: Any
+) -> Any:
     """The env a trained policy runs in: the training pipeline (nav env, the variant's
     observation model, the same frozen encoder) over ``platform``, with test-time overrides.
 
     Args:
         policy: The loaded policy (its config decides observation and encoder).
         platform: Sim or bench platform (wrap it in a :class:`PlatformTap` to record frames).
+        device: Torch device of the frozen encoder, FR-UNet and YOLOv8.
         **env_overrides: ``NavEnvConfig`` fields for the run (tip source, segmenter weights,
             target pixel, episode length, movement range ...); ``phantom_seeds`` is cleared.
 
@@ -497,7 +501,7 @@ def make_run_env(policy: LoadedPolicy, platform: Platform, **env_overrides: Any)
     env_fields = {**cfg.env, "phantom_seeds": None, **env_overrides}
     target = env_fields.pop("target", cfg.target)
     run_cfg = dataclasses.replace(cfg, target=target, env=env_fields)
-    env = make_env(run_cfg, platform_factory=lambda: platform)
+    env = make_env(run_cfg, platform_factory=lambda: platform, device=device)
     want, got = policy.model.observation_space, env.observation_space
     # SB3 stores image spaces channels-first (VecTransposeImage) and transposes in predict.
     got_shape, want_shape = tuple(got.shape or ()), tuple(want.shape or ())

@@ -123,12 +123,15 @@ def train_iterations(
     scheduler: torch.optim.lr_scheduler.LRScheduler | None = None,
     on_step: Callable[[float], None] | None = None,
 ) -> list[float]:
-    """Run ``n`` Adam steps on random patch batches; returns the loss of each step."""
+    """Run ``n`` Adam steps on random patch batches (on the model's device); returns the loss
+    of each step."""
     model.train()
+    device = next(model.parameters()).device
     losses = []
     for _ in range(n):
         xs, ys = sampler.sample(rng, batch_size)
-        loss = bce_dice_loss(model(torch.from_numpy(xs)), torch.from_numpy(ys))
+        x, y = torch.from_numpy(xs).to(device), torch.from_numpy(ys).to(device)
+        loss = bce_dice_loss(model(x), y)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
@@ -146,8 +149,8 @@ def save_weights(
     """Write the shipped-weights file: fp16 state dict + network config + working width."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    state = {
-        k: (v.detach().half() if v.is_floating_point() else v.detach())
+    state = {  # on the CPU: the file loads on any machine, whatever device trained it
+        k: (v.detach().cpu().half() if v.is_floating_point() else v.detach().cpu())
         for k, v in model.state_dict().items()
     }
     payload = {
@@ -199,6 +202,7 @@ def train_segmenter(
     out_dir: str | Path,
     progress: bool = True,
     data: tuple[Sequence[np.ndarray], Sequence[np.ndarray]] | None = None,
+    device: str = "cpu",
 ) -> dict:
     """Train FR-UNet, resuming from ``out_dir/checkpoint.pt`` when present, then evaluate.
 
@@ -211,6 +215,8 @@ def train_segmenter(
         progress: Show tqdm bars.
         data: Working-resolution ``(images, soft targets)`` to train on instead of sim frames
             (smoke runs on synthetic drawings); skips the held-out evaluation.
+        device: Torch device of training and of the held-out evaluation (a resolved string,
+            :func:`kvd.device.resolve_device`); checkpoints resume on any device.
 
     Returns:
         Summary dict: paths, final mean loss, iterations, seconds, and the held-out metrics
@@ -222,7 +228,7 @@ def train_segmenter(
     sampler = PatchSampler(images, targets, config.patch)
 
     torch.manual_seed(config.seed)
-    model = FRUNet(config.model_config)
+    model = FRUNet(config.model_config).to(device)
     optimizer = torch.optim.Adam(
         model.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay
     )
@@ -307,7 +313,7 @@ def train_segmenter(
         from kvd.perception.segmentation.infer import VesselSegmenter, evaluate_segmentation
 
         metrics = evaluate_segmentation(
-            VesselSegmenter(weights),
+            VesselSegmenter(weights, device=device),
             seeds=eval_seeds(config.eval_frames),
             frame_scale=config.frame_scale,
             progress=progress,
