@@ -25,12 +25,13 @@ def test_tiny_reproduce_writes_table_and_figures_then_skips(tmp_path, capsys):
     )
     res = reproduce(cfg, tmp_path, platform_factory=FakePlatform)
     printed = capsys.readouterr().out
-    assert "estimated time for 2 training runs" in printed
+    assert "estimated time for 2 runs (training and tests)" in printed
     assert "baseline: SB3 CnnPolicy (NatureCNN on raw frames)" in printed and "batch 16" in printed
-    assert res.trained == [("LSA", "baseline"), ("LSA", "kvd")] and not res.skipped_training
+    assert res.trained == [("LSA", "baseline", 0), ("LSA", "kvd", 0)] and not res.skipped_training
     assert res.tested == res.trained and all(r > 0 for r in res.steps_per_s.values())
+    assert not res.failed and "done 2, failed 0, waiting 0" in printed
     for v in ("baseline", "kvd"):
-        run = tmp_path / "LSA" / v
+        run = tmp_path / "LSA" / v / "seed_0"
         assert (run / "final_model.zip").is_file()
         m = json.loads((run / "test" / "metrics.json").read_text())
         assert m["n_episodes"] == 2 and m["meta"]["variant"] == v and m["meta"]["seeds"] == [0, 1]
@@ -49,13 +50,20 @@ def test_tiny_reproduce_writes_table_and_figures_then_skips(tmp_path, capsys):
 
     again = reproduce(cfg, tmp_path, platform_factory=FakePlatform)
     assert again.trained == [] and again.tested == []
-    assert again.skipped_training == again.skipped_testing == [("LSA", "baseline"), ("LSA", "kvd")]
+    assert (
+        again.skipped_training
+        == again.skipped_testing
+        == [
+            ("LSA", "baseline", 0),
+            ("LSA", "kvd", 0),
+        ]
+    )
     # A different config in the same folder is refused, not silently overwritten.
     other = ReproduceConfig(
         targets=("LSA",), variants=("kvd",), steps=300, train_overrides=TINY, progress=False
     )
     with pytest.raises(ValueError, match="another config"):
-        training_state(tmp_path / "LSA" / "kvd", other.train_config("LSA", "kvd"))
+        training_state(tmp_path / "LSA" / "kvd" / "seed_0", other.train_config("LSA", "kvd"))
 
     # The table and the figures are remade from the saved files alone.
     (tmp_path / "table.md").unlink()
@@ -84,17 +92,18 @@ def test_reproduce_with_two_jobs_runs_both_variants_in_parallel(tmp_path, capsys
     )
     res = reproduce(cfg, tmp_path, platform_factory=FakePlatform)
     printed = capsys.readouterr().out
-    assert sorted(res.trained) == sorted(res.tested) == [("LSA", "kvd"), ("LSA", "pc")]
+    assert sorted(res.trained) == sorted(res.tested) == [("LSA", "kvd", 0), ("LSA", "pc", 0)]
+    lines = printed.splitlines()
     for v in ("pc", "kvd"):
-        assert (tmp_path / "LSA" / v / "test" / "metrics.json").is_file()
-        assert f"LSA {v}: trained in" in printed
-    # Without a probe, the first run to finish times only its own variant: the other run,
-    # still going, is named as untimed rather than left out of the estimate.
-    estimates = [line for line in printed.splitlines() if "remaining estimate" in line]
-    assert len(estimates) == 2 and "+ 1 run of variants not yet timed" in estimates[0]
-    assert "not yet timed" not in estimates[1]
-    progress = [line for line in printed.splitlines() if "] training: LSA" in line]
-    assert progress and all("/120" in line for line in progress)
+        assert (tmp_path / "LSA" / v / "seed_0" / "test" / "metrics.json").is_file()
+        assert any(f"LSA {v} seed 0: done: trained in" in line for line in lines)
+    # One line per finished run with the live counts; the remaining time of the run still
+    # going comes from the speed it measures itself (no probe here).
+    done = [line for line in lines if ": done: " in line]
+    assert len(done) == 2 and "done 1, failed 0" in done[0] and "done 2, failed 0" in done[1]
+    assert "running 0, done 2, failed 0, waiting 0; remaining 0m00s" in done[1]
+    status = [line for line in lines if line.startswith("[") and "running " in line]
+    assert status and any("/120" in line for line in status)
     assert "| LSA | kvd (n=1) |" in (tmp_path / "table.md").read_text()
     with pytest.raises(ValueError, match="jobs"):
         ReproduceConfig(jobs=0)
@@ -124,14 +133,52 @@ def test_training_state_done_resume_fresh(tmp_path, capsys):
         probe_steps=0,
         progress=False,
     )
-    run = tmp_path / "LSA" / "kvd"
+    run = tmp_path / "LSA" / "kvd" / "seed_0"
     assert training_state(run, cfg.train_config("LSA", "kvd")) == "fresh"
     train(cfg.train_config("LSA", "kvd"), run, platform_factory=FakePlatform)
     assert training_state(run, cfg.train_config("LSA", "kvd")) == "done"
     longer = ReproduceConfig(**{**cfg.__dict__, "steps": 300})
     assert training_state(run, longer.train_config("LSA", "kvd")) == "resume"
     res = reproduce(longer, tmp_path, platform_factory=FakePlatform)
-    assert res.trained == [("LSA", "kvd")] and res.tested == [("LSA", "kvd")]
+    assert res.trained == [("LSA", "kvd", 0)] and res.tested == [("LSA", "kvd", 0)]
     assert "resuming from 200" in capsys.readouterr().out
     assert (run / "checkpoints" / "sac_300_steps.zip").is_file()
     assert json.loads((run / "config.json").read_text())["total_steps"] == 300
+
+
+def test_two_seeds_one_folder_each_and_a_table_over_seeds(two_seed_local):
+    out, res = two_seed_local
+    assert res.trained == [("LSA", "kvd", 0), ("LSA", "kvd", 1)] and not res.failed
+    for seed in (0, 1):
+        run = out / "LSA" / "kvd" / f"seed_{seed}"
+        assert json.loads((run / "config.json").read_text())["seed"] == seed
+        assert (run / "test" / "metrics.json").is_file()
+        assert (run / "checkpoints" / "sac_240_steps.zip").is_file()
+        starts = [json.loads(line) for line in (run / "attempts.jsonl").read_text().splitlines()]
+        assert len(starts) == 1 and starts[0]["state"] == "fresh" and starts[0]["device"] == "cpu"
+        assert json.loads((run / "progress.json").read_text())["phase"] == "done"
+    table = (out / "table.md").read_text()
+    assert "Over training seeds 0, 1" in table and "| LSA | kvd (2 seeds) |" in table
+    assert "### Seed 0" in table and "### Seed 1" in table
+    assert "- LSA kvd seed 1: " in table and ", cpu, 1 start" in table
+    for name in ("LSA_trajectories_seed0.png", "LSA_training_curves_seed1.png"):
+        assert (out / name).is_file()
+
+
+def test_legacy_run_folder_is_kept_for_its_seed(tmp_path):
+    from kvd.evaluation.reproduce import run_folder
+
+    cell = tmp_path / "LSA" / "kvd"
+    assert run_folder(tmp_path, "LSA", "kvd", 0) == cell / "seed_0"
+    cell.mkdir(parents=True)
+    (cell / "config.json").write_text(json.dumps({"seed": 0}))
+    assert run_folder(tmp_path, "LSA", "kvd", 0) == cell  # a run from before seeds
+    assert run_folder(tmp_path, "LSA", "kvd", 1) == cell / "seed_1"
+
+
+def test_out_that_cannot_be_written_is_one_line(tmp_path, capsys):
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    code = main(["reproduce", "--out", str(blocker / "out"), "--steps", "10", "--estimate-only"])
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and err.startswith("kvd reproduce: cannot write to --out") and "\n" not in err

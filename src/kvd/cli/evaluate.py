@@ -18,6 +18,7 @@ _BASELINE_TRAIN_FREQ = 4
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add the top-level ``kvd eval``, ``kvd reproduce``, ``kvd table``, ``kvd plot-trajectories``."""
     from kvd.agents.variants import ALL_VARIANT_NAMES, VARIANT_NAMES
+    from kvd.cli.options import add_device_option
 
     p = subparsers.add_parser(
         "eval",
@@ -44,6 +45,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="sim camera noise binned from the 2448 px sensor or not (default: as trained)",
     )
     p.add_argument("--no-progress", action="store_true")
+    add_device_option(p)
     p.set_defaults(func=_eval)
 
     p = subparsers.add_parser(
@@ -52,14 +54,20 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         description="Train (paper budgets 150k LSA, 300k LCA/BCA times --steps-scale, or "
         "--steps) and test every (target, variant), skipping what is already trained and "
         "tested (a partial training resumes from its checkpoint); write table.md, "
-        "TARGET_training_curves.png and TARGET_trajectories.png under --out.",
+        "TARGET_training_curves.png and TARGET_trajectories.png under --out. With --seeds, "
+        "one run per seed and Table I over seeds; with --backend ray, each run is a Ray task "
+        "(docs/cluster.md).",
     )
     p.add_argument("--targets", nargs="+", choices=_TARGETS, default=list(_TARGETS))
     p.add_argument("--variants", nargs="+", choices=ALL_VARIANT_NAMES, default=list(VARIANT_NAMES))
     p.add_argument("--steps-scale", type=float, default=1.0)
     p.add_argument("--steps", type=int, default=None, help="steps of every run (overrides scale)")
     p.add_argument("--episodes", type=int, default=20, help="test episodes per run")
-    p.add_argument("--seed", type=int, default=0)
+    seeds = p.add_mutually_exclusive_group()
+    seeds.add_argument("--seed", type=int, default=None, help="one training seed (default 0)")
+    seeds.add_argument(
+        "--seeds", type=int, nargs="+", default=None, help="training seeds: one run per seed"
+    )
     p.add_argument("--tip", choices=("oracle", "detector"), default="oracle")
     p.add_argument("--out", type=Path, default=Path("runs/reproduce"))
     p.add_argument("--checkpoint-every", type=int, default=5000)
@@ -77,8 +85,41 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--jobs",
         type=int,
         default=1,
-        help="runs trained at once, one process and thread each (2 on a 2-core machine)",
+        help="local backend: runs trained at once, one process and thread each (2 on a 2-core "
+        "machine)",
     )
+    p.add_argument(
+        "--backend",
+        choices=("local", "ray"),
+        default="local",
+        help="local: this machine (--jobs); ray: one Ray task per run (pip install -e '.[ray]')",
+    )
+    p.add_argument(
+        "--address",
+        default=None,
+        help="ray: the cluster to join (auto, HOST:PORT); default: a Ray instance on this machine",
+    )
+    p.add_argument("--cpus-per-run", type=float, default=1.0, help="ray: CPUs a run reserves")
+    p.add_argument(
+        "--gpus-per-run",
+        type=float,
+        default=0.0,
+        help="ray: GPUs a run reserves (0.5: two runs per GPU); > 0 makes --device default auto",
+    )
+    p.add_argument(
+        "--max-retries",
+        type=int,
+        default=3,
+        help="ray: restarts of a run whose worker or node died (it resumes from its checkpoint)",
+    )
+    p.add_argument(
+        "--status-every",
+        type=float,
+        default=60.0,
+        metavar="S",
+        help="seconds between status lines (running / done / failed, remaining time)",
+    )
+    add_device_option(p, default=None)
     p.add_argument(
         "--estimate-only", action="store_true", help="print the plan and time estimate, stop"
     )
@@ -105,8 +146,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
         "table",
         help="remake Table I (table.md) from a `kvd reproduce` folder, or print a `kvd eval`",
+        description="Remake table.md and results.json of a `kvd reproduce` folder: Table I "
+        "(over seeds, with mean ± std and a 95% interval, when the folder holds several), the "
+        "paper's ordering claims checked per seed and overall, and where each run ran.",
     )
     p.add_argument("run_dir", type=Path)
+    p.add_argument("--seeds", type=int, nargs="+", default=None, help="only these seeds")
     p.set_defaults(func=_table)
 
     p = subparsers.add_parser(
@@ -120,9 +165,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _eval(args: argparse.Namespace) -> int:
-    from kvd.evaluation.reproduce import evaluate_policy
+    from kvd.cli.options import device_or_exit
+    from kvd.evaluation.policy_eval import evaluate_policy
     from kvd.evaluation.tables import metrics_table
 
+    device = device_or_exit(args, "eval")
+    if device is None:
+        return 2
     out = args.out
     if out is None:
         base = args.policy if args.policy.is_dir() else args.policy.parent
@@ -137,6 +186,7 @@ def _eval(args: argparse.Namespace) -> int:
             first_seed=args.first_seed,
             progress=not args.no_progress,
             binned_noise=None if args.binned_noise is None else args.binned_noise == "on",
+            device=device,
         )
     except (FileNotFoundError, ValueError) as exc:
         print(f"kvd eval: {exc}", file=sys.stderr)
@@ -181,7 +231,7 @@ def _select(args: argparse.Namespace) -> int:
 
 
 def _reproduce(args: argparse.Namespace) -> int:
-    from kvd.evaluation.reproduce import ReproduceConfig, reproduce
+    from kvd.evaluation.reproduce import BackendError, ReproduceConfig, reproduce
 
     baseline = {"batch_size": args.baseline_batch_size, "train_freq": args.baseline_train_freq}
     if args.baseline_obs_size is not None:
@@ -193,7 +243,7 @@ def _reproduce(args: argparse.Namespace) -> int:
             steps_scale=args.steps_scale,
             steps=args.steps,
             episodes=args.episodes,
-            seed=args.seed,
+            seeds=tuple(args.seeds) if args.seeds else (args.seed or 0,),
             tip=args.tip,
             train_overrides={
                 "checkpoint_every": args.checkpoint_every,
@@ -203,19 +253,30 @@ def _reproduce(args: argparse.Namespace) -> int:
             probe_steps=args.probe_steps,
             progress=not args.no_progress,
             jobs=args.jobs,
+            poll_s=args.status_every,
+            device=args.device or ("auto" if args.gpus_per_run > 0 else "cpu"),
+            backend=args.backend,
+            ray_address=args.address,
+            cpus_per_run=args.cpus_per_run,
+            gpus_per_run=args.gpus_per_run,
+            max_retries=args.max_retries,
         )
         res = reproduce(cfg, args.out, estimate_only=args.estimate_only)
         if args.estimate_only:
             return 0
-    except (FileNotFoundError, ValueError) as exc:
-        print(f"kvd reproduce: {exc}", file=sys.stderr)
+    except (FileNotFoundError, ValueError, BackendError) as exc:
+        from kvd.device import DeviceError
+
+        msg = f"--{exc}" if isinstance(exc, DeviceError) else str(exc)
+        print(f"kvd reproduce: {msg.removeprefix('ReproduceConfig.')}", file=sys.stderr)
         return 2
+    failed = f", {len(res.failed)} FAILED" if res.failed else ""
     print(
         f"trained {len(res.trained)} runs (skipped {len(res.skipped_training)}), tested "
-        f"{len(res.tested)} (skipped {len(res.skipped_testing)}); wrote "
+        f"{len(res.tested)} (skipped {len(res.skipped_testing)}){failed}; wrote "
         + ", ".join(str(p) for p in res.files)
     )
-    return 0
+    return 1 if res.failed else 0
 
 
 def _table(args: argparse.Namespace) -> int:
@@ -227,7 +288,7 @@ def _table(args: argparse.Namespace) -> int:
         if single.is_file():  # a `kvd eval` folder
             print(metrics_table(json.loads(single.read_text(encoding="utf-8"))))
             return 0
-        remake_table(args.run_dir, quiet=False)
+        remake_table(args.run_dir, quiet=False, seeds=args.seeds)
     except FileNotFoundError as exc:
         print(f"kvd table: {exc}", file=sys.stderr)
         return 2
@@ -235,7 +296,8 @@ def _table(args: argparse.Namespace) -> int:
 
 
 def _plot(args: argparse.Namespace) -> int:
-    from kvd.evaluation.reproduce import load_trajectories, remake_figures
+    from kvd.evaluation.policy_eval import load_trajectories
+    from kvd.evaluation.reproduce import remake_figures
 
     d: Path = args.run_dir
     if (d / "metrics.json").is_file():  # a `kvd eval` folder: one panel

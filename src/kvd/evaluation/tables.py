@@ -150,3 +150,61 @@ def metrics_table(summary: Mapping[str, Any], columns: Sequence[Column] = TABLE_
         lines.append(f"| {c.title} {'↑' if c.higher_is_better else '↓'} | {text} |")
     lines.append(f"| Episodes | {summary.get('n_episodes', '-')} |")
     return "\n".join(lines) + "\n"
+
+
+def format_seed_stat(stat: Any, digits: int = 1) -> str:
+    """``"85.0 ± 10.0 [60.2, 100.0]"`` (mean ± std over seeds [95% interval]); one seed: the
+    value alone; none: ``"-"``."""
+    mean = getattr(stat, "mean", float("nan"))
+    if stat is None or not math.isfinite(mean):
+        return "-"
+    if stat.n < 2:
+        return f"{mean:.{digits}f}"
+    lo, hi = stat.ci95
+    return f"{mean:.{digits}f} ± {stat.std:.{digits}f} [{lo:.{digits}f}, {hi:.{digits}f}]"
+
+
+def seed_table(
+    agg: Mapping[str, Mapping[str, Mapping[str, Any]]],
+    columns: Sequence[Column] = TABLE_COLUMNS,
+) -> str:
+    """Table I over training seeds: per cell the mean over seeds of the test means, their
+    std and the 95% interval (:func:`kvd.evaluation.seeds.aggregate_seeds`); the best mean per
+    target is bold, as in :func:`ablation_table`.
+
+    Args:
+        agg: ``{target: {variant: {"seeds": [...], "metrics": {key: SeedStat}}}}``.
+        columns: Metric columns.
+    """
+    head = ["Task", "Method", "PC", "EO", "PNR"]
+    head += [f"{c.title} {'↑' if c.higher_is_better else '↓'}" for c in columns]
+    lines = ["| " + " | ".join(head) + " |", "|" + "|".join(["---"] * len(head)) + "|"]
+    for target, rows in agg.items():
+        as_means = {
+            v: {"metrics": {k: {"mean": st.mean} for k, st in cell["metrics"].items()}}
+            for v, cell in rows.items()
+        }
+        best = {c.key: _best_rows(as_means, c, max(c.digits, 1)) for c in columns}
+        for variant, cell in rows.items():
+            flags = VARIANT_FLAGS.get(variant, (False, False, False))
+            n = len(cell["seeds"])
+            cells = [target, f"{variant} ({n} seed{'s' * (n != 1)})"]
+            cells += ["✓" if f else "" for f in flags]
+            for c in columns:
+                # SR over seeds is a mean of percentages: one decimal (96.7, not 97).
+                digits = max(c.digits, 1)
+                text = format_seed_stat(cell["metrics"].get(c.key), digits)
+                if variant in best[c.key]:
+                    text = f"**{text}**"
+                if c.key == "episode_reward" and _reward_group(variant) == "euclidean":
+                    text += " †"
+                cells.append(text)
+            lines.append("| " + " | ".join(cells) + " |")
+    lines.append("")
+    lines.append(
+        "Mean ± std [95% interval] over training seeds of each run's test mean (std ddof 1; "
+        "Student-t interval with n - 1 degrees of freedom, SR clipped to 0-100); best mean per "
+        "task in bold. † Euclidean reward, not comparable with the PNR rewards. Boundary "
+        "distances in px are full-resolution (2448 px wide) camera pixels."
+    )
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,144 @@
+"""Testing a trained policy as the paper does: N deterministic episodes, Table I metrics, files."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from kvd.evaluation.metrics import episode_metrics, summarize
+from kvd.evaluation.rollout import PlatformTap, Trajectory, to_jsonable
+from kvd.evaluation.tables import metrics_table
+
+TARGETS = ("LSA", "LCA", "BCA")
+PlatformFactory = Callable[[], Any]
+
+
+#: The shipped tip detector is accurate (~1 px) on full-resolution 2448x2048 frames; on
+#: 1224 px frames it now and then jumps to other wire features, below ~800 px it misses.
+DETECTOR_FRAME_PX = (2448, 2048)
+
+
+def sim_platform(env_cfg: Any, tip: str = "oracle") -> Any:
+    """The sim platform a policy trained on: the env config's phantom, camera and range
+    (rendered at least at the detector's frame size when the detector finds the tip)."""
+    from kvd.phantom import Phantom
+    from kvd.sim import SimPlatform
+
+    w, h = env_cfg.render_width_px, env_cfg.render_height_px
+    if tip == "detector" and w < DETECTOR_FRAME_PX[0]:
+        w, h = DETECTOR_FRAME_PX
+    camera = env_cfg.camera(w, h)
+    return SimPlatform(Phantom.named(env_cfg.phantom), camera=camera, limits=env_cfg.limits)
+
+
+def evaluate_policy(
+    policy_path: str | Path,
+    out_dir: str | Path,
+    *,
+    target: str | None = None,
+    episodes: int = 20,
+    tip: str = "oracle",
+    first_seed: int = 0,
+    platform_factory: PlatformFactory | None = None,
+    progress: bool = True,
+    binned_noise: bool | None = None,
+    device: str = "cpu",
+) -> dict[str, Any]:
+    """Test a trained policy: ``episodes`` deterministic episodes with reset seeds
+    ``first_seed .. first_seed + episodes - 1`` on the platform it trained on.
+
+    Writes under ``out_dir``: ``metrics.json`` (summary, per-episode metrics, meta),
+    ``metrics.md`` (markdown table), ``trajectories/episode_NNN.json`` and ``background.png``
+    (the first camera frame, for the trajectory figure).
+
+    Args:
+        policy_path: ``kvd train`` run folder or model zip.
+        out_dir: Output folder.
+        target: ``LSA``/``LCA``/``BCA``; None: the policy's training target.
+        episodes: Test episodes (paper: 20).
+        tip: ``"oracle"`` (sim ground truth, fast) or ``"detector"`` (YOLOv8 + tracker).
+        first_seed: Reset seed of the first episode.
+        platform_factory: Builds the platform (tests: a fake); None: the sim of the policy's
+            env config (phantom, camera size, movement range).
+        progress: Show a tqdm bar over the episodes.
+        binned_noise: Sim camera noise binned from the full-resolution sensor
+            (``NavEnvConfig.binned_noise``) or not; None: as the policy trained.
+        device: Torch device of the policy, encoder and perception networks (resolved,
+            :func:`kvd.device.resolve_device`).
+
+    Returns:
+        The summary written to ``metrics.json``.
+
+    Raises:
+        ValueError: Bad ``tip``/``episodes``/target, or a policy trained on random targets
+            evaluated without ``target``.
+    """
+    from tqdm import tqdm
+
+    from kvd.evaluation.rollout import load_policy, make_run_env, run_episode
+
+    if tip not in ("oracle", "detector"):
+        raise ValueError(f"evaluate_policy: tip must be 'oracle' or 'detector', got {tip!r}")
+    if not (isinstance(episodes, int) and episodes >= 1):
+        raise ValueError(f"evaluate_policy: episodes must be an int >= 1, got {episodes!r}")
+    policy = load_policy(policy_path, device)
+    tc = policy.config
+    target = target or (tc.target if tc.target != "random" else None)
+    if target not in TARGETS:
+        raise ValueError(f"evaluate_policy: target must be one of {TARGETS}, got {target!r}")
+    env_cfg = tc.env_config()
+    if binned_noise is not None:
+        env_cfg = dataclasses.replace(env_cfg, binned_noise=binned_noise)
+    platform = platform_factory() if platform_factory is not None else sim_platform(env_cfg, tip)
+    tap = PlatformTap(platform)
+    env = make_run_env(policy, tap, device=device, target=target, tip_source=tip)
+    out = Path(out_dir)
+    (out / "trajectories").mkdir(parents=True, exist_ok=True)
+    meta = {
+        "policy": str(policy_path),
+        "model_path": str(policy.model_path),
+        "num_timesteps": int(policy.model.num_timesteps),
+        "variant": tc.variant,
+        "trained_target": tc.target,
+        "target": target,
+        "tip": tip,
+        "binned_noise": env_cfg.binned_noise,
+        "seeds": [first_seed, first_seed + episodes - 1],
+    }
+
+    def save_background(traj: Trajectory, frame: np.ndarray | None) -> None:
+        if frame is not None and not (out / "background.png").exists():
+            import cv2
+
+            cv2.imwrite(str(out / "background.png"), frame)
+
+    trajs: list[Trajectory] = []
+    bar = tqdm(range(episodes), desc=f"test {tc.variant} {target}", disable=not progress)
+    try:
+        for i in bar:
+            seed = first_seed + i
+            traj = run_episode(
+                env, policy, seed=seed, on_reset=save_background, meta={**meta, "seed": seed}
+            )
+            traj.save(out / "trajectories" / f"episode_{i:03d}.json")
+            trajs.append(traj)
+            bar.set_postfix(reached=f"{sum(t.success for t in trajs)}/{len(trajs)}")
+    finally:
+        env.close()
+    summary = summarize([episode_metrics(t) for t in trajs])
+    summary["meta"] = meta
+    (out / "metrics.json").write_text(json.dumps(to_jsonable(summary), indent=1), "utf-8")
+    title = f"# {tc.variant} on {target} ({tip} tip, {episodes} episodes)\n\n"
+    (out / "metrics.md").write_text(title + metrics_table(summary), encoding="utf-8")
+    return summary
+
+
+def load_trajectories(test_dir: str | Path) -> list[Trajectory]:
+    """The episodes an evaluation wrote (``trajectories/episode_*.json``), in order."""
+    files = sorted((Path(test_dir) / "trajectories").glob("episode_*.json"))
+    return [Trajectory.load(f) for f in files]
