@@ -14,7 +14,6 @@ import torch
 
 from kvd.cli.main import main
 from kvd.device import DeviceError, check_device_spec, resolve_device
-from tests.helpers import train_tiny_policy
 
 
 @pytest.fixture
@@ -74,7 +73,7 @@ def test_reproduce_ray_gpus_with_device_cpu_is_refused(tmp_path, capsys):
     argv = ["reproduce", "--backend", "ray", "--gpus-per-run", "1", "--device", "cpu"]
     assert main([*argv, "--out", str(tmp_path / "r"), "--estimate-only"]) == 2
     err = capsys.readouterr().err.strip()
-    assert "gpus_per_run > 0 with device 'cpu'" in err and "\n" not in err
+    assert "--gpus-per-run > 0 with --device 'cpu'" in err and "\n" not in err
 
 
 def test_the_commands_hand_device_cpu_to_the_library(tmp_path, monkeypatch):
@@ -118,16 +117,16 @@ def _saved_as_cuda(monkeypatch):
         yield
 
 
-def test_policies_saved_on_a_gpu_load_on_the_cpu(tmp_path, monkeypatch, no_gpu):
+def test_policies_saved_on_a_gpu_load_on_the_cpu(two_seed_local, tmp_path, monkeypatch, no_gpu):
     from kvd.agents.export import export_policy
     from kvd.evaluation.rollout import load_policy
 
-    run = train_tiny_policy(tmp_path / "run", variant="kvd+state")
+    run = two_seed_local[0] / "LSA" / "kvd" / "seed_0"  # a tiny trained kvd run
     loaded = load_policy(run, device="cpu")
     assert {p.device.type for p in loaded.model.policy.parameters()} == {"cpu"}
     (tmp_path / "gpu").mkdir()
     with _saved_as_cuda(monkeypatch):
-        pt = export_policy(loaded.model, loaded.config.to_json(), tmp_path / "nav.pt")
+        pt = export_policy(loaded.model, loaded.config.to_json(), tmp_path / "nav.pt", half=False)
         loaded.model.save(tmp_path / "gpu" / "model.zip")
     with pytest.raises(RuntimeError, match="CUDA"):  # what a plain torch.load does here
         torch.load(pt, weights_only=True)
@@ -138,7 +137,7 @@ def test_policies_saved_on_a_gpu_load_on_the_cpu(tmp_path, monkeypatch, no_gpu):
         again = load_policy(path, device="cpu")
         assert {p.device.type for p in again.model.policy.parameters()} == {"cpu"}
         got = again.predict(obs.astype(np.float32))[0]
-        np.testing.assert_allclose(got, want, atol=2e-3)
+        np.testing.assert_allclose(got, want, atol=1e-6)
 
 
 def test_encoder_and_segmenter_training_on_the_cpu_device(tmp_path):

@@ -182,3 +182,16 @@ def test_out_that_cannot_be_written_is_one_line(tmp_path, capsys):
     code = main(["reproduce", "--out", str(blocker / "out"), "--steps", "10", "--estimate-only"])
     err = capsys.readouterr().err.strip()
     assert code == 2 and err.startswith("kvd reproduce: cannot write to --out") and "\n" not in err
+
+
+def test_config_errors_name_the_command_line_options(tmp_path, capsys):
+    for argv, want in (
+        (["--backend", "ray", "--jobs", "2"], "--jobs is for --backend 'local'"),
+        (["--address", "auto"], "--address needs --backend 'ray'"),
+        (["--seeds", "1", "1"], "--seeds must be distinct ints >= 0"),
+        (["--status-every", "0"], "--status-every must be > 0"),
+    ):
+        assert main(["reproduce", *argv, "--out", str(tmp_path / "o"), "--estimate-only"]) == 2
+        err = capsys.readouterr().err.strip()
+        assert err.startswith(f"kvd reproduce: {want}") and "\n" not in err, err
+    assert not (tmp_path / "o").exists()

@@ -15,14 +15,14 @@ import pytest
 
 from kvd.cli.main import main
 from kvd.envs.testing import FakePlatform
-from tests.evaluation.conftest import two_seed_config
+from tests.conftest import two_seed_config
 
 
 @pytest.fixture(scope="module")
 def ray_local():
     """One local Ray instance (2 CPUs) for the module."""
     ray = pytest.importorskip("ray")
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False)
     yield ray
     ray.shutdown()
 

@@ -18,7 +18,7 @@ from pathlib import Path
 import pytest
 
 from kvd.envs.testing import FakePlatform
-from tests.evaluation.conftest import two_seed_config
+from tests.conftest import two_seed_config
 
 pytestmark = pytest.mark.slow
 

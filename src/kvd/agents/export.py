@@ -75,9 +75,10 @@ def export_policy(
         )
     actor = model.policy.actor.state_dict()
     # Weights in float16; normalization statistics and the fitted input projection stay
-    # float32 (variances can be < 1e-5; the projection subtracts a mean of norm ~46).
+    # float32 (variances can be < 1e-5; the projection subtracts a mean of norm ~46). On the
+    # CPU, so the file is the same whichever device trained the policy.
     weights = {
-        k: (v.half() if half and v.is_floating_point() and not _keep_float32(k) else v)
+        k: (v.half() if half and v.is_floating_point() and not _keep_float32(k) else v).cpu()
         for k, v in actor.items()
     }
     obs_space, act_space = model.observation_space, model.action_space

@@ -97,7 +97,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--address",
         default=None,
-        help="ray: the cluster to join (auto, HOST:PORT); default: a Ray instance on this machine",
+        help="ray: the cluster to join (auto: the one `ray start` began here, or HOST:PORT); "
+        "default: $RAY_ADDRESS, else a new Ray instance on this machine",
     )
     p.add_argument("--cpus-per-run", type=float, default=1.0, help="ray: CPUs a run reserves")
     p.add_argument(
@@ -267,8 +268,8 @@ def _reproduce(args: argparse.Namespace) -> int:
     except (FileNotFoundError, ValueError, BackendError) as exc:
         from kvd.device import DeviceError
 
-        msg = f"--{exc}" if isinstance(exc, DeviceError) else str(exc)
-        print(f"kvd reproduce: {msg.removeprefix('ReproduceConfig.')}", file=sys.stderr)
+        msg = f"--{exc}" if isinstance(exc, DeviceError) else _as_options(str(exc))
+        print(f"kvd reproduce: {msg}", file=sys.stderr)
         return 2
     failed = f", {len(res.failed)} FAILED" if res.failed else ""
     print(
@@ -277,6 +278,30 @@ def _reproduce(args: argparse.Namespace) -> int:
         + ", ".join(str(p) for p in res.files)
     )
     return 1 if res.failed else 0
+
+
+# ReproduceConfig fields -> the `kvd reproduce` options that set them (for its error lines).
+_OPTIONS = {
+    "steps_scale": "--steps-scale",
+    "probe_steps": "--probe-steps",
+    "poll_s": "--status-every",
+    "ray_address": "--address",
+    "cpus_per_run": "--cpus-per-run",
+    "gpus_per_run": "--gpus-per-run",
+    "max_retries": "--max-retries",
+    **{f: f"--{f}" for f in ("steps", "episodes", "seeds", "jobs", "device", "backend")},
+}
+
+
+def _as_options(msg: str) -> str:
+    """A ``ReproduceConfig`` error in the words of the command line (``--jobs``, not ``jobs``)."""
+    import re
+
+    if not msg.startswith("ReproduceConfig"):
+        return msg
+    msg = msg.removeprefix("ReproduceConfig.").removeprefix("ReproduceConfig: ")
+    pattern = r"(?<![-\w])(" + "|".join(_OPTIONS) + r")\b"
+    return re.sub(pattern, lambda m: _OPTIONS[m.group(1)], msg)
 
 
 def _table(args: argparse.Namespace) -> int:

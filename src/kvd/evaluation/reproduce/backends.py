@@ -12,6 +12,7 @@ from __future__ import annotations
 import concurrent.futures as cf
 import contextlib
 import math
+import os
 import secrets
 import shutil
 from abc import ABC, abstractmethod
@@ -151,9 +152,9 @@ class RayBackend(Backend):
     ``max_retries`` times when its worker or node dies (not when the run raises).
 
     Args:
-        address: Cluster to join (``"auto"``, ``"HOST:PORT"``); None: Ray's default (the
-            cluster ``RAY_ADDRESS`` names or one ``ray start`` began on this machine, else a
-            new instance here).
+        address: Cluster to join (``"auto"``: the one ``ray start`` began on this machine,
+            ``"HOST:PORT"``); None: the cluster ``RAY_ADDRESS`` names, else a new Ray instance
+            on this machine (never a cluster found by chance).
         cpus_per_run: CPUs a run reserves.
         gpus_per_run: GPUs a run reserves.
         max_retries: Restarts of a run whose worker died.
@@ -178,10 +179,11 @@ class RayBackend(Backend):
     def start(self, out: Path) -> None:
         ray = self.ray
         if not ray.is_initialized():
+            address = self.address or os.environ.get("RAY_ADDRESS") or "local"
             try:
-                ray.init(address=self.address, log_to_driver=False, include_dashboard=False)
+                ray.init(address=address, log_to_driver=False, include_dashboard=False)
             except (ConnectionError, RuntimeError, ValueError) as exc:
-                where = self.address or "a new local instance"
+                where = "a new local instance" if address == "local" else address
                 raise BackendError(f"cannot start Ray ({where}): {one_line(exc)}") from exc
             self._started = True
         nodes = self.usable_nodes()

@@ -123,10 +123,11 @@ class _Monitor:
         self.done += 1
         res.outcomes[key] = o
         parts = []
+        tested = o.test_s if o.summary is not None else None
+        self.est.finished(spec, o.done_before, o.train_s if o.trained else 0.0, tested)
         if o.trained:
             res.trained.append(key)
             res.steps_per_s[key] = o.rate
-            self.est.finished(spec, o.done_before, o.train_s)
             start = f" from step {o.resumed_from}" if o.resumed_from else ""
             parts.append(f"trained{start} in {fmt_s(o.train_s)} ({o.rate:.1f} steps/s)")
         else:

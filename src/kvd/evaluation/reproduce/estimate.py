@@ -99,17 +99,24 @@ class Estimator:
         episodes: Test episodes per run (tests are bounded by full-length episodes).
         measured: Seconds per learning step measured by runs of each variant (finished and
             in progress; their median is used).
+        tests: Seconds the finished runs' tests took, per variant.
     """
 
     probes: dict[str, SpeedProbe]
     slots: int
     episodes: int
     measured: dict[str, list[float]] = field(default_factory=dict)
+    tests: dict[str, list[float]] = field(default_factory=dict)
 
     def test_s(self, spec: RunSpec) -> float:
-        """An upper bound of the test's seconds (every episode to the step limit)."""
+        """The test's seconds: what the variant's tests took so far, else an upper bound
+        (every episode to the step limit at the probe's speed)."""
+        if spec.tested:
+            return 0.0
+        if self.tests.get(spec.variant):
+            return statistics.median(self.tests[spec.variant])
         p = self.probes.get(spec.variant)
-        if spec.tested or p is None:
+        if p is None:
             return 0.0
         return self.episodes * spec.config.env_config().max_episode_steps * p.env_step_s
 
@@ -120,8 +127,13 @@ class Estimator:
         p = self.probes.get(variant)
         return p.train_step_s if p is not None and math.isfinite(p.train_step_s) else None
 
-    def finished(self, spec: RunSpec, done_before: int, train_s: float) -> None:
-        """A run trained from step ``done_before`` to the end in ``train_s`` seconds."""
+    def finished(
+        self, spec: RunSpec, done_before: int, train_s: float, test_s: float | None = None
+    ) -> None:
+        """A run trained from step ``done_before`` to the end in ``train_s`` seconds (0: it
+        was trained before) and was tested in ``test_s`` (None: not tested here)."""
+        if test_s is not None:
+            self.tests.setdefault(spec.variant, []).append(test_s)
         cfg = spec.config
         prior = self.probes.get(spec.variant)
         steps = cfg.total_steps - done_before

@@ -51,9 +51,9 @@ class ReproduceConfig:
             executes (a Ray worker's GPU, not the driver's).
         backend: ``"local"`` (this machine: in-process, or ``jobs`` processes) or ``"ray"``
             (one Ray task per run, on the cluster at ``ray_address``).
-        ray_address: Ray cluster to join (``"auto"``, ``"HOST:PORT"``); None: the one
-            ``RAY_ADDRESS`` names or ``ray start`` began on this machine, else a new Ray
-            instance here.
+        ray_address: Ray cluster to join (``"auto"``: the one ``ray start`` began on this
+            machine; ``"HOST:PORT"``); None: the one ``RAY_ADDRESS`` names, else a new Ray
+            instance on this machine.
         cpus_per_run: Ray: CPUs a run reserves (a run itself uses one torch thread).
         gpus_per_run: Ray: GPUs a run reserves (fractions share a GPU between runs).
         max_retries: Ray: times a run whose worker or node died is started again (it
@@ -130,8 +130,8 @@ class ReproduceConfig:
             )
         if self.backend == "ray" and self.jobs != 1:
             raise ValueError(
-                "ReproduceConfig.jobs is for the local backend; with the ray backend the "
-                "cluster's resources and cpus_per_run / gpus_per_run set how many run at once"
+                "ReproduceConfig.jobs is for backend 'local'; with backend 'ray', the cluster's "
+                "resources and cpus_per_run / gpus_per_run set how many run at once"
             )
         if self.backend != "ray" and self.ray_address is not None:
             raise ValueError("ReproduceConfig.ray_address needs backend 'ray'")

@@ -1,4 +1,4 @@
-"""Shared reproduce fixtures: a tiny two-seed ablation cell run once on the local backend."""
+"""Shared fixtures: a tiny two-seed reproduce cell (LSA kvd) run once per session, locally."""
 
 from __future__ import annotations
 
