@@ -14,7 +14,7 @@ def two_seed_config(**kw: Any) -> Any:
     """LSA kvd with seeds 0 and 1, 240 tiny steps each, a checkpoint every 80."""
     from kvd.evaluation.reproduce import ReproduceConfig
 
-    return ReproduceConfig(
+    fields: dict[str, Any] = dict(
         targets=("LSA",),
         variants=("kvd",),
         seeds=(0, 1),
@@ -24,8 +24,8 @@ def two_seed_config(**kw: Any) -> Any:
         probe_steps=0,
         progress=False,
         poll_s=0.5,
-        **kw,
     )
+    return ReproduceConfig(**{**fields, **kw})
 
 
 @pytest.fixture(scope="session")

@@ -67,7 +67,9 @@ def test_ray_backend_matches_local_and_resumes_a_killed_run(ray_local, two_seed_
     killer.start()
     from kvd.evaluation.reproduce import reproduce
 
-    cfg = two_seed_config(backend="ray", cpus_per_run=1.0, max_retries=2)
+    # Progress written every 0.1 s: the killer sees the run between its checkpoint and its end
+    # even on a fast machine.
+    cfg = two_seed_config(backend="ray", cpus_per_run=1.0, max_retries=2, poll_s=0.2)
     res = reproduce(cfg, out, platform_factory=FakePlatform)
     killer.join(timeout=1)
     assert seen.get("pid"), "the run finished before it could be killed"
