@@ -74,9 +74,10 @@ def export_policy(
         )
     actor = model.policy.actor.state_dict()
     # Weights in float16; normalization statistics and the fitted input projection stay
-    # float32 (variances can be < 1e-5; the projection subtracts a mean of norm ~46).
+    # float32 (variances can be < 1e-5; the projection subtracts a mean of norm ~46). On the
+    # CPU, so the file is the same whichever device trained the policy.
     weights = {
-        k: (v.half() if half and v.is_floating_point() and not _keep_float32(k) else v)
+        k: (v.half() if half and v.is_floating_point() and not _keep_float32(k) else v).cpu()
         for k, v in actor.items()
     }
     obs_space, act_space = model.observation_space, model.action_space
@@ -105,8 +106,9 @@ def is_exported_policy(path: str | Path) -> bool:
     return Path(path).suffix == ".pt"
 
 
-def load_exported(path: str | Path) -> tuple[ExportedPolicy, str]:
-    """``(policy, config JSON)`` of an exported policy file.
+def load_exported(path: str | Path, device: str = "cpu") -> tuple[ExportedPolicy, str]:
+    """``(policy, config JSON)`` of an exported policy file, the actor on ``device``
+    (the file loads on any device, whichever it was exported from).
 
     Raises:
         FileNotFoundError: No such file.
@@ -146,6 +148,7 @@ def load_exported(path: str | Path) -> tuple[ExportedPolicy, str]:
             k: v.float() if v.is_floating_point() else v for k, v in payload["actor"].items()
         }
         policy.actor.load_state_dict(weights)
+        policy.to(device)
         config_json = json.dumps(payload["config"])
         exported = ExportedPolicy(
             policy,
