@@ -351,6 +351,7 @@ def make_env(
     platform_factory: PlatformFactory | None = None,
     monitor_file: str | Path | None = None,
     append_monitor: bool = False,
+    nav_wrapper: Callable[[gym.Env], gym.Env] | None = None,
 ) -> gym.Env:
     """The training env of a run: nav env, optional frozen encoder, SB3 Monitor (CSV).
 
@@ -359,6 +360,8 @@ def make_env(
         platform_factory: Builds the platform (tests: a fake); None: the sim from config.
         monitor_file: Monitor CSV path (``.monitor.csv`` appended by SB3); None: no file.
         append_monitor: Continue an existing CSV (resume).
+        nav_wrapper: Wraps the nav env itself, below the encoder (e.g. to record its own
+            observations, as the operator console does for demonstrations).
     """
     import torch
     from stable_baselines3.common.monitor import Monitor
@@ -366,6 +369,8 @@ def make_env(
     torch.set_num_threads(1)  # one thread per process: two OpenMP threads thrash here
     platform = None if platform_factory is None else platform_factory()
     env: gym.Env = GuidewireNavEnv(config.env_config(), platform=platform)
+    if nav_wrapper is not None:
+        env = nav_wrapper(env)
     variant = VARIANTS[config.variant]
     if not variant.image:
         env = StateOnlyWrapper(env)

@@ -104,9 +104,19 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
     p = subparsers.add_parser(
         "table",
-        help="remake Table I (table.md) from a `kvd reproduce` folder, or print a `kvd eval`",
+        help="remake Table I (table.md) from a `kvd reproduce` folder, or print a `kvd eval`; "
+        "--trials: the MSC-vs-KVD efficiency table and figure of `kvd console` trials",
     )
-    p.add_argument("run_dir", type=Path)
+    p.add_argument("run_dir", type=Path, nargs="?")
+    p.add_argument(
+        "--trials",
+        type=Path,
+        nargs="+",
+        default=None,
+        metavar="DIR",
+        help="`kvd console` session folders (or folders of them): write efficiency.md/.png",
+    )
+    p.add_argument("--out", type=Path, default=None, help="--trials: output folder")
     p.set_defaults(func=_table)
 
     p = subparsers.add_parser(
@@ -222,6 +232,20 @@ def _table(args: argparse.Namespace) -> int:
     from kvd.evaluation.reproduce import remake_table
     from kvd.evaluation.tables import metrics_table
 
+    if args.trials is not None:
+        from kvd.console.trials import write_comparison
+
+        try:
+            files = write_comparison(args.trials, args.out)
+        except (FileNotFoundError, ValueError) as exc:
+            print(f"kvd table: {exc}", file=sys.stderr)
+            return 2
+        print(files[0].read_text(encoding="utf-8"), end="")
+        print("wrote " + ", ".join(str(f) for f in files))
+        return 0
+    if args.run_dir is None:
+        print("kvd table: give a run folder, or --trials DIR", file=sys.stderr)
+        return 2
     single = args.run_dir / "metrics.json"
     try:
         if single.is_file():  # a `kvd eval` folder

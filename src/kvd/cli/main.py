@@ -25,6 +25,7 @@ _COMMAND_MODULES: list[tuple[str, str | None, str]] = [
     ("kvd.cli.run", None, ""),
     ("kvd.cli.evaluate", None, ""),
     ("kvd.cli.demo", None, ""),
+    ("kvd.cli.console", None, ""),
 ]
 
 

@@ -215,8 +215,15 @@ def _bench_platform(
 ) -> tuple[Any, Any]:
     """The connected bench (emulators started first with --emulate) and its config; adds the
     bench's target pixel and movement range to the env ``overrides``."""
+    config, frame_source = load_bench(args, stack, out)
+    bench_env_overrides(config, env_cfg, target, overrides)
+    return connect_bench(config, frame_source, stack, out), config
+
+
+def load_bench(args: argparse.Namespace, stack: contextlib.ExitStack, out: Path) -> tuple[Any, Any]:
+    """The bench config of ``--config`` (with ``--emulate``: the emulators started, the config
+    pointing at them) and the emulated camera (None for a real bench)."""
     from kvd.hardware.config import load_bench_config
-    from kvd.hardware.platform import BenchPlatform
 
     if args.config is None and not args.emulate:
         raise _SetupError("--platform bench needs --config bench.yaml (or --emulate)")
@@ -228,6 +235,12 @@ def _bench_platform(
     if args.emulate:
         config, frame_source = _start_emulators(args, config, stack, out)
     assert config is not None
+    return config, frame_source
+
+
+def bench_env_overrides(config: Any, env_cfg: Any, target: str, overrides: dict[str, Any]) -> None:
+    """Check a policy's action scale against the bench's per-step limits and add the bench's
+    target pixel and movement range to the env ``overrides``."""
     lim = config.limits
     if (
         lim.max_translation_mm < env_cfg.max_translation_mm
@@ -245,12 +258,19 @@ def _bench_platform(
     # Algorithm 1's movement range [-d_b, d_f] is the bench's own safety range.
     overrides["forward_range_mm"] = lim.forward_range_mm
     overrides["backward_range_mm"] = lim.backward_range_mm
+
+
+def connect_bench(config: Any, frame_source: Any, stack: contextlib.ExitStack, out: Path) -> Any:
+    """Open and connect the :class:`BenchPlatform` (command log under ``out``); the ``stack``
+    closes it (stopping the motors), also on errors and Ctrl-C."""
+    from kvd.hardware.platform import BenchPlatform
+
     config = dataclasses.replace(config, log_path=str(out / "bench_log.jsonl"))
     bench = BenchPlatform(config, frame_source=frame_source)
     stack.callback(bench.close)  # stops the motors, also on errors and Ctrl-C
     print(f"bench: {config.driver}; command log {config.log_path}")
     bench.connect()
-    return bench, config
+    return bench
 
 
 # ----------------------------------------------------------------------------- the command
@@ -278,6 +298,25 @@ def _progress_line(event: Any, max_steps: int) -> str:
         f"{r['distance_to_target_px']:.0f} px to target, reward {event.reward:+.3f}"
         + (f" [{', '.join(flags)}]" if flags else "")
     )
+
+
+def check_start_tip(reset_info: dict[str, Any], bench_config: Any) -> None:
+    """Pre-flight check of the bench: the tip detected at reset must lie within the
+    configured tolerance of ``start_tip_px`` (when the config sets one).
+
+    Raises:
+        RuntimeError: The tip is elsewhere (nothing has moved yet).
+    """
+    if bench_config.start_tip_px is None:
+        return
+    d = float(np.hypot(*(np.asarray(reset_info["tip_px"]) - bench_config.start_tip_px)))
+    if d > bench_config.start_tip_tolerance_px:
+        raise RuntimeError(
+            f"tip detected at {_fmt_px(reset_info['tip_px'])} px, {d:.0f} px from the "
+            f"configured start tip {_fmt_px(bench_config.start_tip_px)} (tolerance "
+            f"{bench_config.start_tip_tolerance_px:g} px): not moving; check the "
+            "camera, the calibration and start_tip_px"
+        )
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -386,15 +425,8 @@ def _run_checked(args: argparse.Namespace) -> int:
             rec.add(frame, info, path.resampled_px, f"{target}: start")
             if bench_config is not None:  # the device's own odometry at the start of the range
                 state["odometry0_mm"] = platform.odometry_mm()
-            if bench_config is not None and bench_config.start_tip_px is not None:
-                d = float(np.hypot(*(np.asarray(info["tip_px"]) - bench_config.start_tip_px)))
-                if d > bench_config.start_tip_tolerance_px:
-                    raise RuntimeError(
-                        f"tip detected at {_fmt_px(info['tip_px'])} px, {d:.0f} px from the "
-                        f"configured start tip {_fmt_px(bench_config.start_tip_px)} (tolerance "
-                        f"{bench_config.start_tip_tolerance_px:g} px): not moving; check the "
-                        "camera, the calibration and start_tip_px"
-                    )
+            if bench_config is not None:
+                check_start_tip(info, bench_config)
 
         def on_step(event: Any) -> None:
             print(_progress_line(event, max_steps), flush=True)

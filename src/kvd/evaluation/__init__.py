@@ -26,9 +26,11 @@ from kvd.evaluation.rollout import (
     load_policy,
     make_run_env,
     policy_action,
+    record_step,
     resolve_policy_files,
     retract,
     run_episode,
+    start_episode,
     to_jsonable,
 )
 from kvd.evaluation.tables import (
@@ -70,8 +72,10 @@ __all__ = [
     "load_policy",
     "make_run_env",
     "policy_action",
+    "record_step",
     "resolve_policy_files",
     "retract",
     "run_episode",
+    "start_episode",
     "to_jsonable",
 ]

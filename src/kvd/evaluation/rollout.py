@@ -248,6 +248,76 @@ def policy_action(policy: Policy, obs: Any, deterministic: bool = True) -> np.nd
     return np.asarray(action, dtype=np.float32).reshape(-1)
 
 
+def start_episode(
+    env: Any, *, seed: int | None = None, meta: dict[str, Any] | None = None
+) -> tuple[Any, Trajectory]:
+    """Reset ``env`` and start the recorded trajectory of the episode (what
+    :func:`run_episode` does before the first action; for loops that pick actions
+    themselves, such as the operator console).
+
+    Returns:
+        ``(observation, trajectory)``: the trajectory holds the reset info with ``reset_ms``
+        and, with a :class:`PlatformTap`, ``platform_ms`` and ``compute_ms``.
+    """
+    tap = find_tap(env)
+    if tap is not None:
+        tap.pop_elapsed_ms()
+    t0 = time.perf_counter()
+    obs, info = env.reset(seed=seed)
+    reset_ms = 1000.0 * (time.perf_counter() - t0)
+    reset_info = to_jsonable(info)
+    reset_info["reset_ms"] = reset_ms
+    if tap is not None:
+        platform_ms = tap.pop_elapsed_ms()
+        reset_info.update(platform_ms=platform_ms, compute_ms=max(reset_ms - platform_ms, 0.0))
+    return obs, Trajectory(reset_info=reset_info, meta=dict(meta or {}))
+
+
+def record_step(
+    traj: Trajectory,
+    env: Any,
+    action: np.ndarray,
+    reward: float,
+    terminated: bool,
+    truncated: bool,
+    info: dict[str, Any],
+    policy_ms: float,
+    step_s: float,
+) -> dict[str, Any]:
+    """Append one step's record (the step info plus action, reward and timings) to ``traj``.
+
+    Args:
+        traj: The episode's trajectory (from :func:`start_episode`).
+        env: The env stepped (its :class:`PlatformTap`, if any, splits platform from compute).
+        action: The action taken (env action space).
+        reward: Step reward.
+        terminated: Step result.
+        truncated: Step result.
+        info: The env's step info.
+        policy_ms: Time the policy took to choose the action (0 for an operator).
+        step_s: Wall time of ``env.step``, s.
+
+    Returns:
+        The JSON-ready record appended.
+    """
+    record = to_jsonable(info)
+    record.update(
+        step=traj.n_steps + 1,
+        action=to_jsonable(np.asarray(action, dtype=np.float32).reshape(-1)),
+        reward=float(reward),
+        terminated=bool(terminated),
+        truncated=bool(truncated),
+        policy_ms=float(policy_ms),
+        step_ms=1000.0 * step_s,
+    )
+    tap = find_tap(env)
+    if tap is not None:
+        platform_ms = tap.pop_elapsed_ms()
+        record.update(platform_ms=platform_ms, compute_ms=max(record["step_ms"] - platform_ms, 0.0))
+    traj.steps.append(record)
+    return record
+
+
 def run_episode(
     env: Any,
     policy: Policy,
@@ -277,18 +347,8 @@ def run_episode(
         The trajectory; if ``on_step`` or the env raises, the exception propagates (callers
         that must clean up, e.g. retract the wire, do so in ``finally``).
     """
+    obs, traj = start_episode(env, seed=seed, meta=meta)
     tap = find_tap(env)
-    if tap is not None:
-        tap.pop_elapsed_ms()
-    t0 = time.perf_counter()
-    obs, info = env.reset(seed=seed)
-    reset_ms = 1000.0 * (time.perf_counter() - t0)
-    reset_info = to_jsonable(info)
-    reset_info["reset_ms"] = reset_ms
-    if tap is not None:
-        platform_ms = tap.pop_elapsed_ms()
-        reset_info.update(platform_ms=platform_ms, compute_ms=max(reset_ms - platform_ms, 0.0))
-    traj = Trajectory(reset_info=reset_info, meta=dict(meta or {}))
     if on_reset is not None:
         on_reset(traj, None if tap is None else tap.last_frame)
     step = 0
@@ -299,22 +359,9 @@ def run_episode(
         obs, reward, terminated, truncated, info = env.step(action)
         t2 = time.perf_counter()
         step += 1
-        record = to_jsonable(info)
-        record.update(
-            step=step,
-            action=to_jsonable(action),
-            reward=float(reward),
-            terminated=bool(terminated),
-            truncated=bool(truncated),
-            policy_ms=1000.0 * (t1 - t0),
-            step_ms=1000.0 * (t2 - t1),
+        record = record_step(
+            traj, env, action, reward, terminated, truncated, info, 1000.0 * (t1 - t0), t2 - t1
         )
-        if tap is not None:
-            platform_ms = tap.pop_elapsed_ms()
-            record.update(
-                platform_ms=platform_ms, compute_ms=max(record["step_ms"] - platform_ms, 0.0)
-            )
-        traj.steps.append(record)
         if on_step is not None:
             frame = None if tap is None else tap.last_frame
             event = StepEvent(
@@ -478,13 +525,20 @@ def load_policy(path: str | Path) -> LoadedPolicy:
     return LoadedPolicy(model=model, config=config, model_path=model_path, run_dir=cfg_path.parent)
 
 
-def make_run_env(policy: LoadedPolicy, platform: Platform, **env_overrides: Any) -> Any:
+def make_run_env(
+    policy: LoadedPolicy,
+    platform: Platform,
+    *,
+    nav_wrapper: Callable[[Any], Any] | None = None,
+    **env_overrides: Any,
+) -> Any:
     """The env a trained policy runs in: the training pipeline (nav env, the variant's
     observation model, the same frozen encoder) over ``platform``, with test-time overrides.
 
     Args:
         policy: The loaded policy (its config decides observation and encoder).
         platform: Sim or bench platform (wrap it in a :class:`PlatformTap` to record frames).
+        nav_wrapper: Wraps the nav env below the encoder (``kvd.agents.sac.make_env``).
         **env_overrides: ``NavEnvConfig`` fields for the run (tip source, segmenter weights,
             target pixel, episode length, movement range ...); ``phantom_seeds`` is cleared.
 
@@ -497,7 +551,7 @@ def make_run_env(policy: LoadedPolicy, platform: Platform, **env_overrides: Any)
     env_fields = {**cfg.env, "phantom_seeds": None, **env_overrides}
     target = env_fields.pop("target", cfg.target)
     run_cfg = dataclasses.replace(cfg, target=target, env=env_fields)
-    env = make_env(run_cfg, platform_factory=lambda: platform)
+    env = make_env(run_cfg, platform_factory=lambda: platform, nav_wrapper=nav_wrapper)
     want, got = policy.model.observation_space, env.observation_space
     # SB3 stores image spaces channels-first (VecTransposeImage) and transposes in predict.
     got_shape, want_shape = tuple(got.shape or ()), tuple(want.shape or ())

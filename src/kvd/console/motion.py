@@ -1,0 +1,194 @@
+"""The console's platform wrapper: moves cut into short chunks so STOP acts at once, paced on the sim.
+
+Every move of the console (operator increments, policy steps, retraction) goes through
+:class:`StoppablePlatform`, wrapped around the session's platform. It does not replace the
+platform's safety guard: each chunk is a plain ``Platform.move`` of the wrapped platform,
+checked by its per-step limits and movement range, and a move that would leave the range is
+handed over whole, so the guard refuses it whole (as Algorithm 1 expects) instead of
+executing the part that still fits.
+
+Why chunks: a serial robot's move blocks until the motor is done (about 1.2 s for the
+paper's S = 20 mm with the default motor), and its driver is not made to be interrupted from
+another thread. Cut into chunks of ``chunk_mm`` / ``chunk_deg`` (rotation first, then
+translation, as ``Platform.move`` does it), a STOP waits at most one chunk's motor time.
+On the sim, ``time_scale`` sleeps each chunk's motor time, so the simulated bench takes the
+robot's time and the console's wall times mean what they mean on the bench.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from kvd.platform import Calibration, MotionReport, Platform
+from kvd.robot import ActionLimits
+
+
+@dataclass(frozen=True)
+class ChunkConfig:
+    """How the console cuts and paces moves.
+
+    Attributes:
+        chunk_mm: Largest translation of one chunk; 0 sends translations whole.
+        chunk_deg: Largest rotation of one chunk; 0 sends rotations whole.
+        time_scale: Sleep ``time_scale`` x the motor time after each chunk (the sim: 1 takes
+            the robot's time, 0 runs as fast as the physics); a real bench takes its own time
+            and uses 0.
+    """
+
+    chunk_mm: float = 2.0
+    chunk_deg: float = 10.0
+    time_scale: float = 0.0
+
+    def __post_init__(self) -> None:
+        for name in ("chunk_mm", "chunk_deg"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and 0 <= v <= 100):
+                raise ValueError(f"ChunkConfig.{name} must be in [0, 100] (0: whole), got {v!r}")
+        if not (math.isfinite(self.time_scale) and 0 <= self.time_scale <= 100):
+            raise ValueError(f"ChunkConfig.time_scale must be in [0, 100], got {self.time_scale!r}")
+
+
+def _pieces(total: float, chunk: float) -> list[float]:
+    """``total`` cut into equal pieces of at most ``chunk`` (``[total]`` for chunk 0)."""
+    if total == 0.0:
+        return []
+    if chunk <= 0 or abs(total) <= chunk:
+        return [total]
+    n = math.ceil(abs(total) / chunk - 1e-9)
+    return [total / n] * n
+
+
+def combine_reports(
+    translation_mm: float, rotation_deg: float, parts: list[MotionReport], note: str = ""
+) -> MotionReport:
+    """One :class:`MotionReport` of a move executed as ``parts`` (executed amounts, motor times
+    and tip advance summed; stalled if any part stalled; refused only if nothing ran)."""
+    if not parts:
+        return MotionReport(translation_mm, rotation_deg, 0.0, 0.0, 0.0, 0.0, message=note)
+    refused = all(p.refused for p in parts)
+    messages = [m for m in dict.fromkeys(p.message for p in parts) if m]
+    if note:
+        messages.append(note)
+    advances = [p.tip_advance_mm for p in parts]
+    extra: dict[str, float] = {}
+    for p in parts:
+        for k, v in p.extra.items():
+            extra[k] = max(extra.get(k, -math.inf), float(v))
+    extra["chunks"] = float(len(parts))
+    return MotionReport(
+        commanded_translation_mm=translation_mm,
+        commanded_rotation_deg=rotation_deg,
+        translation_mm=float(sum(p.translation_mm for p in parts)),
+        rotation_deg=float(sum(p.rotation_deg for p in parts)),
+        push_time_ms=float(sum(p.push_time_ms for p in parts)),
+        rotate_time_ms=float(sum(p.rotate_time_ms for p in parts)),
+        stalled=any(p.stalled for p in parts),
+        tip_advance_mm=None if any(a is None for a in advances) else float(sum(advances)),  # type: ignore[arg-type]
+        refused=refused,
+        message="; ".join(messages),
+        extra=extra,
+    )
+
+
+class StoppablePlatform(Platform):
+    """A :class:`Platform` whose moves stop at the next chunk once ``interrupt`` is set.
+
+    Args:
+        inner: The session's platform (sim or bench).
+        limits: The movement range the console works in (the env's, which is the platform's).
+        config: Chunk sizes and pacing.
+        interrupt: Set by STOP (or a take-over) from another thread; the move in progress
+            ends after its current chunk, and its report says how much was done.
+        on_chunk: Called after every chunk but the last (the live view takes a frame).
+    """
+
+    def __init__(
+        self,
+        inner: Platform,
+        limits: ActionLimits,
+        config: ChunkConfig | None = None,
+        *,
+        interrupt: threading.Event | None = None,
+        on_chunk: Callable[[], None] | None = None,
+    ) -> None:
+        self.inner = inner
+        self.limits = limits
+        self.config = config or ChunkConfig()
+        self.interrupt = interrupt or threading.Event()
+        self.on_chunk = on_chunk
+        self.rotation_deg = 0.0  # executed rotation since the last reset (readout)
+
+    def __getattr__(self, name: str) -> Any:
+        # phantom, ground_truth, odometry_mm ... of the wrapped platform (only names this
+        # class does not define reach here).
+        if name == "inner":
+            raise AttributeError(name)
+        return getattr(self.inner, name)
+
+    @property
+    def calibration(self) -> Calibration:
+        return self.inner.calibration
+
+    @property
+    def accumulated_translation_mm(self) -> float:
+        return self.inner.accumulated_translation_mm
+
+    def reset(self, seed: int | None = None, *, rotation_deg: float = 0.0) -> None:
+        self.inner.reset(seed, rotation_deg=rotation_deg)
+        self.rotation_deg = rotation_deg
+
+    def capture(self) -> np.ndarray:
+        return self.inner.capture()
+
+    def close(self) -> None:
+        self.inner.close()
+
+    def _wait(self, report: MotionReport) -> bool:
+        """Pace one chunk; True when STOP came (during the wait or before)."""
+        scale = self.config.time_scale
+        if scale > 0 and report.motor_time_ms > 0:
+            return self.interrupt.wait(scale * report.motor_time_ms / 1000.0)
+        return self.interrupt.is_set()
+
+    def move(self, translation_mm: float, rotation_deg: float) -> MotionReport:
+        """Rotate then translate, chunk by chunk, until done or interrupted.
+
+        A move whose translation would leave the movement range goes to the wrapped platform
+        whole: its guard refuses it and nothing moves.
+        """
+        t, r = float(translation_mm), float(rotation_deg)
+        if not (math.isfinite(t) and math.isfinite(r)):
+            return self.inner.move(t, r)  # the platform's own error for a bad command
+        if not self.limits.in_range(self.inner.accumulated_translation_mm + t):
+            return self.inner.move(t, r)
+        cfg = self.config
+        steps = [(0.0, p) for p in _pieces(r, cfg.chunk_deg)]
+        steps += [(p, 0.0) for p in _pieces(t, cfg.chunk_mm)]
+        if not steps:
+            return self.inner.move(0.0, 0.0)
+        parts: list[MotionReport] = []
+        note = ""
+        for i, (ct, cr) in enumerate(steps):
+            report = self.inner.move(ct, cr)
+            parts.append(report)
+            self.rotation_deg += report.rotation_deg
+            if report.refused:
+                break
+            stopped = self._wait(report)
+            if stopped and i < len(steps) - 1:
+                note = (
+                    f"stopped after {sum(p.translation_mm for p in parts):+.1f} of {t:+.1f} mm, "
+                    f"{sum(p.rotation_deg for p in parts):+.0f} of {r:+.0f} deg"
+                )
+                break
+            if i < len(steps) - 1 and self.on_chunk is not None:
+                self.on_chunk()
+        if len(parts) == 1 and not note:
+            return parts[0]
+        return combine_reports(t, r, parts, note)
