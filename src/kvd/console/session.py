@@ -797,17 +797,14 @@ class ConsoleSession:
 
     def _end_trial(self, reason: str) -> None:
         t = self._trial
-        if t is None or not t.active:
+        if t is None or not t.active or t.end_reason:
             return
         wall_s = time.perf_counter() - t.started_wall
-        t.active = False
-        t.end_reason = reason
+        t.end_reason = reason  # also guards against ending twice (an error while saving)
         t.wall_s = wall_s
         with self._lock:
-            self._trials_done = t.number
             self._jog.push = self._jog.rotate = 0.0
             self._jog.pending = None
-            self._changed()
         minari_ref = None
         if t.episode is not None and t.episode.n_steps > 0:
             from kvd.console.demos import env_name
@@ -844,7 +841,13 @@ class ConsoleSession:
                 **{k: v for k, v in self.info.items() if k in ("platform", "phantom", "tip")},
             }
         )
-        path = t.traj.save(trial_path(self.out_dir, t.number))
+        try:
+            path = t.traj.save(trial_path(self.out_dir, t.number))
+        finally:
+            with self._lock:  # saved (or failed to): the trial is over either way
+                t.active = False
+                self._trials_done = t.number
+                self._changed()
         outcome = "reached the target" if t.traj.success else "target not reached"
         self._event(
             "success" if t.traj.success else "info",

@@ -276,7 +276,8 @@ def efficiency_figure(trials: Sequence[TrialResult], path: str | Path) -> Path:
     ax.set_xticks(range(len(targets)), targets)
     ax.set_ylabel("time to target (s)")
     ax.set_title("Efficiency: master-slave control vs KVD")
-    ax.legend(fontsize=8, frameon=False)
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(fontsize=8, frameon=False)
     ax.spines[["top", "right"]].set_visible(False)
     fig.tight_layout()
     out = Path(path)
