@@ -75,6 +75,14 @@ class TrialResult:
     def method(self) -> str:
         return METHODS.get(self.mode, self.mode)
 
+    @property
+    def procedure_time_s(self) -> float:
+        """The trial's time as the robot would take it: the wall time, plus the part of the
+        motor time an unpaced sim did not wait (``time_scale`` below 1)."""
+        if self.time_scale is None:
+            return self.wall_time_s
+        return self.wall_time_s + max(0.0, 1.0 - self.time_scale) * self.motor_time_s
+
 
 def trial_path(session_dir: Path, trial: int) -> Path:
     """Where trial number ``trial`` of a session is saved."""
@@ -162,7 +170,8 @@ def comparison(trials: Sequence[TrialResult]) -> list[dict[str, Any]]:
             "n_reached": len(ok),
             "paper_time_s": PAPER_TIME_S.get((method, target)),
         }
-        for key in ("wall_time_s", "motor_time_s", "movement_mm", "retraction_mm", "steps"):
+        keys = ("procedure_time_s", "wall_time_s", "motor_time_s", "movement_mm", "retraction_mm")
+        for key in (*keys, "steps"):
             m, s = mean_std(float(getattr(t, key)) for t in ok)
             row[key] = {"mean": m, "std": s}
         rows.append(row)
@@ -181,10 +190,7 @@ def _time_note(trials: Sequence[TrialResult]) -> str:
         )
     (scale,) = scales
     if scale == 0:
-        return (
-            "Sim trials run without pacing (--time-scale 0): wall time is computing time only; "
-            "the motor time is what the robot would add."
-        )
+        return "Sim trials without pacing (--time-scale 0): the wall time is computing only."
     return f"Sim trials paced at {scale:g} x the robot's motor time (--time-scale {scale:g})."
 
 
@@ -194,7 +200,8 @@ def comparison_table(trials: Sequence[TrialResult]) -> str:
         "Target",
         "Method",
         "Reached",
-        "Time to target (s)",
+        "Procedure time (s)",
+        "Wall time (s)",
         "Motor time (s)",
         "Movement (mm)",
         "Retraction (mm)",
@@ -215,6 +222,7 @@ def comparison_table(trials: Sequence[TrialResult]) -> str:
                     r["target"],
                     r["method"],
                     f"{r['n_reached']}/{r['n_trials']}",
+                    cell("procedure_time_s"),
                     cell("wall_time_s"),
                     cell("motor_time_s"),
                     cell("movement_mm"),
@@ -227,17 +235,19 @@ def comparison_table(trials: Sequence[TrialResult]) -> str:
         )
     lines.append("")
     lines.append(
-        "Mean ± std (ddof 0) over the trials that reached the target; time to target is the "
-        "wall time from the start of the trial (reset, segmentation and planning included) "
-        "to its end. MSC: the operator's manual trials through the console; KVD: the policy "
-        "in test mode (Algorithm 1). Paper: ALLVAS robot, trained operators (MSC) and KVD. "
-        + _time_note(trials)
+        "Mean ± std (ddof 0) over the trials that reached the target. Wall time: from the "
+        "start of the trial (reset, segmentation and planning included) to its end. "
+        "Procedure time: the wall time on the bench or on a sim paced at the robot's motor "
+        "time; on an unpaced sim (--time-scale 0) the wall time plus the motor time the robot "
+        "would have taken. MSC: the operator's manual trials through the console; KVD: the "
+        "policy in test mode (Algorithm 1). Paper: ALLVAS robot, trained operators (MSC) and "
+        "KVD. " + _time_note(trials)
     )
     return "\n".join(lines) + "\n"
 
 
 def efficiency_figure(trials: Sequence[TrialResult], path: str | Path) -> Path:
-    """The paper's efficiency figure: time to target per target, one bar per method (mean,
+    """The paper's efficiency figure: procedure time per target, one bar per method (mean,
     std as error bar, every trial as a dot), the paper's figures as open diamonds."""
     import matplotlib
 
@@ -252,10 +262,11 @@ def efficiency_figure(trials: Sequence[TrialResult], path: str | Path) -> Path:
     colors = {"MSC": "#4c72b0", "KVD": "#dd8452", "KVD, taken over": "#8c8c8c"}
     fig, ax = plt.subplots(figsize=(1.8 + 1.6 * len(targets), 3.6))
     groups = _groups(trials)
+    paper_labelled = False
     for j, method in enumerate(methods):
         for i, target in enumerate(targets):
             x = i + (j - (len(methods) - 1) / 2) * width
-            ok = [t.wall_time_s for t in groups.get((target, method), []) if t.success]
+            ok = [t.procedure_time_s for t in groups.get((target, method), []) if t.success]
             if ok:
                 m, s = mean_std(ok)
                 ax.bar(
@@ -268,16 +279,28 @@ def efficiency_figure(trials: Sequence[TrialResult], path: str | Path) -> Path:
                     label=method if i == 0 else None,
                 )
                 ax.plot([x] * len(ok), ok, "k.", ms=3)
+            group = groups.get((target, method), [])
+            if group:
+                top = max(ok) if ok else 0.0
+                ax.annotate(
+                    f"{len(ok)}/{len(group)}",
+                    (x, top),
+                    xytext=(0, 4),
+                    textcoords="offset points",
+                    ha="center",
+                    fontsize=7,
+                )
             paper = PAPER_TIME_S.get((method, target))
             if paper is not None:
-                ax.plot(
-                    x, paper, "D", mfc="none", mec="k", ms=6, label="paper" if j == i == 0 else None
-                )
+                label = None if paper_labelled else "paper (ALLVAS)"
+                ax.plot(x, paper, "D", mfc="none", mec="k", ms=6, label=label)
+                paper_labelled = True
     ax.set_xticks(range(len(targets)), targets)
-    ax.set_ylabel("time to target (s)")
+    ax.set_ylabel("procedure time (s)")
     ax.set_title("Efficiency: master-slave control vs KVD")
+    ax.set_ylim(0, ax.get_ylim()[1] * 1.25)  # room for the legend above the bars
     if ax.get_legend_handles_labels()[0]:
-        ax.legend(fontsize=8, frameon=False)
+        ax.legend(fontsize=8, frameon=False, loc="upper left", numpoints=1, ncols=3)
     ax.spines[["top", "right"]].set_visible(False)
     fig.tight_layout()
     out = Path(path)

@@ -1,19 +1,27 @@
 """The live view: a camera frame at viewing size with switchable overlays, as a JPEG.
 
-The marks are the explicit observation's (:func:`kvd.envs.observations.explicit_observation`:
-tip red, target green, BDA-star path blue, at the viewing radii of
-:mod:`kvd.evaluation.video`), the tip trail is drawn as ``kvd run``'s frames draw it, and the
-segmentation contour is the outline of the knowledge stage's vessel mask.
+The marks are the explicit observation's (:func:`kvd.envs.observations.explicit_observation`
+and its ``disc_mask``: tip red, target green, BDA-star path blue, at the viewing radii of
+:mod:`kvd.evaluation.video`; the path and target discs are kept per trial, as they do not
+move), the tip trail is drawn as ``kvd run``'s frames draw it, and the segmentation contour
+is the outline of the knowledge stage's vessel mask.
 """
 
 from __future__ import annotations
 
+import hashlib
+from collections import OrderedDict
 from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
 
-from kvd.envs.observations import ExplicitMarks, explicit_observation, resize_gray_to_rgb
+from kvd.envs.observations import (
+    ExplicitMarks,
+    disc_mask,
+    explicit_observation,
+    resize_gray_to_rgb,
+)
 from kvd.evaluation.video import PATH_RADIUS_PX, TARGET_RADIUS_PX, TIP_RADIUS_PX
 
 #: Overlay names the page can switch.
@@ -66,6 +74,39 @@ def mask_contours(mask: np.ndarray, tolerance_px: float = 1.0) -> tuple[np.ndarr
     return tuple(out)
 
 
+# Path and target discs of the current trial at the current view size: drawn once, blended
+# into every frame (the path has ~1000 points; drawing its discs per frame cost ~100 ms).
+_LAYER_CACHE: OrderedDict[tuple, tuple[np.ndarray, np.ndarray]] = OrderedDict()
+
+
+def _static_masks(view: ViewFrame, shape: tuple[int, int], scale: np.ndarray) -> tuple:
+    path, target = view.path_px, view.target_px
+    key = (
+        shape,
+        path.shape,
+        hashlib.sha1(np.ascontiguousarray(path).tobytes()).hexdigest(),
+        None if target is None else tuple(np.round(target, 3)),
+    )
+    if key not in _LAYER_CACHE:
+        path_mask = disc_mask(shape, path * scale, _MARKS.path_radius_px)
+        target_mask = (
+            np.zeros(shape, bool)
+            if target is None
+            else disc_mask(shape, np.asarray(target).reshape(1, 2) * scale, _MARKS.target_radius_px)
+        )
+        _LAYER_CACHE[key] = (path_mask, target_mask)
+        while len(_LAYER_CACHE) > 8:
+            _LAYER_CACHE.popitem(last=False)
+    return _LAYER_CACHE[key]
+
+
+def _blend(img: np.ndarray, mask: np.ndarray, rgb: tuple, alpha: float) -> None:
+    # The explicit observation's I' = (1 - a) I + a C inside a mark (of the unmarked image:
+    # the path is blended first and the target over it, as explicit_observation does).
+    blended = (1.0 - alpha) * img[mask].astype(np.float32) + alpha * np.asarray(rgb, np.float32)
+    img[mask] = np.clip(np.rint(blended), 0, 255).astype(np.uint8)
+
+
 def render_view(view: ViewFrame, width_px: int, overlays: frozenset[str]) -> np.ndarray:
     """The frame at ``width_px`` (never enlarged) with the chosen overlays, RGB uint8."""
     h, w = view.frame.shape[:2]
@@ -76,19 +117,22 @@ def render_view(view: ViewFrame, width_px: int, overlays: frozenset[str]) -> np.
     if "contour" in overlays and view.contours_px:
         lines = [np.round(c * scale).astype(np.int32).reshape(-1, 1, 2) for c in view.contours_px]
         cv2.polylines(img, lines, True, CONTOUR_RGB, 1, cv2.LINE_AA)
-    show_tip = "tip" in overlays and view.tip_px is not None
+    show_path = "path" in overlays and len(view.path_px) > 0
+    show_target = "target" in overlays and view.target_px is not None
+    if show_path or show_target:
+        path_mask, target_mask = _static_masks(view, (vh, vw), scale)
+        if show_target:
+            path_mask = path_mask & ~target_mask
+        if show_path:
+            _blend(img, path_mask, _MARKS.path_rgb, _MARKS.path_alpha)
+        if show_target:
+            _blend(img, target_mask, _MARKS.target_rgb, _MARKS.target_alpha)
     if "tip" in overlays and len(view.trail_px) > 1:
         trail = np.round(np.asarray(view.trail_px) * scale).astype(np.int32).reshape(-1, 1, 2)
         cv2.polylines(img, [trail], False, TRAIL_RGB, 1, cv2.LINE_AA)
-    path = view.path_px if "path" in overlays and len(view.path_px) else _NONE
-    target = view.target_px if "target" in overlays and view.target_px is not None else None
-    if len(path) or target is not None or show_tip:
+    if "tip" in overlays and view.tip_px is not None:
         img = explicit_observation(
-            img,
-            _NONE if not show_tip else np.asarray(view.tip_px).reshape(1, 2) * scale,
-            _NONE if target is None else np.asarray(target).reshape(1, 2) * scale,
-            np.asarray(path, dtype=np.float64).reshape(-1, 2) * scale,
-            _MARKS,
+            img, np.asarray(view.tip_px).reshape(1, 2) * scale, _NONE, _NONE, _MARKS
         )
     return img
 
