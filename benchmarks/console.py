@@ -24,6 +24,7 @@ Prints ``key: value`` lines. The machine is shared: quote medians and ratios.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import json
 import os
@@ -46,7 +47,8 @@ class ControlClient:
     def __init__(self, url: str) -> None:
         from websockets.sync.client import connect
 
-        self.ws = connect(url, max_size=None)
+        self._stack = contextlib.ExitStack()
+        self.ws = self._stack.enter_context(connect(url, max_size=None))
         hello = json.loads(self.ws.recv())
         if not hello.get("granted"):
             raise RuntimeError(f"no control: {hello}")
@@ -78,7 +80,7 @@ class ControlClient:
 
     def close(self) -> None:
         self._alive = False
-        self.ws.close()
+        self._stack.close()
 
 
 def _view_url(port: int, path: str) -> str:

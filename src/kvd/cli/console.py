@@ -183,6 +183,8 @@ def _console_checked(args: argparse.Namespace) -> int:
         raise _SetupError("--emulate belongs to --platform bench")
     if args.platform == "bench" and (args.tip == "oracle" or args.segmenter == "oracle"):
         raise _SetupError("--tip oracle / --segmenter oracle need the simulator (--platform sim)")
+    if args.platform == "bench" and args.config is None and not args.emulate:
+        raise _SetupError("--platform bench needs --config bench.yaml (or --emulate)")
     if not 0 <= args.seed < 10000:
         raise _SetupError(
             f"--seed must be in [0, 10000) (10000-99999 are reserved), got {args.seed}"

@@ -176,20 +176,23 @@ def create_app(session: ConsoleSession, token: str, *, deadman_s: float = 2.0) -
         try:
             with on_change(loop, changed):
                 while not reader.done():
+                    changed.clear()  # before looking: a change from now on wakes the wait
+                    sent = False
                     if session.version != sent_version:
                         st = session.state()
                         st["controlled"] = control["ws"] is not None
                         sent_version = st["version"]
                         await ws.send_text(json.dumps(st))
+                        sent = True
                     v = session.latest_view()
                     if v.seq != sent_seq or overlays != sent_overlays:
                         sent_seq, sent_overlays = v.seq, overlays
                         data = await asyncio.to_thread(cache.get, session, v, overlays)
                         await ws.send_bytes(data)
-                        continue  # look for a newer frame before waiting
-                    changed.clear()
-                    with contextlib.suppress(asyncio.TimeoutError):
-                        await asyncio.wait_for(changed.wait(), timeout=1.0)
+                        sent = True
+                    if not sent:
+                        with contextlib.suppress(asyncio.TimeoutError):
+                            await asyncio.wait_for(changed.wait(), timeout=1.0)
         except (WebSocketDisconnect, RuntimeError):
             pass
         finally:
