@@ -372,6 +372,7 @@ def make_env(
     monitor_file: str | Path | None = None,
     append_monitor: bool = False,
     device: str = "cpu",
+    nav_wrapper: Callable[[gym.Env], gym.Env] | None = None,
 ) -> gym.Env:
     """The training env of a run: nav env, optional frozen encoder, SB3 Monitor (CSV).
 
@@ -381,6 +382,8 @@ def make_env(
         monitor_file: Monitor CSV path (``.monitor.csv`` appended by SB3); None: no file.
         append_monitor: Continue an existing CSV (resume).
         device: Torch device of the frozen encoder and of the env's FR-UNet / YOLOv8.
+        nav_wrapper: Wraps the nav env itself, below the encoder (e.g. to record its own
+            observations, as the operator console does for demonstrations).
     """
     import torch
     from stable_baselines3.common.monitor import Monitor
@@ -388,6 +391,8 @@ def make_env(
     torch.set_num_threads(1)  # one thread per process: two OpenMP threads thrash here
     platform = None if platform_factory is None else platform_factory()
     env: gym.Env = GuidewireNavEnv(config.env_config(), platform=platform, device=device)
+    if nav_wrapper is not None:
+        env = nav_wrapper(env)
     variant = VARIANTS[config.variant]
     if not variant.image:
         env = StateOnlyWrapper(env)
