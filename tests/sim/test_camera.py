@@ -192,3 +192,43 @@ def test_binned_noise_matches_a_downsampled_sensor_frame(phantom):
 def test_configs_validate(cls, kwargs, field):
     with pytest.raises(ValueError, match=field):
         cls(**kwargs)
+
+
+def test_foreign_style_is_outside_the_training_look(phantom):
+    """The held-out style: a lighter-than-lumen wire, dark background, side light."""
+    from kvd.sim.camera import FOREIGN_APPEARANCE, appearance_style, foreign_style
+
+    cfg = CameraConfig(width_px=W, height_px=H, seed=1)
+    nominal = SimCamera(phantom, cfg)
+    foreign = SimCamera(phantom, cfg, FOREIGN_APPEARANCE)
+    mask = nominal.lumen_mask()
+    wire = np.array([[40.0, -100.0, 0.0], [40.0, -40.0, 0.0], [38.0, -20.0, 0.0]])
+    f_nom = nominal.render(wire, rng=np.random.default_rng(0)).astype(float)
+    f_for = foreign.render(wire, rng=np.random.default_rng(0)).astype(float)
+    on_wire = nominal.render(wire, rng=np.random.default_rng(0)) < 80
+    lumen_only = mask & ~on_wire
+    # nominal: the wire is darker than the lumen; foreign: lighter
+    assert f_nom[on_wire].mean() < f_nom[lumen_only].mean() - 40
+    assert f_for[on_wire].mean() > f_for[lumen_only].mean() + 40
+    # dark surround instead of the light table
+    assert f_for[~mask].mean() < f_nom[~mask].mean() - 40
+    # the side light makes one half of the background brighter than the other
+    bg = foreign.background().astype(float)
+    assert bg[:, W - 20 :].mean() > bg[:, :20].mean() + 5
+    # the style's draws keep its gray levels and vary the jittered fields only
+    a = foreign_style().sample(np.random.default_rng(3))
+    assert a.wire_level == FOREIGN_APPEARANCE.wire_level and a.light_gradient > 0
+    assert appearance_style("training") == AppearanceConfig()
+    with pytest.raises(ValueError, match="appearance style"):
+        appearance_style("nope")
+
+
+def test_new_appearance_fields_leave_the_nominal_render_unchanged(phantom):
+    cfg = CameraConfig(width_px=W, height_px=H, seed=2)
+    a = AppearanceConfig().sample(np.random.default_rng(5))
+    assert a.light_gradient == 0.0  # training randomization never adds a side light
+    cam = SimCamera(phantom, cfg, a)
+    again = SimCamera(phantom, cfg, Appearance(**{**a.__dict__}))
+    assert np.array_equal(cam.background(), again.background())
+    with pytest.raises(ValueError, match="light_gradient"):
+        Appearance(light_gradient=-0.1)

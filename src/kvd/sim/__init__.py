@@ -1,9 +1,20 @@
 """Simulated bench: guidewire physics, the top camera and the robot platform built on them."""
 
-from kvd.sim.camera import Appearance, AppearanceConfig, CameraConfig, SimCamera
+from kvd.sim.camera import (
+    APPEARANCE_STYLES,
+    FOREIGN_APPEARANCE,
+    Appearance,
+    AppearanceConfig,
+    CameraConfig,
+    SimCamera,
+    appearance_style,
+    foreign_style,
+)
 from kvd.sim.platform import GroundTruth, SimPlatform, StartJitterConfig
 
 __all__ = [
+    "APPEARANCE_STYLES",
+    "FOREIGN_APPEARANCE",
     "Appearance",
     "AppearanceConfig",
     "CameraConfig",
@@ -11,4 +22,6 @@ __all__ = [
     "SimCamera",
     "SimPlatform",
     "StartJitterConfig",
+    "appearance_style",
+    "foreign_style",
 ]

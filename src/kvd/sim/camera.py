@@ -5,7 +5,7 @@ from __future__ import annotations
 import hashlib
 import math
 from collections import OrderedDict
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, field, fields, replace
 from typing import Any, Protocol
 
 import cv2
@@ -122,6 +122,11 @@ class Appearance:
         outline_level: Thin dark line at the lumen boundary.
         wire_level: Wire shaft.
         tip_level: Distal tip (darker than the shaft).
+        light_gradient: Side light: relative brightness change across the image along
+            ``light_angle_deg`` (0: the ring light alone; 0.4: one side 40% brighter than the
+            other). Not randomized in training (see :func:`foreign_style`).
+        light_angle_deg: Direction the side light comes from (0: from the right, 90: from
+            the top), degrees.
     """
 
     brightness: float = 0.0
@@ -138,8 +143,18 @@ class Appearance:
     outline_level: float = 0.50
     wire_level: float = 0.16
     tip_level: float = 0.06
+    light_gradient: float = 0.0
+    light_angle_deg: float = 0.0
 
     def __post_init__(self) -> None:
+        if not (0 <= self.light_gradient <= 1.5):
+            raise ValueError(
+                f"Appearance.light_gradient must be in [0, 1.5], got {self.light_gradient!r}"
+            )
+        if not math.isfinite(self.light_angle_deg):
+            raise ValueError(
+                f"Appearance.light_angle_deg must be finite, got {self.light_angle_deg!r}"
+            )
         if not (0.2 <= self.contrast <= 5):
             raise ValueError(f"Appearance.contrast must be in [0.2, 5], got {self.contrast!r}")
         if not (-0.5 <= self.brightness <= 0.5):
@@ -175,6 +190,8 @@ class AppearanceConfig:
         vignetting: Range of ``Appearance.vignetting``.
         shift_mm: Largest |offset| of the phantom on each plane axis.
         scale: Range of ``Appearance.scale``.
+        base: The appearance the sampled fields are drawn into (gray levels, side light);
+            the default is the nominal look, whose levels training never changes.
     """
 
     brightness: tuple[float, float] = (-0.08, 0.08)
@@ -184,6 +201,7 @@ class AppearanceConfig:
     vignetting: tuple[float, float] = (0.1, 0.4)
     shift_mm: float = 3.0
     scale: tuple[float, float] = (0.97, 1.03)
+    base: Appearance = field(default_factory=Appearance)
 
     def __post_init__(self) -> None:
         for name in (
@@ -209,7 +227,8 @@ class AppearanceConfig:
             return float(rng.uniform(pair[0], pair[1]))
 
         shift = rng.uniform(-self.shift_mm, self.shift_mm, size=2)
-        return Appearance(
+        return replace(
+            self.base,
             brightness=u(self.brightness),
             contrast=u(self.contrast),
             noise_sigma=u(self.noise_sigma),
@@ -218,6 +237,59 @@ class AppearanceConfig:
             shift_mm=(float(shift[0]), float(shift[1])),
             scale=u(self.scale),
         )
+
+
+#: A bench look that appearance randomization never produces (``AppearanceConfig()`` keeps
+#: the nominal gray levels and draws only brightness, contrast, noise <= 7, blur <= 0.2 mm,
+#: vignetting 0.1-0.4): a dark cloth instead of the light table, a tinted silicone block,
+#: dyed fluid in the lumen, a light-coated wire (lighter than the lumen, not darker), a side
+#: light, a softer focus and a noisier sensor. The stand-in for "a real bench looks
+#: different" in ``benchmarks.adaptation``.
+FOREIGN_APPEARANCE = Appearance(
+    noise_sigma=10.0,
+    blur_sigma_mm=0.3,
+    vignetting=0.05,
+    background_level=0.22,
+    silicone_level=0.55,
+    lumen_level=0.40,
+    wall_level=0.68,
+    outline_level=0.28,
+    wire_level=0.74,
+    tip_level=0.90,
+    light_gradient=0.45,
+    light_angle_deg=30.0,
+)
+
+
+def foreign_style() -> AppearanceConfig:
+    """Small per-frame variations around :data:`FOREIGN_APPEARANCE` (one bench, one style):
+    brightness, contrast, noise, blur, vignetting, shift and scale jitter, all outside or at
+    the edge of the training ranges where they overlap."""
+    a = FOREIGN_APPEARANCE
+    return AppearanceConfig(
+        brightness=(-0.03, 0.03),
+        contrast=(0.95, 1.05),
+        noise_sigma=(a.noise_sigma - 1.0, a.noise_sigma + 1.0),
+        blur_sigma_mm=(a.blur_sigma_mm - 0.03, a.blur_sigma_mm + 0.03),
+        vignetting=(0.03, 0.07),
+        shift_mm=3.0,
+        scale=(0.97, 1.03),
+        base=a,
+    )
+
+
+#: Named appearance styles: ``training`` is the randomization the shipped perception was
+#: trained with, ``foreign`` the held-out style (:func:`foreign_style`).
+APPEARANCE_STYLES = ("training", "foreign")
+
+
+def appearance_style(name: str) -> AppearanceConfig:
+    """The :class:`AppearanceConfig` of a named style (see :data:`APPEARANCE_STYLES`)."""
+    if name == "training":
+        return AppearanceConfig()
+    if name == "foreign":
+        return foreign_style()
+    raise ValueError(f"appearance style must be one of {APPEARANCE_STYLES}, got {name!r}")
 
 
 def fit_calibration(phantom: PhantomLike, config: CameraConfig) -> Calibration:
@@ -335,9 +407,13 @@ class SimCamera:
         self._halo_gray = int(round(0.5 * (self._wire_gray + lumen)))
         # The wire noise is stored offset by +3 sigma; draw the stroke that much darker.
         self._noise_offset = int(min(80, round(3 * self.noise_sigma)))
-        self._wire_gray = max(0, self._wire_gray - self._noise_offset)
-        self._tip_gray = max(0, self._tip_gray - self._noise_offset)
-        self._halo_gray = max(0, self._halo_gray - self._noise_offset)
+        # A wire lighter than the lumen (a light-coated wire) cannot be drawn by taking the
+        # darker of frame and stroke: it is blended over the frame by its coverage instead.
+        self._light_wire = a.wire_level > a.lumen_level or a.tip_level > a.lumen_level
+        if not self._light_wire:
+            self._wire_gray = max(0, self._wire_gray - self._noise_offset)
+            self._tip_gray = max(0, self._tip_gray - self._noise_offset)
+            self._halo_gray = max(0, self._halo_gray - self._noise_offset)
         self._wire_px = max(1, int(round(self.config.wire_diameter_mm / self._cal.mm_per_px)))
         self._blur_px = a.blur_sigma_mm / self._cal.mm_per_px
 
@@ -425,6 +501,16 @@ class SimCamera:
         xx = (np.arange(w, dtype=np.float32)[None, :] - 0.5 * w) ** 2
         r2 = (xx + yy) / (0.25 * (w * w + h * h))
         img *= 1.0 - a.vignetting * r2
+        if a.light_gradient > 0:  # side light: a linear ramp along its direction
+            ca, sa = (
+                math.cos(math.radians(a.light_angle_deg)),
+                math.sin(math.radians(a.light_angle_deg)),
+            )
+            # t in [-0.5, 0.5] across the image; y is down, so +90 deg (from the top) is -v.
+            t = ca * (np.arange(w, dtype=np.float32)[None, :] / w - 0.5) - sa * (
+                np.arange(h, dtype=np.float32)[:, None] / h - 0.5
+            )
+            img *= 1.0 + a.light_gradient * t / max(abs(ca) + abs(sa), 1e-6)
         out = ((img - 0.5) * a.contrast + 0.5 + a.brightness).astype(np.float32)
         blur_px = a.blur_sigma_mm / mm
         if blur_px > 0.2:
@@ -492,9 +578,12 @@ class SimCamera:
         # The opaque wire replaces what is behind it: draw it on a white layer, add sensor
         # noise there (white saturates, so only wire pixels get noisy), take the minimum.
         # The darker tip piece drawn over it agrees on the noise (same image).
+        pts = np.round((uv - [u0, v0]) * (1 << _SHIFT)).astype(np.int32).reshape(-1, 1, 2)
+        if self._light_wire:
+            self._blend_piece(out, k, pts, gray, (u0, v0, u1, v1))
+            return
         layer = self._scratch[v0:v1, u0:u1]
         layer.fill(255)
-        pts = np.round((uv - [u0, v0]) * (1 << _SHIFT)).astype(np.int32).reshape(-1, 1, 2)
         if self._blur_px >= 1.0:
             # A lighter, wider stroke stands in for the blur of the wire's edges.
             thick = self._wire_px + int(round(2 * self._blur_px))
@@ -503,6 +592,27 @@ class SimCamera:
         if self._noise_offset > 0:
             cv2.add(layer, self._wire_noise[k][v0:v1, u0:u1], dst=layer)
         cv2.min(out[v0:v1, u0:u1], layer, dst=out[v0:v1, u0:u1])
+
+    def _blend_piece(
+        self, out: np.ndarray, k: int, pts: np.ndarray, gray: int, box: tuple[int, int, int, int]
+    ) -> None:
+        # Coverage of the anti-aliased stroke (the blur halo at half coverage), then
+        # out = (1 - a) out + a (gray + sensor noise).
+        u0, v0, u1, v1 = box
+        cover = self._scratch[v0:v1, u0:u1]
+        cover.fill(0)
+        if self._blur_px >= 1.0:
+            thick = self._wire_px + int(round(2 * self._blur_px))
+            cv2.polylines(cover, [pts], False, 128, thick, cv2.LINE_AA, _SHIFT)
+        cv2.polylines(cover, [pts], False, 255, self._wire_px, cv2.LINE_AA, _SHIFT)
+        alpha = cover.astype(np.float32) * (1.0 / 255.0)
+        value = np.float32(gray)
+        if self._noise_offset > 0:
+            noise = self._wire_noise[k][v0:v1, u0:u1].astype(np.float32) - self._noise_offset
+            value = value + noise
+        region = out[v0:v1, u0:u1]
+        blended = region.astype(np.float32) * (1.0 - alpha) + value * alpha
+        region[...] = np.clip(np.round(blended), 0, 255).astype(np.uint8)
 
     def _tip_node_count(self, nodes: np.ndarray) -> int:
         if self.config.tip_length_mm <= 0:
