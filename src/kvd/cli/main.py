@@ -19,6 +19,7 @@ _COMMAND_MODULES: list[tuple[str, str | None, str]] = [
     ("kvd.cli.sim", "sim", "simulated bench: demo, phantoms"),
     ("kvd.cli.perception_seg", "perception", "vessel segmentation and tip detection"),
     ("kvd.cli.perception_tip", "perception", "vessel segmentation and tip detection"),
+    ("kvd.cli.perception_labels", "perception", "vessel segmentation and tip detection"),
     ("kvd.cli.knowledge", None, ""),
     ("kvd.cli.bench", "bench", "real bench: robot, camera, console, emulators"),
     ("kvd.cli.train", None, ""),

@@ -7,6 +7,8 @@ import json
 import math
 from pathlib import Path
 
+from kvd.cli.perception_labels import add_tip_args, load_checked
+
 # Phantom seeds: training and evaluation draw from disjoint ranges.
 TRAIN_PHANTOM_SEED0 = 10_000
 EVAL_PHANTOM_SEED0 = 90_000
@@ -15,10 +17,35 @@ EVAL_PHANTOM_SEED0 = 90_000
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add ``train-tip`` and ``eval-tip`` to the ``perception`` group."""
     p = subparsers.add_parser(
-        "train-tip", help="record sim frames on random phantoms and train the YOLOv8 tip model"
+        "train-tip",
+        help="record sim frames on random phantoms and train the YOLOv8 tip model, or "
+        "fine-tune it on your labelled frames (--images DIR --labels ...)",
+        description="Without --images: record sim frames on random phantoms and train YOLOv8n "
+        "from scratch. With --images DIR --labels SRC: fine-tune the shipped detector (--from "
+        "shipped, the default; or scratch, or a weights file) on crops of your labelled frames, "
+        "holding out --val-fraction of them for the px error and miss rate; --mix-sim F makes "
+        "that share of the training frames simulated. Writes tip_yolov8n.pt (use it as "
+        "--tip-weights), tip_yolov8n.md (model card) and eval.json; a killed run resumes from "
+        "--out. Offline (ultralytics, AGPL-3.0).",
     )
     p.add_argument("--out", type=Path, default=Path("runs/tip"), help="output folder")
-    p.add_argument("--epochs", type=int, default=20, help="training epochs")
+    p.add_argument("--images", type=Path, default=None, help="a folder of your labelled frames")
+    add_tip_args(p, required=False)
+    p.add_argument(
+        "--from",
+        dest="init",
+        default="shipped",
+        help="labelled frames: start from 'shipped' weights, 'scratch', or a weights file",
+    )
+    p.add_argument("--val-fraction", type=float, default=0.2, help="labelled frames held out")
+    p.add_argument(
+        "--mix-sim", type=float, default=0.0, help="labelled: share of training frames from sim"
+    )
+    p.add_argument(
+        "--mm-per-px", type=float, default=None, help="frame scale (default: DIR/manifest.json)"
+    )
+    p.add_argument("--skip-invalid", action="store_true", help="use only the valid label files")
+    p.add_argument("--epochs", type=int, default=None, help="default: 20 (sim), 15 (labelled)")
     p.add_argument("--frames", type=int, default=400, help="sim frames to record")
     p.add_argument("--seed", type=int, default=0, help="seed of phantoms, actions and training")
     p.add_argument("--imgsz", type=int, default=192, help="network input (crop) size, px")
@@ -32,8 +59,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     p.set_defaults(func=_train)
 
-    e = subparsers.add_parser("eval-tip", help="tip error and miss rate on held-out phantoms")
+    e = subparsers.add_parser(
+        "eval-tip", help="tip error and miss rate on held-out phantoms or a labelled folder"
+    )
     e.add_argument("--weights", type=Path, default=None, help="weights (default: shipped)")
+    e.add_argument("--images", type=Path, default=None, help="a folder of labelled frames")
+    add_tip_args(e, required=False)
+    e.add_argument(
+        "--mm-per-px", type=float, default=None, help="frame scale (default: DIR/manifest.json)"
+    )
+    e.add_argument("--skip-invalid", action="store_true", help="use only the valid label files")
     e.add_argument("--phantoms", type=int, default=10, help="held-out phantoms")
     e.add_argument("--episodes", type=int, default=2, help="episodes per phantom")
     e.add_argument("--moves", type=int, default=10, help="moves per episode")
@@ -48,7 +83,65 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     e.set_defaults(func=_eval)
 
 
+def _labelled_samples(args: argparse.Namespace, images: Path) -> list:
+    from kvd.perception.labels import folder_mm_per_px
+    from kvd.perception.tip.finetune import labelled_samples
+
+    if args.labels is None:
+        raise SystemExit("kvd perception: --images DIR needs --labels (the tip labels)")
+    report = load_checked("tip", images, args.labels, args.label_format, args.skip_invalid)
+    try:
+        mm = folder_mm_per_px(images, args.mm_per_px)
+    except ValueError as exc:
+        raise SystemExit(f"kvd perception: --mm-per-px: {exc}") from exc
+    if mm is None:
+        raise SystemExit(
+            f"kvd perception: the frames' scale is unknown: {images} has no manifest.json with a "
+            "calibration (`kvd bench record` writes one); pass --mm-per-px"
+        )
+    return labelled_samples(report.items, mm)
+
+
+def _finetune(args: argparse.Namespace) -> int:
+    from kvd.perception.labels import split_indices
+    from kvd.perception.tip.finetune import TipFinetuneConfig, finetune_tip_detector
+
+    try:
+        config = TipFinetuneConfig(
+            init=args.init,
+            epochs=args.epochs or 15,
+            imgsz=args.imgsz,
+            batch=args.batch,
+            val_fraction=args.val_fraction,
+            mix_sim=args.mix_sim,
+            time_h=args.hours,
+            seed=args.seed,
+        )
+    except ValueError as exc:
+        raise SystemExit(f"kvd perception train-tip: {exc}") from exc
+    samples = _labelled_samples(args, args.images)
+    train_idx, val_idx = split_indices(len(samples), config.val_fraction, config.seed)
+    print(f"{len(train_idx)} frames for training, {len(val_idx)} held out")
+    try:
+        summary = finetune_tip_detector(
+            config,
+            [samples[i] for i in train_idx],
+            args.out,
+            val=[samples[i] for i in val_idx],
+            data_note=f"Frames: `{args.images}`, labels: `{args.labels}`.",
+        )
+    except (FileNotFoundError, ValueError) as exc:
+        raise SystemExit(f"kvd perception train-tip: {exc}") from exc
+    for key in ("tip_median_px", "tip_p95_px", "tip_miss_rate", "train_seconds"):
+        if key in summary:
+            print(f"{key}: {summary[key]:.4g}")
+    print(f"wrote {summary['weights']}, {args.out / 'tip_yolov8n.md'} and {args.out / 'eval.json'}")
+    return 0
+
+
 def _train(args: argparse.Namespace) -> int:
+    if args.images is not None:
+        return _finetune(args)
     from kvd.perception.tip.dataset import (
         CropConfig,
         SimDriveConfig,
@@ -76,7 +169,11 @@ def _train(args: argparse.Namespace) -> int:
         )
     print(f"dataset: {data_yaml}")
     cfg = TrainConfig(
-        epochs=args.epochs, imgsz=args.imgsz, batch=args.batch, seed=args.seed, time_h=args.hours
+        epochs=args.epochs or 20,
+        imgsz=args.imgsz,
+        batch=args.batch,
+        seed=args.seed,
+        time_h=args.hours,
     )
     weights = train_tip_model(data_yaml, out, cfg)
     print(f"weights: {weights}")
@@ -88,7 +185,17 @@ def _eval(args: argparse.Namespace) -> int:
     from kvd.perception.tip.train import evaluate_tip_detector
     from kvd.perception.tip.yolo import YoloTipConfig, YoloTipDetector
 
-    det = YoloTipDetector(args.weights, YoloTipConfig(refine=args.refine))
+    try:
+        det = YoloTipDetector(args.weights, YoloTipConfig(refine=args.refine))
+    except (FileNotFoundError, ValueError) as exc:
+        raise SystemExit(f"kvd perception eval-tip: {exc}") from exc
+    if args.images is not None:
+        frames = _labelled_samples(args, args.images)
+        # independent labelled frames: each one searched on its own (no tracker across them)
+        res = evaluate_tip_detector(
+            det, [[s] for s in frames], use_tracker=False, total=len(frames)
+        )
+        return _print_eval(res, args)
     seed0 = EVAL_PHANTOM_SEED0 + 1000 * args.seed
     drive = SimDriveConfig(
         phantom_seeds=tuple(range(seed0, seed0 + args.phantoms)),
@@ -99,6 +206,10 @@ def _eval(args: argparse.Namespace) -> int:
     res = evaluate_tip_detector(
         det, sim_episodes(drive), use_tracker=not args.no_tracker, total=drive.n_episodes
     )
+    return _print_eval(res, args)
+
+
+def _print_eval(res: dict, args: argparse.Namespace) -> int:
     for k, v in res.items():
         print(f"{k}: {v:.4g}")
     if args.json is not None:

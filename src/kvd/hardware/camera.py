@@ -191,6 +191,23 @@ class OpenCVFrameSource(FrameSource):
     def is_connected(self) -> bool:
         return self._cap is not None
 
+    def settings(self) -> dict[str, float | bool]:
+        """What the backend reports now (exposure, gain, frame size) and which of the
+        configured settings it accepted; stored in recording manifests."""
+        if self._cap is None:
+            return {}
+        out: dict[str, float | bool] = {
+            name: float(self._cap.get(prop))
+            for name, prop in (
+                ("exposure", cv2.CAP_PROP_EXPOSURE),
+                ("gain", cv2.CAP_PROP_GAIN),
+                ("width_px", cv2.CAP_PROP_FRAME_WIDTH),
+                ("height_px", cv2.CAP_PROP_FRAME_HEIGHT),
+            )
+        }
+        out.update({f"{k}_applied": v for k, v in self.applied.items()})
+        return out
+
     def read(self) -> np.ndarray:
         """A frame newer than the last one returned, within ``frame_timeout_s``."""
         if self._cap is None:

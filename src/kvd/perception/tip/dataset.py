@@ -25,6 +25,8 @@ class FrameSample:
         wire_px: (n, 2) wire polyline in px, sheath to tip (used to place negative crops).
         mm_per_px: Camera scale, to size the tip box in mm.
         source: Where the frame came from (e.g. ``"sim:seed=3"``), for the manifest.
+        box_px: Side of the labelled tip box, px, when a person drew one (None: the
+            ``CropConfig.box_mm`` square).
     """
 
     frame: np.ndarray
@@ -32,6 +34,7 @@ class FrameSample:
     wire_px: np.ndarray
     mm_per_px: float
     source: str = ""
+    box_px: float | None = None
 
 
 @dataclass(frozen=True)

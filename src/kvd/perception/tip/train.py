@@ -65,19 +65,41 @@ class TrainConfig:
 
 
 def train_tip_model(
-    data_yaml: str | Path, out_dir: str | Path, config: TrainConfig = TrainConfig()
+    data_yaml: str | Path,
+    out_dir: str | Path,
+    config: TrainConfig = TrainConfig(),
+    init_weights: str | Path | None = None,
+    resume: bool = False,
+    keep: str = "best",
 ) -> Path:
     """Train a YOLOv8 tip model offline on a dataset from :func:`write_yolo_dataset`.
+
+    Args:
+        data_yaml: The dataset.
+        out_dir: Output folder (ultralytics' run goes to ``out_dir/run``).
+        config: Training settings.
+        init_weights: Start from these weights (fine-tuning, e.g. the shipped
+            ``tip_yolov8n.pt``); None builds ``config.model_cfg`` from scratch.
+        keep: ``"best"`` (ultralytics' best validation fitness) or ``"last"`` (the final
+            epoch: nothing chosen on the validation crops, so they stay held out).
+        resume: Continue the interrupted run in ``out_dir/run`` from its ``last.pt``
+            (ultralytics keeps the epoch, optimizer and settings there).
 
     Returns:
         Path of the best weights, copied to ``out_dir/tip_yolov8n.pt``.
     """
     from kvd.perception.tip.yolo import import_ultralytics_offline
 
+    if keep not in ("best", "last"):
+        raise ValueError(f"keep must be 'best' or 'last', got {keep!r}")
     ultralytics = import_ultralytics_offline()
     out = Path(out_dir).resolve()
     out.mkdir(parents=True, exist_ok=True)
-    model = ultralytics.YOLO(config.model_cfg, task="detect")
+    last = out / "run" / "weights" / "last.pt"
+    if resume and last.is_file():
+        ultralytics.YOLO(str(last), task="detect").train(resume=True)
+        return _copy_best(out, keep)
+    model = ultralytics.YOLO(str(init_weights or config.model_cfg), task="detect")
     model.train(
         data=str(Path(data_yaml).resolve()),
         epochs=config.epochs,
@@ -97,12 +119,16 @@ def train_tip_model(
         project=str(out),
         name="run",
         exist_ok=True,
-        pretrained=False,
+        pretrained=init_weights is not None,
         flipud=0.5,  # the wire can point any way: vertical flips are as valid as horizontal
         verbose=False,
     )
+    return _copy_best(out, keep)
+
+
+def _copy_best(out: Path, keep: str = "best") -> Path:
     run = out / "run" / "weights"
-    best = run / "best.pt" if (run / "best.pt").exists() else run / "last.pt"
+    best = run / "best.pt" if keep == "best" and (run / "best.pt").exists() else run / "last.pt"
     final = out / "tip_yolov8n.pt"
     shutil.copyfile(best, final)
     return final
