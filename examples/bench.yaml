@@ -63,3 +63,8 @@ targets_px:              # the target point per branch; --target LSA|LCA|BCA nee
   BCA: [968.6, 339.8]
 start_tip_px: null       # [x, y] where the tip lies at the start; null: not checked
 start_tip_tolerance_px: 50.0  # kvd run refuses to move when the detected start tip is farther
+
+# Perception weights for this bench (`kvd perception train-seg / train-tip --images DIR` fine-tune
+# them on its own frames); null: the shipped ones. `--seg-weights` / `--tip-weights` override.
+seg_weights: null
+tip_weights: null

@@ -56,6 +56,32 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     calibrate.set_defaults(func=_calibrate)
 
+    rec = subparsers.add_parser(
+        "record",
+        help="save camera frames (lossless PNG + manifest) for labelling and fine-tuning",
+        description="Save frames of the bench camera while the wire is moved (by hand, by "
+        "`kvd console` or by the robot) as frame_NNNNNN.png with manifest.json / .jsonl (time "
+        "of each frame, camera settings and exposure as the backend reports them, calibration). "
+        "--emulate records the simulated camera of an emulated bench instead, moving the wire "
+        "at random between frames. Ctrl-C stops and keeps everything recorded.",
+    )
+    rec.add_argument("--config", type=Path, default=None, help="bench.yaml (its camera section)")
+    rec.add_argument("--out", type=Path, required=True, help="recording folder")
+    stop = rec.add_mutually_exclusive_group(required=True)
+    stop.add_argument("--frames", type=int, default=None, help="stop after this many frames")
+    stop.add_argument("--duration-s", type=float, default=None, help="stop after this long")
+    rec.add_argument("--every-s", type=float, default=0.0, help="at most one frame per S seconds")
+    rec.add_argument("--emulate", action="store_true", help="the simulated camera instead")
+    rec.add_argument("--phantom", default="arch-I", help="emulate: arch-I ... or random:SEED")
+    rec.add_argument(
+        "--appearance",
+        choices=("nominal", "training", "foreign"),
+        default="nominal",
+        help="emulate: the sim camera's look (foreign: the held-out style)",
+    )
+    rec.add_argument("--seed", type=int, default=0, help="emulate: seed of the wire moves")
+    rec.set_defaults(func=_record)
+
 
 def _emulate(args: argparse.Namespace) -> int:
     from kvd.hardware.camera import BenchCameraConfig
@@ -205,3 +231,82 @@ def _measure_scale(args: argparse.Namespace, config) -> float | None:
         return camera.mm_per_px_from_circle(image, args.circle_mm)
     print("scale needs --points with --known-mm, --checkerboard with --square-mm, or --circle-mm")
     return None
+
+
+def _record(args: argparse.Namespace) -> int:
+    import sys
+
+    from kvd.hardware.errors import HardwareError
+    from kvd.hardware.recording import RecordConfig, camera_settings_dict, record
+    from kvd.perception.model_card import command_line
+
+    try:
+        rc = RecordConfig(frames=args.frames, duration_s=args.duration_s, every_s=args.every_s)
+    except ValueError as exc:
+        print(f"kvd bench record: {exc}", file=sys.stderr)
+        return 2
+    between = None
+    if args.emulate:
+        source, calibration, camera, between = _emulated_camera(args)
+    else:
+        from kvd.hardware.camera import open_frame_source
+        from kvd.hardware.config import load_bench_config
+
+        if args.config is None:
+            print("kvd bench record: give --config bench.yaml (or --emulate)", file=sys.stderr)
+            return 2
+        try:
+            config = load_bench_config(args.config)
+        except (FileNotFoundError, ValueError) as exc:
+            print(f"kvd bench record: {exc}", file=sys.stderr)
+            return 2
+        source = open_frame_source(config.camera)
+        if source is None:
+            print("kvd bench record: the config has no camera (camera.kind: none)", file=sys.stderr)
+            return 2
+        calibration = config.calibration.to_calibration()
+        camera = camera_settings_dict(config.camera)
+    try:
+        with source:
+            summary = record(
+                source,
+                args.out,
+                rc,
+                calibration=calibration,
+                camera=camera,
+                note=command_line(),
+                between=between,
+            )
+    except HardwareError as exc:
+        print(f"kvd bench record: camera: {type(exc).__name__}: {exc}", file=sys.stderr)
+        return 3
+    print(
+        f"recorded {summary.frames} frames in {summary.seconds:.1f} s ({summary.stopped}) to "
+        f"{summary.folder}/ with manifest.json"
+    )
+    return 0 if summary.frames else 1
+
+
+def _emulated_camera(args: argparse.Namespace):
+    import numpy as np
+
+    from kvd.cli.sim import load_phantom
+    from kvd.hardware.emulators import SimFrameSource, SimWire
+    from kvd.sim import SimPlatform, appearance_style
+
+    look = None if args.appearance == "nominal" else appearance_style(args.appearance)
+    plat = SimPlatform(load_phantom(args.phantom), appearance=look)
+    plat.reset(seed=args.seed)
+    rng = np.random.default_rng(args.seed)
+    lim = plat.limits
+
+    def move(_: int) -> None:  # a stand-in for the operator feeding the wire
+        report = plat.move(
+            float(rng.uniform(-0.3, 1.0) * lim.max_translation_mm),
+            float(rng.uniform(-1.0, 1.0) * lim.max_rotation_deg),
+        )
+        if report.refused:
+            plat.reset(seed=int(rng.integers(2**31)))
+
+    camera = {"kind": "emulated", "phantom": plat.phantom.name, "appearance": args.appearance}
+    return SimFrameSource(SimWire(plat)), plat.calibration, camera, move

@@ -73,6 +73,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0, help="episode seed (start rotation, jitter)")
     p.add_argument("--tip", choices=("yolo", "oracle"), default="yolo")
     p.add_argument("--segmenter", choices=("frunet", "oracle"), default="frunet")
+    from kvd.perception.weights import add_weight_arguments
+
+    add_weight_arguments(p)
+    p.add_argument(
+        "--appearance",
+        choices=("nominal", "training", "foreign"),
+        default="nominal",
+        help="the sim camera's look: nominal, a random draw of the training randomization per "
+        "episode, or the held-out foreign style (use fine-tuned --seg/--tip-weights there)",
+    )
     p.add_argument("--width-px", type=int, default=DEMO_WIDTH_PX, help="camera width")
     p.add_argument("--height-px", type=int, default=DEMO_HEIGHT_PX, help="camera height")
     p.add_argument("--video-width-px", type=int, default=612, help="width of the video frames")
@@ -99,6 +109,9 @@ class DemoConfig:
     video_width_px: int = 612
     gif: bool = False
     verbose: bool = True
+    seg_weights: Path | None = None
+    tip_weights: Path | None = None
+    appearance: str = "nominal"
 
 
 @dataclass
@@ -187,8 +200,21 @@ def run_demo(cfg: DemoConfig) -> DemoResult:
                 f"range than the {cfg.targets[0]} policy; the demo's one sim bench uses the "
                 f"{cfg.targets[0]} policy's",
             )
+    from kvd.perception.weights import resolve_weights
+
+    try:
+        weights = resolve_weights(cfg.seg_weights, cfg.tip_weights)
+    except FileNotFoundError as exc:
+        raise DemoError(str(exc)) from exc
     camera = first.camera(cfg.width_px, cfg.height_px)  # the policy's noise model
-    tap = PlatformTap(SimPlatform(phantom, camera=camera, limits=first.limits))
+    look = None
+    if cfg.appearance != "nominal":
+        from kvd.sim import appearance_style
+
+        look = appearance_style(cfg.appearance)
+    tap = PlatformTap(SimPlatform(phantom, camera=camera, limits=first.limits, appearance=look))
+    if cfg.tip == "yolo" or cfg.segmenter == "frunet":
+        _log(cfg, weights.describe())
     _log(cfg, f"kvd demo: phantom {phantom.name}, camera {cfg.width_px}x{cfg.height_px} px")
 
     out = cfg.out
@@ -202,14 +228,11 @@ def run_demo(cfg: DemoConfig) -> DemoResult:
         overrides: dict[str, Any] = {
             "target": target,
             "tip_source": "detector" if cfg.tip == "yolo" else "oracle",
-            "segmenter_weights": None,
+            "detector_weights": str(weights.tip),
+            "segmenter_weights": str(weights.seg) if cfg.segmenter == "frunet" else None,
         }
         if cfg.max_steps is not None:
             overrides["max_episode_steps"] = cfg.max_steps
-        if cfg.segmenter == "frunet":
-            from kvd.perception.segmentation.infer import DEFAULT_WEIGHTS
-
-            overrides["segmenter_weights"] = str(DEFAULT_WEIGHTS)
         t0 = time.perf_counter()
         env = make_run_env(policy, tap, **overrides)
         sec["models"] += time.perf_counter() - t0
@@ -371,6 +394,9 @@ def _demo(args: argparse.Namespace) -> int:
         video_width_px=args.video_width_px,
         gif=args.gif,
         verbose=not args.quiet,
+        seg_weights=args.seg_weights,
+        tip_weights=args.tip_weights,
+        appearance=args.appearance,
     )
     try:
         res = run_demo(cfg)

@@ -71,12 +71,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         default="frunet",
         help="oracle: the sim's lumen mask (sim only)",
     )
-    p.add_argument(
-        "--seg-weights", type=Path, default=None, help="FR-UNet weights (default: shipped)"
-    )
-    p.add_argument(
-        "--tip-weights", type=Path, default=None, help="YOLOv8 weights (default: shipped)"
-    )
+    from kvd.perception.weights import add_weight_arguments
+
+    add_weight_arguments(p)
     p.add_argument(
         "--max-steps", type=int, default=None, help="default: the policy's episode length"
     )
@@ -242,6 +239,13 @@ def _bench_platform(
         overrides["target_px"] = config.target_px(target)
     except ValueError as exc:
         raise _SetupError(str(exc)) from exc
+    overrides.update(
+        {
+            k: v
+            for k, v in _env_overrides(args, target, overrides["max_episode_steps"], config).items()
+            if k in ("detector_weights", "segmenter_weights")
+        }
+    )
     # Algorithm 1's movement range [-d_b, d_f] is the bench's own safety range.
     overrides["forward_range_mm"] = lim.forward_range_mm
     overrides["backward_range_mm"] = lim.backward_range_mm
@@ -293,20 +297,33 @@ def _run(args: argparse.Namespace) -> int:
         return 3
 
 
-def _env_overrides(args: argparse.Namespace, target: str, max_steps: int) -> dict[str, Any]:
-    """``NavEnvConfig`` fields of the run: target, episode length, start, perception."""
+def _env_overrides(
+    args: argparse.Namespace,
+    target: str,
+    max_steps: int,
+    bench_config: Any = None,
+    log: bool = True,
+) -> dict[str, Any]:
+    """``NavEnvConfig`` fields of the run: target, episode length, start, perception
+    (``--seg-weights`` / ``--tip-weights``, else the bench config's, else the shipped)."""
+    from kvd.perception.weights import resolve_weights
+
+    try:
+        weights = resolve_weights(args.seg_weights, args.tip_weights, bench_config)
+    except FileNotFoundError as exc:
+        raise _SetupError(str(exc)) from exc
     overrides: dict[str, Any] = {
         "target": target,
         "max_episode_steps": max_steps,
         "initial_rotation_deg": abs(args.initial_rotation_deg),
         "tip_source": "oracle" if args.tip == "oracle" else "detector",
-        "detector_weights": None if args.tip_weights is None else str(args.tip_weights),
+        "detector_weights": str(weights.tip),
         "segmenter_weights": None,  # None: the sim's lumen mask (--segmenter oracle)
     }
     if args.segmenter == "frunet":
-        from kvd.perception.segmentation.infer import DEFAULT_WEIGHTS
-
-        overrides["segmenter_weights"] = str(args.seg_weights or DEFAULT_WEIGHTS)
+        overrides["segmenter_weights"] = str(weights.seg)
+    if log and (args.tip != "oracle" or args.segmenter == "frunet"):
+        print(weights.describe())
     return overrides
 
 
@@ -355,7 +372,7 @@ def _run_checked(args: argparse.Namespace) -> int:
         f"policy: {policy.model_path} (variant {tc.variant}, encoder {tc.encoder}, "
         f"trained on {tc.target}); target {target}; {args.platform}"
     )
-    overrides = _env_overrides(args, target, max_steps)
+    overrides = _env_overrides(args, target, max_steps, log=args.platform == "sim")
     with contextlib.ExitStack() as stack:
         bench_config = None
         if args.platform == "sim":

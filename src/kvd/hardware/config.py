@@ -76,6 +76,9 @@ class BenchConfig:
             start is farther than ``start_tip_tolerance_px`` from it (wrong camera,
             calibration or detection).
         start_tip_tolerance_px: That tolerance, px of the calibrated frame.
+        seg_weights: FR-UNet weights for this bench (e.g. fine-tuned on its frames with
+            ``kvd perception train-seg``); None: the shipped ones. ``--seg-weights`` wins.
+        tip_weights: YOLOv8 tip weights for this bench; None: the shipped ones.
     """
 
     driver: str = "robot"
@@ -88,8 +91,14 @@ class BenchConfig:
     targets_px: dict[str, tuple[float, float]] = field(default_factory=dict)
     start_tip_px: tuple[float, float] | None = None
     start_tip_tolerance_px: float = 50.0
+    seg_weights: str | None = None
+    tip_weights: str | None = None
 
     def __post_init__(self) -> None:
+        for name in ("seg_weights", "tip_weights"):
+            value = getattr(self, name)
+            if value is not None and not (isinstance(value, str) and value.strip()):
+                raise ValueError(f"BenchConfig.{name} must be a file path or null, got {value!r}")
         if self.driver not in DRIVERS:
             raise ValueError(f"BenchConfig.driver must be one of {DRIVERS}, got {self.driver!r}")
         cal = self.calibration
