@@ -88,3 +88,98 @@ def test_unknown_policy_set_is_refused():
 
     with pytest.raises(ValueError, match="policies must be one of"):
         shipped_policy_path("LSA", policies="cnn")
+
+
+# --seg-weights / --tip-weights (issue 20): the files given are the ones the pipeline loads.
+@pytest.fixture
+def recorded_weights(monkeypatch):
+    """The weight paths the pipeline's segmenter and detector are built from."""
+    pytest.importorskip("ultralytics")
+    import kvd.perception.segmentation as seg_pkg
+    import kvd.perception.tip as tip_pkg
+
+    seen: dict[str, list] = {"seg": [], "tip": []}
+    real_seg, real_tip = seg_pkg.VesselSegmenter, tip_pkg.YoloTipDetector
+
+    class Seg(real_seg):
+        def __init__(self, weights=None, *a, **k):
+            seen["seg"].append(weights)
+            super().__init__(weights, *a, **k)
+
+    class Tip(real_tip):
+        def __init__(self, weights=None, *a, **k):
+            seen["tip"].append(weights)
+            super().__init__(weights, *a, **k)
+
+    monkeypatch.setattr(seg_pkg, "VesselSegmenter", Seg, raising=False)
+    monkeypatch.setattr(tip_pkg, "YoloTipDetector", Tip, raising=False)
+    return seen
+
+
+def test_seg_and_tip_weights_reach_the_pipeline(policy_dir, tmp_path, recorded_weights, capsys):
+    import shutil
+
+    from kvd.perception.weights import SHIPPED_SEG_WEIGHTS, SHIPPED_TIP_WEIGHTS
+
+    seg, tip = tmp_path / "my_seg.pt", tmp_path / "my_tip.pt"
+    shutil.copyfile(SHIPPED_SEG_WEIGHTS, seg)
+    shutil.copyfile(SHIPPED_TIP_WEIGHTS, tip)
+    small = ["--width-px", "1224", "--height-px", "1024", "--max-steps", "1"]
+    rc = main(
+        [
+            "run",
+            "--policy",
+            str(policy_dir / "nav_LCA.pt"),
+            "--target",
+            "LCA",
+            "--seg-weights",
+            str(seg),
+            "--tip-weights",
+            str(tip),
+            "--no-frames",
+            "--out",
+            str(tmp_path / "run"),
+            *small,
+        ]
+    )
+    assert rc in (0, 1), capsys.readouterr().out
+    assert [str(p) for p in recorded_weights["seg"]] == [str(seg)]
+    assert [str(p) for p in recorded_weights["tip"]] == [str(tip)]
+    assert f"FR-UNet {seg} (option)" in capsys.readouterr().out
+    recorded_weights["seg"].clear()
+    recorded_weights["tip"].clear()
+    rc = main(
+        [
+            "demo",
+            "--policy-dir",
+            str(policy_dir),
+            "--target",
+            "LCA",
+            "--quiet",
+            "--seg-weights",
+            str(seg),
+            "--tip-weights",
+            str(tip),
+            "--out",
+            str(tmp_path / "demo"),
+            *small,
+        ]
+    )
+    assert rc in (0, 1)
+    assert [str(p) for p in recorded_weights["seg"]] == [str(seg)]
+    assert [str(p) for p in recorded_weights["tip"]] == [str(tip)]
+    assert (
+        main(
+            [
+                "demo",
+                "--policy-dir",
+                str(policy_dir),
+                "--target",
+                "LCA",
+                "--tip-weights",
+                str(tmp_path / "none.pt"),
+                *small,
+            ]
+        )
+        == 2
+    )
