@@ -17,7 +17,8 @@ held-out frames), and scored again.
 
 Prints ``key: value`` lines: ``dice_before``, ``dice_after``, ``cldice_*``,
 ``tip_median_px_*``, ``tip_p95_px_*``, ``tip_miss_*``, ``seg_finetune_s``,
-``tip_finetune_s``, ``finetune_s``, and the import checks. The fine-tuned weights stay in
+``tip_finetune_s``, ``finetune_s`` (wall) and ``*_cpu_s`` (CPU seconds of the process: the
+wall time on an idle core), and the import checks. The fine-tuned weights stay in
 ``OUT/seg/frunet.pt`` and ``OUT/tip/tip_yolov8n.pt`` (for ``benchmarks.adaptation_nav``).
 Phantom seeds 7000-7009 (labelled) and 7100-7149 (held out): below the reserved 10000-99999.
 """
@@ -195,7 +196,7 @@ def main(argv: list[str] | None = None) -> int:
     masks = load_masks(images, paths["coco"])
     masks.raise_if_errors()
     train_seg = [(read_mono(it.image_path), it.mask) for it in masks.items]
-    t1 = time.perf_counter()
+    t1, c1 = time.perf_counter(), time.process_time()
     seg_cfg = SegFinetuneConfig(
         init="shipped",
         epochs=args.seg_epochs,
@@ -205,11 +206,12 @@ def main(argv: list[str] | None = None) -> int:
     )
     seg_sum = finetune_segmenter(seg_cfg, train_seg, out / "seg", data_note="benchmarks.adaptation")
     res["seg_finetune_s"] = time.perf_counter() - t1
+    res["seg_finetune_cpu_s"] = time.process_time() - c1
     tips = load_tips(images, paths["yolo"])
     tips.raise_if_errors()
     mm = folder_mm_per_px(images)
     assert mm is not None
-    t2 = time.perf_counter()
+    t2, c2 = time.perf_counter(), time.process_time()
     tip_cfg = TipFinetuneConfig(
         init="shipped", epochs=args.tip_epochs, val_fraction=0.0, seed=args.seed
     )
@@ -217,7 +219,11 @@ def main(argv: list[str] | None = None) -> int:
         tip_cfg, labelled_samples(tips.items, mm), out / "tip", data_note="benchmarks.adaptation"
     )
     res["tip_finetune_s"] = time.perf_counter() - t2
+    res["tip_finetune_cpu_s"] = time.process_time() - c2
     res["finetune_s"] = res["seg_finetune_s"] + res["tip_finetune_s"]  # type: ignore[operator]
+    # CPU seconds of this process: what the wall time would be on an idle core (the wall
+    # time on a shared machine is mostly waiting).
+    res["finetune_cpu_s"] = res["seg_finetune_cpu_s"] + res["tip_finetune_cpu_s"]  # type: ignore[operator]
     res["seg_train_loss_before"] = seg_sum["train_loss_before"]
     res["seg_train_loss_after"] = seg_sum["train_loss_after"]
 

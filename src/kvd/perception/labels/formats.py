@@ -401,7 +401,7 @@ def write_labelme(
         shapes.append(
             {"label": "tip", "points": [pt], "shape_type": "point", "group_id": None, "flags": {}}
         )
-    data = {
+    data: dict[str, object] = {
         "version": "5.4.1",
         "flags": {},
         "shapes": shapes,

@@ -168,7 +168,9 @@ def image_loss(model: FRUNet, images: Sequence[np.ndarray], targets: Sequence[np
     return float(np.mean(losses))
 
 
-def _sim_working(config: SegFinetuneConfig, width: int, out: Path, progress: bool) -> tuple:
+def _sim_working(
+    config: SegFinetuneConfig, width: int, out: Path, progress: bool
+) -> tuple[list[np.ndarray], list[np.ndarray]]:
     cache = out / f"sim_frames_{config.seed}_{config.sim_images}_{width}.npz"
     if cache.exists():
         data = np.load(cache)
@@ -221,7 +223,8 @@ def finetune_segmenter(
     user = PatchSampler(images, targets, config.patch)
     sim = None
     if config.mix_sim > 0:
-        sim = PatchSampler(*_sim_working(config, width, out, progress), config.patch)
+        sim_images, sim_targets = _sim_working(config, width, out, progress)
+        sim = PatchSampler(sim_images, sim_targets, config.patch)
     sampler = MixedSampler(user, sim, config.mix_sim)
 
     optimizer = torch.optim.Adam(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
