@@ -241,7 +241,9 @@ def finetune_tip_detector(
         time_h=config.time_h,
         close_mosaic=min(2, config.epochs),
     )
-    weights = train_tip_model(data_yaml, out, tc, init_weights=init, resume=resume, keep="last")
+    weights = train_tip_model(
+        data_yaml, out, tc, init_weights=init, resume=resume, keep="last", validate=bool(val)
+    )
     seconds = time.perf_counter() - t0
     summary: dict = {
         "weights": str(weights),

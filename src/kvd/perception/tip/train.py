@@ -71,6 +71,7 @@ def train_tip_model(
     init_weights: str | Path | None = None,
     resume: bool = False,
     keep: str = "best",
+    validate: bool = True,
 ) -> Path:
     """Train a YOLOv8 tip model offline on a dataset from :func:`write_yolo_dataset`.
 
@@ -82,6 +83,8 @@ def train_tip_model(
             ``tip_yolov8n.pt``); None builds ``config.model_cfg`` from scratch.
         keep: ``"best"`` (ultralytics' best validation fitness) or ``"last"`` (the final
             epoch: nothing chosen on the validation crops, so they stay held out).
+        validate: Validate after every epoch (False: after the last one only, which saves
+            time when the validation crops are the training crops).
         resume: Continue the interrupted run in ``out_dir/run`` from its ``last.pt``
             (ultralytics keeps the epoch, optimizer and settings there).
 
@@ -115,6 +118,7 @@ def train_tip_model(
         patience=config.patience,
         warmup_epochs=config.warmup_epochs,
         nbs=config.batch,
+        val=validate,
         **({} if config.time_h is None else {"time": config.time_h}),
         project=str(out),
         name="run",
