@@ -220,7 +220,10 @@ def finetune_tip_detector(
             raise ValueError(
                 f"{out} holds another tip run (settings or frames differ); use another --out"
             )
-        resume = last.is_file() and not (out / "eval.json").exists()
+        if (out / "eval.json").exists() and (out / "tip_yolov8n.pt").exists():
+            print(f"{out} already holds this finished run: nothing to do")
+            return json.loads((out / "eval.json").read_text())
+        resume = last.is_file()
     info_path.write_text(json.dumps({"run": run_info}, indent=1))
     t0 = time.perf_counter()
     init = init_weights_path(config.init)
