@@ -152,3 +152,23 @@ def test_labelling_page_serves_the_prediction_and_saves_the_labels(tmp_path):
     assert client.get("/api/frame/../secret.png").status_code == 404
     assert client.post("/api/label/a.png", json={"tip_px": [500, 5]}).status_code == 400
     assert "canvas" in client.get("/").text
+
+
+def test_run_takes_the_bench_configs_weights_unless_given(tmp_path):
+    import argparse
+
+    from kvd.cli.run import _env_overrides
+    from kvd.hardware.config import bench_config_from_dict
+
+    seg, tip = tmp_path / "seg.pt", tmp_path / "tip.pt"
+    shutil.copyfile(SHIPPED_SEG_WEIGHTS, seg)
+    shutil.copyfile(SHIPPED_TIP_WEIGHTS, tip)
+    bench = bench_config_from_dict({"seg_weights": str(seg), "tip_weights": str(tip)})
+    args = argparse.Namespace(
+        seg_weights=None, tip_weights=None, tip="yolo", segmenter="frunet", initial_rotation_deg=0.0
+    )
+    o = _env_overrides(args, "LSA", 10, bench)
+    assert (o["segmenter_weights"], o["detector_weights"]) == (str(seg), str(tip))
+    args.tip_weights = SHIPPED_TIP_WEIGHTS
+    o = _env_overrides(args, "LSA", 10, bench)
+    assert (o["segmenter_weights"], o["detector_weights"]) == (str(seg), str(SHIPPED_TIP_WEIGHTS))
