@@ -45,7 +45,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--mm-per-px", type=float, default=None, help="frame scale (default: DIR/manifest.json)"
     )
     p.add_argument("--skip-invalid", action="store_true", help="use only the valid label files")
-    p.add_argument("--epochs", type=int, default=None, help="default: 20 (sim), 15 (labelled)")
+    p.add_argument(
+        "--mining-epochs",
+        type=int,
+        default=5,
+        help="labelled: epochs of a second round with the first round's false detections as "
+        "negatives (0: none)",
+    )
+    p.add_argument("--epochs", type=int, default=None, help="default: 20 (sim), 12 (labelled)")
     p.add_argument("--frames", type=int, default=400, help="sim frames to record")
     p.add_argument("--seed", type=int, default=0, help="seed of phantoms, actions and training")
     p.add_argument("--imgsz", type=int, default=192, help="network input (crop) size, px")
@@ -109,7 +116,8 @@ def _finetune(args: argparse.Namespace) -> int:
     try:
         config = TipFinetuneConfig(
             init=args.init,
-            epochs=args.epochs or 15,
+            epochs=args.epochs or 12,
+            mining_epochs=args.mining_epochs,
             imgsz=args.imgsz,
             batch=args.batch,
             val_fraction=args.val_fraction,

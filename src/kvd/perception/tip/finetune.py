@@ -4,9 +4,10 @@ weights, held-out split, optional sim frames mixed in, resume, model card, evalu
 from __future__ import annotations
 
 import json
+import shutil
 import time
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import cv2
@@ -44,11 +45,18 @@ class TipFinetuneConfig:
         mix_sim: Share of the training frames that are simulated frames of random phantoms
             (training appearance randomization), in [0, 1).
         time_h: Wall-time budget (ultralytics re-plans the epochs to fit), or None.
+        mining_epochs: Epochs of a second round on the first round's weights, with hard
+            negatives added: the detector's own confident false detections on the training
+            frames (typically the wire's proximal end, which a person's labels never mark
+            and random negative crops rarely hit); 0: one round only.
+        mining_candidates: Coarse candidates per frame checked for false detections.
+        mining_crops: Negative crops per false detection (centred, then shifted at random
+            by up to a quarter crop): one false detection is a few crops among hundreds.
         seed: Split, crops and training.
     """
 
     init: str = "shipped"
-    epochs: int = 15
+    epochs: int = 12
     imgsz: int = 192
     batch: int = 16
     crops_per_frame: int = 12
@@ -57,10 +65,23 @@ class TipFinetuneConfig:
     val_fraction: float = 0.2
     mix_sim: float = 0.0
     time_h: float | None = None
+    mining_epochs: int = 5
+    mining_candidates: int = 5
+    mining_crops: int = 6
     seed: int = 0
 
     def __post_init__(self) -> None:
-        for name, lo in (("epochs", 1), ("batch", 1), ("crops_per_frame", 1)):
+        if self.mining_epochs < 0:
+            raise ValueError(
+                f"TipFinetuneConfig.mining_epochs must be >= 0, got {self.mining_epochs}"
+            )
+        for name, lo in (
+            ("epochs", 1),
+            ("batch", 1),
+            ("crops_per_frame", 1),
+            ("mining_candidates", 1),
+            ("mining_crops", 1),
+        ):
             if getattr(self, name) < lo:
                 raise ValueError(
                     f"TipFinetuneConfig.{name} must be >= {lo}, got {getattr(self, name)}"
@@ -163,6 +184,51 @@ def write_labelled_dataset(
     return yaml_path
 
 
+def mine_hard_negatives(
+    weights: Path,
+    samples: Sequence[FrameSample],
+    out_dir: Path,
+    config: TipFinetuneConfig,
+) -> int:
+    """Write crops of the detector's confident false detections on labelled frames as
+    negatives into ``out_dir`` (``images/train``, ``labels/train``); returns how many.
+
+    Each frame gets a whole-frame search (no tracker hint, as after a lost track); every
+    candidate whose full-resolution check is still confident (>= the detector's threshold)
+    and whose crop would not hold the labelled tip becomes ``config.mining_crops`` negative
+    crops (centred, then shifted by up to a quarter crop). Hand-written: hard-negative mining is a training
+    strategy ultralytics does not offer.
+    """
+    from kvd.perception.tip.yolo import YoloTipConfig, YoloTipDetector
+
+    det = YoloTipDetector(weights, YoloTipConfig(candidates=config.mining_candidates))
+    rng = np.random.default_rng([config.seed, 13])
+    n = config.imgsz
+    count = 0
+    for i, s in enumerate(samples):
+        if len(s.wire_px):  # sim frames have their wire-shaft negatives already
+            continue
+        box = config.box_mm / s.mm_per_px if s.box_px is None else s.box_px
+        for box_px, _ in det._coarse(s.frame, None):
+            c = 0.5 * (box_px[:2] + box_px[2:])
+            if np.max(np.abs(c - s.tip_px)) <= n / 2 + box:  # the tip would be in the crop
+                continue
+            crop, _ = crop_window(s.frame, c, n, 1)
+            if not det._predict(crop):
+                continue  # the fine stage already rejects it
+            shifts = [np.zeros(2), *rng.uniform(-n / 4, n / 4, (config.mining_crops - 1, 2))]
+            for k, shift in enumerate(shifts):
+                centre = c + np.asarray(shift)
+                if np.max(np.abs(centre - s.tip_px)) <= n / 2 + box:
+                    continue
+                img, _ = crop_window(s.frame, centre, n, 1)
+                stem = f"hard_{i:05d}_{count}_{k}"
+                cv2.imwrite(str(out_dir / "images" / "train" / f"{stem}.png"), img)
+                (out_dir / "labels" / "train" / f"{stem}.txt").write_text("")
+            count += 1
+    return count
+
+
 def sim_samples(n: int, seed: int) -> list[FrameSample]:
     """``n`` sim frames of random phantoms (training appearance) for ``mix_sim``."""
     from kvd.perception.tip.dataset import SimDriveConfig, flatten, sim_episodes
@@ -244,15 +310,46 @@ def finetune_tip_detector(
         time_h=config.time_h,
         close_mosaic=min(2, config.epochs),
     )
-    weights = train_tip_model(
-        data_yaml, out, tc, init_weights=init, resume=resume, keep="last", validate=bool(val)
-    )
+    round1 = out / "round1.pt"
+    if not round1.is_file():
+        weights = train_tip_model(
+            data_yaml, out, tc, init_weights=init, resume=resume, keep="last", validate=bool(val)
+        )
+        weights.replace(round1)
+    weights, n_hard = round1, 0
+    if config.mining_epochs > 0:
+        last2 = out / "run2" / "weights" / "last.pt"
+        if not last2.is_file():
+            n_hard = mine_hard_negatives(round1, train, out / "dataset", config)
+            print(f"hard negatives: {n_hard} false detections on the training frames")
+            (out / "hard_negatives.json").write_text(json.dumps({"false_detections": n_hard}))
+        else:
+            n_hard = json.loads((out / "hard_negatives.json").read_text())["false_detections"]
+        if n_hard:
+            tc2 = replace(
+                tc, epochs=config.mining_epochs, close_mosaic=min(2, config.mining_epochs)
+            )
+            weights = train_tip_model(
+                data_yaml,
+                out,
+                tc2,
+                init_weights=round1,
+                resume=last2.is_file(),
+                keep="last",
+                validate=bool(val),
+                run_name="run2",
+            )
+    final = out / "tip_yolov8n.pt"
+    if weights != final:
+        shutil.copyfile(weights, final)
+    weights = final
     seconds = time.perf_counter() - t0
     summary: dict = {
         "weights": str(weights),
         "init": "scratch" if init is None else str(init),
         "n_train": len(train),
         "n_val": len(val),
+        "hard_negatives": n_hard,
         "train_seconds": round(seconds, 1),
     }
     metrics: dict[str, float] = {}
@@ -294,8 +391,11 @@ def _card(
             f"{config.crops_per_frame} 4x-downscaled {config.imgsz} px crops with the tip, "
             f"{config.negatives_per_frame} without. {data_note}",
             "Training": f"ultralytics, offline, {config.epochs} epochs, batch {config.batch}, "
-            f"imgsz {config.imgsz}; the last epoch's weights are kept (none chosen on the "
-            f"held-out frames); {summary['train_seconds']:.0f} s including the crops.",
+            f"imgsz {config.imgsz}; then {config.mining_epochs if summary['hard_negatives'] else 0} "
+            f"epochs more with {summary['hard_negatives']} hard negatives (the first round's "
+            f"false detections on the training frames, {config.mining_crops} crops each); the last epoch's weights "
+            f"are kept (none chosen on the held-out frames); {summary['train_seconds']:.0f} s "
+            "including the crops.",
             "Command": f"`{command_line()}`",
             "Use": "`kvd run --tip-weights THIS_FILE` (also `kvd demo`, `tip_weights:` in bench.yaml)",
             "Held-out evaluation": "each frame searched without a tracker hint; a miss is no "

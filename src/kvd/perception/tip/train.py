@@ -72,6 +72,7 @@ def train_tip_model(
     resume: bool = False,
     keep: str = "best",
     validate: bool = True,
+    run_name: str = "run",
 ) -> Path:
     """Train a YOLOv8 tip model offline on a dataset from :func:`write_yolo_dataset`.
 
@@ -85,6 +86,7 @@ def train_tip_model(
             epoch: nothing chosen on the validation crops, so they stay held out).
         validate: Validate after every epoch (False: after the last one only, which saves
             time when the validation crops are the training crops).
+        run_name: ultralytics' run folder under ``out_dir``.
         resume: Continue the interrupted run in ``out_dir/run`` from its ``last.pt``
             (ultralytics keeps the epoch, optimizer and settings there).
 
@@ -98,10 +100,10 @@ def train_tip_model(
     ultralytics = import_ultralytics_offline()
     out = Path(out_dir).resolve()
     out.mkdir(parents=True, exist_ok=True)
-    last = out / "run" / "weights" / "last.pt"
+    last = out / run_name / "weights" / "last.pt"
     if resume and last.is_file():
         ultralytics.YOLO(str(last), task="detect").train(resume=True)
-        return _copy_best(out, keep)
+        return _copy_best(out, keep, run_name)
     model = ultralytics.YOLO(str(init_weights or config.model_cfg), task="detect")
     model.train(
         data=str(Path(data_yaml).resolve()),
@@ -121,17 +123,17 @@ def train_tip_model(
         val=validate,
         **({} if config.time_h is None else {"time": config.time_h}),
         project=str(out),
-        name="run",
+        name=run_name,
         exist_ok=True,
         pretrained=init_weights is not None,
         flipud=0.5,  # the wire can point any way: vertical flips are as valid as horizontal
         verbose=False,
     )
-    return _copy_best(out, keep)
+    return _copy_best(out, keep, run_name)
 
 
-def _copy_best(out: Path, keep: str = "best") -> Path:
-    run = out / "run" / "weights"
+def _copy_best(out: Path, keep: str = "best", run_name: str = "run") -> Path:
+    run = out / run_name / "weights"
     best = run / "best.pt" if keep == "best" and (run / "best.pt").exists() else run / "last.pt"
     final = out / "tip_yolov8n.pt"
     shutil.copyfile(best, final)
