@@ -143,8 +143,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--held-out", type=int, default=50, help="held-out frames")
     p.add_argument("--seg-epochs", type=int, default=10)
     p.add_argument("--seg-iterations", type=int, default=40, help="steps per epoch")
-    p.add_argument("--tip-epochs", type=int, default=15)
+    p.add_argument("--tip-epochs", type=int, default=12)
+    p.add_argument("--mining-epochs", type=int, default=5, help="hard-negative round; 0: none")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--parts",
+        nargs="+",
+        choices=("seg", "tip"),
+        default=["seg", "tip"],
+        help="measure FR-UNet, the tip detector or both",
+    )
     args = p.parse_args(argv)
 
     import torch
@@ -178,58 +186,79 @@ def main(argv: list[str] | None = None) -> int:
     ]
 
     def score(prefix: str, seg_weights: Path | None, tip_weights: Path | None) -> None:
-        seg = evaluate_segmentation(VesselSegmenter(seg_weights), frames=held_seg, progress=True)
-        tip = evaluate_tip_detector(
-            YoloTipDetector(tip_weights), held_tip, use_tracker=False, total=len(held_tip)
-        )
-        res[f"dice_{prefix}"] = seg["seg_dice"]
-        res[f"dice_min_{prefix}"] = seg["seg_dice_min"]
-        res[f"cldice_{prefix}"] = seg["seg_cldice"]
-        res[f"tip_median_px_{prefix}"] = tip["tip_median_px"]
-        res[f"tip_p95_px_{prefix}"] = tip["tip_p95_px"]
-        res[f"tip_miss_{prefix}"] = tip["tip_miss_rate"]
+        if "seg" in args.parts:
+            seg = evaluate_segmentation(
+                VesselSegmenter(seg_weights), frames=held_seg, progress=True
+            )
+            res[f"dice_{prefix}"] = seg["seg_dice"]
+            res[f"dice_min_{prefix}"] = seg["seg_dice_min"]
+            res[f"cldice_{prefix}"] = seg["seg_cldice"]
+        if "tip" in args.parts:
+            tip = evaluate_tip_detector(
+                YoloTipDetector(tip_weights), held_tip, use_tracker=False, total=len(held_tip)
+            )
+            res[f"tip_median_px_{prefix}"] = tip["tip_median_px"]
+            res[f"tip_p95_px_{prefix}"] = tip["tip_p95_px"]
+            res[f"tip_miss_{prefix}"] = tip["tip_miss_rate"]
 
     score("before", None, None)
 
     # Fine-tuning reads the user's folder through the importers, as `kvd perception train-*`.
     images = folder / "images"
-    masks = load_masks(images, paths["coco"])
-    masks.raise_if_errors()
-    train_seg = [(read_mono(it.image_path), it.mask) for it in masks.items]
-    t1, c1 = time.perf_counter(), time.process_time()
-    seg_cfg = SegFinetuneConfig(
-        init="shipped",
-        epochs=args.seg_epochs,
-        iterations_per_epoch=args.seg_iterations,
-        val_fraction=0.0,
-        seed=args.seed,
-    )
-    seg_sum = finetune_segmenter(seg_cfg, train_seg, out / "seg", data_note="benchmarks.adaptation")
-    res["seg_finetune_s"] = time.perf_counter() - t1
-    res["seg_finetune_cpu_s"] = time.process_time() - c1
-    tips = load_tips(images, paths["yolo"])
-    tips.raise_if_errors()
-    mm = folder_mm_per_px(images)
-    assert mm is not None
-    t2, c2 = time.perf_counter(), time.process_time()
-    tip_cfg = TipFinetuneConfig(
-        init="shipped", epochs=args.tip_epochs, val_fraction=0.0, seed=args.seed
-    )
-    tip_sum = finetune_tip_detector(
-        tip_cfg, labelled_samples(tips.items, mm), out / "tip", data_note="benchmarks.adaptation"
-    )
-    res["tip_finetune_s"] = time.perf_counter() - t2
-    res["tip_finetune_cpu_s"] = time.process_time() - c2
+    seg_weights = tip_weights = None
+    res["seg_finetune_s"] = res["seg_finetune_cpu_s"] = 0.0
+    res["tip_finetune_s"] = res["tip_finetune_cpu_s"] = 0.0
+    if "seg" in args.parts:
+        masks = load_masks(images, paths["coco"])
+        masks.raise_if_errors()
+        train_seg = [(read_mono(it.image_path), it.mask) for it in masks.items]
+        t1, c1 = time.perf_counter(), time.process_time()
+        seg_cfg = SegFinetuneConfig(
+            init="shipped",
+            epochs=args.seg_epochs,
+            iterations_per_epoch=args.seg_iterations,
+            val_fraction=0.0,
+            seed=args.seed,
+        )
+        seg_sum = finetune_segmenter(
+            seg_cfg, train_seg, out / "seg", data_note="benchmarks.adaptation"
+        )
+        res["seg_finetune_s"] = time.perf_counter() - t1
+        res["seg_finetune_cpu_s"] = time.process_time() - c1
+        res["seg_train_loss_before"] = seg_sum["train_loss_before"]
+        res["seg_train_loss_after"] = seg_sum["train_loss_after"]
+        seg_weights = Path(seg_sum["weights"])
+    if "tip" in args.parts:
+        tips = load_tips(images, paths["yolo"])
+        tips.raise_if_errors()
+        mm = folder_mm_per_px(images)
+        assert mm is not None
+        t2, c2 = time.perf_counter(), time.process_time()
+        tip_cfg = TipFinetuneConfig(
+            init="shipped",
+            epochs=args.tip_epochs,
+            mining_epochs=args.mining_epochs,
+            val_fraction=0.0,
+            seed=args.seed,
+        )
+        tip_sum = finetune_tip_detector(
+            tip_cfg,
+            labelled_samples(tips.items, mm),
+            out / "tip",
+            data_note="benchmarks.adaptation",
+        )
+        res["tip_finetune_s"] = time.perf_counter() - t2
+        res["tip_finetune_cpu_s"] = time.process_time() - c2
+        res["tip_hard_negatives"] = float(tip_sum["hard_negatives"])
+        tip_weights = Path(tip_sum["weights"])
     res["finetune_s"] = res["seg_finetune_s"] + res["tip_finetune_s"]  # type: ignore[operator]
     # CPU seconds of this process: what the wall time would be on an idle core (the wall
     # time on a shared machine is mostly waiting).
     res["finetune_cpu_s"] = res["seg_finetune_cpu_s"] + res["tip_finetune_cpu_s"]  # type: ignore[operator]
-    res["seg_train_loss_before"] = seg_sum["train_loss_before"]
-    res["seg_train_loss_after"] = seg_sum["train_loss_after"]
 
-    score("after", Path(seg_sum["weights"]), Path(tip_sum["weights"]))
-    res["seg_weights"] = seg_sum["weights"]
-    res["tip_weights"] = tip_sum["weights"]
+    score("after", seg_weights, tip_weights)
+    res["seg_weights"] = str(seg_weights)
+    res["tip_weights"] = str(tip_weights)
     res["total_s"] = time.perf_counter() - t0
     (out / "adaptation.json").write_text(json.dumps(res, indent=1) + "\n")
     for k, v in res.items():
