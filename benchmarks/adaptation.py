@@ -143,8 +143,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--held-out", type=int, default=50, help="held-out frames")
     p.add_argument("--seg-epochs", type=int, default=10)
     p.add_argument("--seg-iterations", type=int, default=40, help="steps per epoch")
-    p.add_argument("--tip-epochs", type=int, default=12)
-    p.add_argument("--mining-epochs", type=int, default=5, help="hard-negative round; 0: none")
+    p.add_argument("--tip-epochs", type=int, default=15)
+    p.add_argument("--mining-epochs", type=int, default=0, help="hard-negative round; 0: none")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument(
         "--parts",

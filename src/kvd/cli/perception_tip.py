@@ -48,11 +48,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--mining-epochs",
         type=int,
-        default=5,
+        default=0,
         help="labelled: epochs of a second round with the first round's false detections as "
-        "negatives (0: none)",
+        "negatives (default 0: none; measured harmful so far, see docs/perception_adaptation.md)",
     )
-    p.add_argument("--epochs", type=int, default=None, help="default: 20 (sim), 12 (labelled)")
+    p.add_argument("--epochs", type=int, default=None, help="default: 20 (sim), 15 (labelled)")
     p.add_argument("--frames", type=int, default=400, help="sim frames to record")
     p.add_argument("--seed", type=int, default=0, help="seed of phantoms, actions and training")
     p.add_argument("--imgsz", type=int, default=192, help="network input (crop) size, px")
@@ -116,7 +116,7 @@ def _finetune(args: argparse.Namespace) -> int:
     try:
         config = TipFinetuneConfig(
             init=args.init,
-            epochs=args.epochs or 12,
+            epochs=args.epochs or 15,
             mining_epochs=args.mining_epochs,
             imgsz=args.imgsz,
             batch=args.batch,

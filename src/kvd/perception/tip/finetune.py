@@ -48,7 +48,9 @@ class TipFinetuneConfig:
         mining_epochs: Epochs of a second round on the first round's weights, with hard
             negatives added: the detector's own confident false detections on the training
             frames (typically the wire's proximal end, which a person's labels never mark
-            and random negative crops rarely hit); 0: one round only.
+            and random negative crops rarely hit); 0 (default): one round only. Measured
+            harmful as it stands (``benchmarks.adaptation``: held-out misses 36% with 12 + 5
+            epochs against 6% with 15 epochs and no mining), so it is off by default.
         mining_candidates: Coarse candidates per frame checked for false detections.
         mining_crops: Negative crops per false detection (centred, then shifted at random
             by up to a quarter crop): one false detection is a few crops among hundreds.
@@ -56,7 +58,7 @@ class TipFinetuneConfig:
     """
 
     init: str = "shipped"
-    epochs: int = 12
+    epochs: int = 15
     imgsz: int = 192
     batch: int = 16
     crops_per_frame: int = 12
@@ -65,7 +67,7 @@ class TipFinetuneConfig:
     val_fraction: float = 0.2
     mix_sim: float = 0.0
     time_h: float | None = None
-    mining_epochs: int = 5
+    mining_epochs: int = 0
     mining_candidates: int = 5
     mining_crops: int = 6
     seed: int = 0
