@@ -65,19 +65,46 @@ class TrainConfig:
 
 
 def train_tip_model(
-    data_yaml: str | Path, out_dir: str | Path, config: TrainConfig = TrainConfig()
+    data_yaml: str | Path,
+    out_dir: str | Path,
+    config: TrainConfig = TrainConfig(),
+    init_weights: str | Path | None = None,
+    resume: bool = False,
+    keep: str = "best",
+    validate: bool = True,
+    run_name: str = "run",
 ) -> Path:
     """Train a YOLOv8 tip model offline on a dataset from :func:`write_yolo_dataset`.
+
+    Args:
+        data_yaml: The dataset.
+        out_dir: Output folder (ultralytics' run goes to ``out_dir/run``).
+        config: Training settings.
+        init_weights: Start from these weights (fine-tuning, e.g. the shipped
+            ``tip_yolov8n.pt``); None builds ``config.model_cfg`` from scratch.
+        keep: ``"best"`` (ultralytics' best validation fitness) or ``"last"`` (the final
+            epoch: nothing chosen on the validation crops, so they stay held out).
+        validate: Validate after every epoch (False: after the last one only, which saves
+            time when the validation crops are the training crops).
+        run_name: ultralytics' run folder under ``out_dir``.
+        resume: Continue the interrupted run in ``out_dir/run`` from its ``last.pt``
+            (ultralytics keeps the epoch, optimizer and settings there).
 
     Returns:
         Path of the best weights, copied to ``out_dir/tip_yolov8n.pt``.
     """
     from kvd.perception.tip.yolo import import_ultralytics_offline
 
+    if keep not in ("best", "last"):
+        raise ValueError(f"keep must be 'best' or 'last', got {keep!r}")
     ultralytics = import_ultralytics_offline()
     out = Path(out_dir).resolve()
     out.mkdir(parents=True, exist_ok=True)
-    model = ultralytics.YOLO(config.model_cfg, task="detect")
+    last = out / run_name / "weights" / "last.pt"
+    if resume and last.is_file():
+        ultralytics.YOLO(str(last), task="detect").train(resume=True)
+        return _copy_best(out, keep, run_name)
+    model = ultralytics.YOLO(str(init_weights or config.model_cfg), task="detect")
     model.train(
         data=str(Path(data_yaml).resolve()),
         epochs=config.epochs,
@@ -93,16 +120,21 @@ def train_tip_model(
         patience=config.patience,
         warmup_epochs=config.warmup_epochs,
         nbs=config.batch,
+        val=validate,
         **({} if config.time_h is None else {"time": config.time_h}),
         project=str(out),
-        name="run",
+        name=run_name,
         exist_ok=True,
-        pretrained=False,
+        pretrained=init_weights is not None,
         flipud=0.5,  # the wire can point any way: vertical flips are as valid as horizontal
         verbose=False,
     )
-    run = out / "run" / "weights"
-    best = run / "best.pt" if (run / "best.pt").exists() else run / "last.pt"
+    return _copy_best(out, keep, run_name)
+
+
+def _copy_best(out: Path, keep: str = "best", run_name: str = "run") -> Path:
+    run = out / run_name / "weights"
+    best = run / "best.pt" if keep == "best" and (run / "best.pt").exists() else run / "last.pt"
     final = out / "tip_yolov8n.pt"
     shutil.copyfile(best, final)
     return final
