@@ -226,6 +226,14 @@ def _bench_platform(
     bench's target pixel and movement range to the env ``overrides``."""
     config, frame_source = load_bench(args, stack, out)
     bench_env_overrides(config, env_cfg, target, overrides)
+    # The bench config's perception weights, unless given on the command line.
+    overrides.update(
+        {
+            k: v
+            for k, v in _env_overrides(args, target, overrides["max_episode_steps"], config).items()
+            if k in ("detector_weights", "segmenter_weights")
+        }
+    )
     return connect_bench(config, frame_source, stack, out), config
 
 
@@ -264,13 +272,6 @@ def bench_env_overrides(config: Any, env_cfg: Any, target: str, overrides: dict[
         overrides["target_px"] = config.target_px(target)
     except ValueError as exc:
         raise _SetupError(str(exc)) from exc
-    overrides.update(
-        {
-            k: v
-            for k, v in _env_overrides(args, target, overrides["max_episode_steps"], config).items()
-            if k in ("detector_weights", "segmenter_weights")
-        }
-    )
     # Algorithm 1's movement range [-d_b, d_f] is the bench's own safety range.
     overrides["forward_range_mm"] = lim.forward_range_mm
     overrides["backward_range_mm"] = lim.backward_range_mm

@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from kvd.atomic import torch_save
 from kvd.perception.segmentation.dataset import (
     REFERENCE_WIDTH_PX,
     PatchConfig,
@@ -23,7 +24,6 @@ from kvd.perception.segmentation.dataset import (
 )
 from kvd.perception.segmentation.frunet import FRUNet, FRUNetConfig, pad_to_multiple
 from kvd.perception.segmentation.train import (
-    _atomic_save,
     _cosine,
     bce_dice_loss,
     save_weights,
@@ -275,7 +275,7 @@ def finetune_segmenter(
         )
         seconds += time.perf_counter() - t0
         history.append(float(np.mean(losses)))
-        _atomic_save(
+        torch_save(
             {
                 "config": config.to_dict(),
                 "data": fingerprint,
