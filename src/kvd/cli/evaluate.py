@@ -244,7 +244,11 @@ def _eval(args: argparse.Namespace) -> int:
         if targets is None and args.policy.exists():
             from kvd.evaluation.generalization import trained_target
 
-            targets = list(_TARGETS) if trained_target(args.policy) == "any" else [None]
+            try:
+                any_target = trained_target(args.policy) == "any"
+            except (FileNotFoundError, ValueError):
+                any_target = False  # not a policy: evaluate_policy says what is wrong
+            targets = list(_TARGETS) if any_target else [None]
         targets = targets or [None]
         for target in targets:
             out = args.out or base / "test"

@@ -130,13 +130,18 @@ class RandomizationConfig:
                 raise ValueError(f"RandomizationConfig.{name} must be in [{lo}, {hi}], got {v!r}")
             object.__setattr__(self, name, float(v))
         if self.appearance is not None:
-            from kvd.sim.camera import AppearanceConfig
+            from kvd.sim.camera import Appearance, AppearanceConfig
 
             a = self.appearance
             if isinstance(a, dict):
                 fields: dict[str, Any] = {
                     k: tuple(v) if isinstance(v, list) else v for k, v in a.items()
                 }
+                if isinstance(fields.get("base"), dict):  # the look it draws around, from JSON
+                    base = {
+                        k: tuple(v) if isinstance(v, list) else v for k, v in fields["base"].items()
+                    }
+                    fields["base"] = Appearance(**base)
                 a = AppearanceConfig(**fields)
                 object.__setattr__(self, "appearance", a)
             if not isinstance(a, AppearanceConfig):

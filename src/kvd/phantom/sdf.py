@@ -71,7 +71,7 @@ def sdf_lookup(
     return phi, gx, gy, gz
 
 
-@numba.njit(cache=True, nogil=True, inline="always")
+@numba.njit(cache=True, nogil=True)
 def _bspline2(u: float, n: int) -> tuple[int, float, float, float, float, float, float]:
     """Quadratic B-spline stencil along one axis: first index, weights, derivatives (voxel units).
 
