@@ -8,9 +8,11 @@ from pathlib import Path
 
 from kvd.cli.perception_labels import add_tip_args, load_checked
 
-# Phantom seeds: training and evaluation draw from disjoint ranges.
-TRAIN_PHANTOM_SEED0 = 10_000
-EVAL_PHANTOM_SEED0 = 90_000
+# Phantom seeds of the detector's own data: training 8000 + 1000 * seed (below the range
+# 10000-99999 kept for independent checks), evaluation in the perception evaluation's set
+# (``kvd.perception.segmentation.dataset.EVAL_SEED_BASE`` = 9,000,000 and up).
+TRAIN_PHANTOM_SEED0 = 8_000
+EVAL_PHANTOM_SEED0 = 9_100_000
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -169,6 +171,12 @@ def _train(args: argparse.Namespace) -> int:
 
     n_phantoms = max(1, math.ceil(args.frames / (args.moves + 1)))
     seed0 = TRAIN_PHANTOM_SEED0 + 1000 * args.seed
+    if not (0 <= seed0 and seed0 + n_phantoms <= 10_000):
+        raise SystemExit(
+            f"kvd perception train-tip: --seed {args.seed} would train on phantoms {seed0}.."
+            f"{seed0 + n_phantoms - 1}; training stays below 10000 (10000-99999 are kept for "
+            "independent checks): use --seed 0 or 1"
+        )
     drive = SimDriveConfig(
         phantom_seeds=tuple(range(seed0, seed0 + n_phantoms)),
         episodes_per_phantom=1,
