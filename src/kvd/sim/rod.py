@@ -10,7 +10,8 @@ base motion is solved for static equilibrium. The wire is a polyline of nodes ``
   ``sum_k EI_k / (2 l_k) |kb_k - c_k|^2`` with the curvature binormal
   ``kb_k = 2 e_in x e_out / (|e_in||e_out| + e_in . e_out)`` and the Voronoi length ``l_k`` (``L``,
   and ``L / 2`` at the sheath exit, whose inner edge is held rigid); a stiff shaft and a ~100x
-  softer distal tip whose rest curvature ``c_k`` makes the angled tip (45 deg over 12 mm);
+  softer distal segment (40 mm) whose rest curvature ``c_k`` makes the angled tip (45 deg over
+  its last 20 mm);
 * axial stretch, a stiff penalty ``ks / 2 (|e| - L)^2`` (near-inextensible segments);
 * wall contact through the lumen SDF (negative inside) on the gap ``g = phi + a`` for the wire
   radius ``a``, as an augmented Lagrangian (Bertsekas 1982): the normal force is
@@ -103,7 +104,10 @@ class RodConfig:
         wire_radius_mm: Wire radius (0.035 inch wire: 0.445 mm).
         shaft_bending_stiffness_nmm2: Shaft EI (100 N mm^2 = 1e-4 N m^2).
         tip_bending_stiffness_nmm2: Distal tip EI (about 100x softer than the shaft).
-        soft_tip_length_mm: Length of the soft distal section.
+        soft_tip_length_mm: Length of the soft distal section (40 mm; with 20 mm the converged
+            wall contact drops a pushed wire into the first ostium on the outer curve, the
+            LSA, whatever the rotation, because the short soft tip cannot lead the stiff shaft
+            past it; typical hydrophilic angled wires have 30-80 mm of soft distal section).
         stiffness_transition_mm: Length over which EI grows (geometrically) to the shaft's.
         tip_angle_deg: Rest angle of the angled tip.
         tip_curve_length_mm: Distal length over which the tip angle is spread evenly.
