@@ -261,3 +261,13 @@ def test_shipped_weights_find_tip_on_held_out_sim_frames():
     assert cold is not None
     errors.append(float(np.hypot(*(cold.tip_px - episode[-1].tip_px))))
     assert np.median(errors) < 4.0 and max(errors) < 10.0, errors
+
+
+def test_train_tip_keeps_its_phantoms_out_of_the_reserved_seeds(tmp_path):
+    from kvd.cli.main import main
+    from kvd.cli.perception_tip import EVAL_PHANTOM_SEED0, TRAIN_PHANTOM_SEED0
+
+    assert TRAIN_PHANTOM_SEED0 + 1000 + 999 < 10_000 and EVAL_PHANTOM_SEED0 >= 9_000_000
+    with pytest.raises(SystemExit, match="10000-99999 are kept for independent checks"):
+        main(["perception", "train-tip", "--out", str(tmp_path / "tip"), "--seed", "2"])
+    assert not (tmp_path / "tip").exists()
