@@ -71,8 +71,26 @@ def test_push_pull_only_controller_never_rotates(plat):
 def test_config_rejects_bad_slack():
     with pytest.raises(ValueError, match="slack_mm"):
         ScriptedConfig(slack_mm=50.0, max_slack_mm=40.0)
-    with pytest.raises(ValueError, match="through_ostium_mm"):
-        ScriptedConfig(through_ostium_mm=-1.0)
+    with pytest.raises(ValueError, match="rehearsal_rotations_deg"):
+        ScriptedConfig(rehearsal_rotations_deg=())
+    with pytest.raises(ValueError, match="max_retries"):
+        ScriptedConfig(max_retries=-1)
+
+
+def test_bench_state_round_trip_replays_the_same_moves(plat):
+    # The rehearsing controller relies on this: a saved bench state, restored, gives the
+    # same motion for the same moves.
+    plat.reset(seed=0)
+    plat.move(12.0, 0.0)
+    saved = plat.state()
+    first = [plat.move(6.0, 40.0) for _ in range(3)]
+    tip_a = plat.ground_truth().tip_mm.copy()
+    plat.set_state(saved)
+    again = [plat.move(6.0, 40.0) for _ in range(3)]
+    np.testing.assert_allclose(plat.ground_truth().tip_mm, tip_a, atol=1e-9)
+    assert [r.translation_mm for r in first] == [r.translation_mm for r in again]
+    with pytest.raises(ValueError, match="state"):
+        plat.rod.set_state({"_pos": np.zeros(3)})
 
 
 def _reached(rotate: bool) -> set[tuple[str, str]]:

@@ -57,6 +57,19 @@ class GroundTruth:
     lumen_mask: np.ndarray
 
 
+@dataclass(frozen=True)
+class SimState:
+    """What :meth:`SimPlatform.state` saves.
+
+    Attributes:
+        wire: ``Guidewire.state()`` of the platform's wire.
+        accumulated_translation_mm: The robot's accumulated translation (movement range).
+    """
+
+    wire: dict[str, np.ndarray]
+    accumulated_translation_mm: float
+
+
 class SimPlatform(Platform):
     """A :class:`kvd.platform.Platform` backed by the rod simulator and the sim camera.
 
@@ -235,6 +248,17 @@ class SimPlatform(Platform):
                 "n_increments": float(res.n_increments),
             },
         )
+
+    def state(self) -> SimState:
+        """A snapshot of the bench (the wire and the robot's movement-range count), for
+        :meth:`set_state`: a ground-truth controller can try a move and take it back."""
+        return SimState(self.rod.state(), self._accumulated_mm)
+
+    def set_state(self, state: SimState) -> None:
+        """Put the bench back into a :meth:`state` of its current wire; the same moves then
+        give the same reports (the camera's noise sequence is not rewound)."""
+        self.rod.set_state(state.wire)
+        self._accumulated_mm = float(state.accumulated_translation_mm)
 
     def ground_truth(self) -> GroundTruth:
         """The simulator's true state.

@@ -318,6 +318,8 @@ def _unit(v: np.ndarray, name: str) -> np.ndarray:
 _MAX_RECORDED_INCREMENTS = 1024
 #: Segment pairs the self-contact tracks at most.
 _MAX_SELF_PAIRS = 4096
+#: The arrays a step carries to the next one (the rest is scratch space of the kernels).
+_STATE_ARRAYS = ("_pos", "_lam", "_mult", "_anchor", "_nlag", "_scal")
 
 
 class Guidewire:
@@ -565,6 +567,25 @@ class Guidewire:
         self._ext[: f.shape[0]] = f
 
     # ------------------------------------------------------------------ state
+    def state(self) -> dict[str, np.ndarray]:
+        """A copy of everything a step carries from one action to the next (node positions,
+        contact forces and multipliers, friction stick points and normals, inserted length and
+        base rotation), for :meth:`set_state`."""
+        return {name: getattr(self, name).copy() for name in _STATE_ARRAYS}
+
+    def set_state(self, state: dict[str, np.ndarray]) -> None:
+        """Restore a :meth:`state` of this wire: the same actions then give the same results.
+
+        Raises:
+            ValueError: ``state`` is not a snapshot of a wire of this length.
+        """
+        for name in _STATE_ARRAYS:
+            value = state.get(name) if isinstance(state, dict) else None
+            if not isinstance(value, np.ndarray) or value.shape != getattr(self, name).shape:
+                raise ValueError(f"state is not a Guidewire.state() of this wire ({name!r})")
+        for name in _STATE_ARRAYS:
+            getattr(self, name)[...] = state[name]
+
     @property
     def n_free(self) -> int:
         """Number of free (inserted) nodes."""

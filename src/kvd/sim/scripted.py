@@ -1,27 +1,57 @@
 """A scripted (ground-truth) controller that steers the wire into a named branch.
 
-It stands in for a human operator in tests and demos: it aims the curved tip at the next
-point of the target's centerline path by rotating, advances, and retracts and retries when
-the tip leaves the path (passed the ostium or entered the wrong vessel). It reads
-``SimPlatform.ground_truth()``, so it is a simulator tool, not a policy.
+It stands in for a skilled operator in tests and demos. It feeds the wire up the aorta, and at
+every ostium on the way it sets the tip's rotation so the wire goes the right way: into the
+branch of the path, past any other. Which rotation does that is decided by the wall contact,
+not by free-space geometry (a wire pressed on the outer curvature of the arch drops into the
+first ostium it meets unless the angled tip leads the shaft past it), so the controller
+*rehearses*: it tries each candidate rotation and push on a copy of the bench
+(``SimPlatform.state`` / ``set_state``) and takes the one that gets past the ostium the right
+way in the fewest moves, as an operator who knows the wire would. Inside the target branch it
+swings the tip onto the target. It pulls back and tries again when the tip goes wrong anyway
+(a wrong branch, past the ostium, the shaft looping while the tip is held).
+
+It reads ``SimPlatform.ground_truth()`` and the phantom's centerlines, so it is a simulator
+tool, not a policy.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
 from kvd.platform import MotionReport
+from kvd.sim._navigation import (
+    WALL_MARGIN_SAMPLES,
+    Locator,
+    Ostium,
+    Steering,
+    Where,
+    rotate,
+    target_path_mm,
+    unit,
+    vessel_at,
+)
+
+__all__ = [
+    "PAPER_DELTA_PX",
+    "REFERENCE_WIDTH_PX",
+    "WALL_MARGIN_SAMPLES",
+    "ScriptedConfig",
+    "ScriptedResult",
+    "drive_to_target",
+    "target_path_mm",
+    "tolerance_mm",
+    "vessel_at",
+]
 
 #: The paper's success threshold delta (px) on its full-resolution (2448 px wide) frame.
 PAPER_DELTA_PX = 40.0
 REFERENCE_WIDTH_PX = 2448
-#: A tip counts as inside a branch this many centerline samples (~4 mm) past the parent's
-#: wall; a tip only brushing an ostium's fillet often slips back out by itself.
-WALL_MARGIN_SAMPLES = 8
 
 
 @dataclass(frozen=True)
@@ -31,24 +61,34 @@ class ScriptedConfig:
     Attributes:
         rotate: Steer with rotations; ``False`` only pushes and pulls (the baseline that
             shows branch choice depends on the tip).
-        advance_mm: Push per step while on the path.
-        slow_advance_mm: Push per step near the ostium of the target (finer steering).
-        retract_mm: Pull per step while recovering from a wrong turn.
+        rehearse: At each ostium and inside the target branch, try the candidate rotations
+            and pushes on a copy of the bench and make the best; ``False`` aims the tip by a
+            free-space model instead (into the path's branch, away from others) and relies
+            on retrying.
+        rehearsal_rotations_deg: Tip rotations (relative to the current one) rehearsed; one
+            larger than R is turned over several moves.
+        gate_advances_mm: Pushes per move rehearsed at an ostium.
+        reach_advances_mm: Pushes (pulls if negative) per move rehearsed inside the target.
+        rehearsal_moves: Moves one rehearsed try may take.
+        advance_mm: Push per move while no ostium is near.
+        slow_advance_mm: Push per move inside the target branch and, without rehearsal,
+            near an ostium.
+        retract_mm: Pull per move while recovering from a wrong turn.
         lookahead_mm: How far ahead along the path the aim point lies.
-        approach_mm: Distance before an ostium from which the tip is turned into it (target)
-            or away from it (other branches).
+        approach_mm: Distance before an ostium from which the tip is set for it.
+        commit_mm: Depth past a branch's mouth (~4 mm past the parent's wall) from which a tip
+            has entered it; a shallower tip is only brushing the ostium on its way past.
+        enter_mm: Depth past the mouth of the path's branch from which a rehearsal counts the
+            tip as in (deeper than ``commit_mm``: the next push must not pop it out again).
         retry_backoff_mm: Each further retry at the same ostium starts this much farther back.
+        max_retries: Give up after this many failed tries at one ostium (or at the target).
         final_approach_mm: Inside the target branch and this close, swing the tip onto
             the target (rotation and feed chosen together).
         min_rotation_deg: Rotations smaller than this are skipped (saves motor time).
-        through_ostium_mm: A branch on the path whose own next branch on the path leaves it
-            within this distance of its ostium (the bovine LCA off the common trunk) is
-            entered aiming straight into that next branch.
         max_slack_mm: Inserted wire beyond the tip's progress along the path that counts
             as a loop (the shaft buckling into the arch or ascending aorta while the tip
             is held); the controller then pulls until the slack is below ``slack_mm``.
         slack_mm: Slack left after unlooping.
-        off_path_margin_mm: Clearance beyond the local lumen radius that counts as off path.
         max_steps: Give up after this many moves.
         delta_px: Success tolerance in px of the reference (full-resolution) frame.
         reference_width_px: Width of the frame ``delta_px`` refers to.
@@ -57,18 +97,26 @@ class ScriptedConfig:
     """
 
     rotate: bool = True
-    advance_mm: float = 8.0
+    rehearse: bool = True
+    rehearsal_rotations_deg: tuple[float, ...] = (
+        0.0, 45.0, -45.0, 90.0, -90.0, 135.0, -135.0, 180.0,
+    )  # fmt: skip
+    gate_advances_mm: tuple[float, ...] = (4.0, 8.0)
+    reach_advances_mm: tuple[float, ...] = (2.0, 4.0, 8.0, -2.0)
+    rehearsal_moves: int = 12
+    advance_mm: float = 15.0
     slow_advance_mm: float = 3.0
     retract_mm: float = 10.0
     lookahead_mm: float = 8.0
     approach_mm: float = 25.0
-    retry_backoff_mm: float = 0.0
+    commit_mm: float = 4.0
+    enter_mm: float = 8.0
+    retry_backoff_mm: float = 5.0
+    max_retries: int = 4
     final_approach_mm: float = 15.0
     min_rotation_deg: float = 8.0
-    through_ostium_mm: float = 12.0
     max_slack_mm: float = 120.0
     slack_mm: float = 40.0
-    off_path_margin_mm: float = 1.0
     max_steps: int = 400
     delta_px: float = PAPER_DELTA_PX
     in_plane: bool = True
@@ -83,45 +131,59 @@ class ScriptedConfig:
             "approach_mm",
             "delta_px",
         ):
+            _check_range(self, name, 0.0, 100.0, low_open=True)
+        for name, hi in (
+            ("commit_mm", 30.0),
+            ("enter_mm", 30.0),
+            ("retry_backoff_mm", 50.0),
+            ("final_approach_mm", 100.0),
+            ("min_rotation_deg", 90.0),
+        ):
+            _check_range(self, name, 0.0, hi)
+        if not self.rehearsal_rotations_deg or not all(
+            math.isfinite(a) and abs(a) <= 360 for a in self.rehearsal_rotations_deg
+        ):
+            raise ValueError(
+                "ScriptedConfig.rehearsal_rotations_deg must be a non-empty tuple of angles in "
+                f"[-360, 360], got {self.rehearsal_rotations_deg!r}"
+            )
+        for name in ("gate_advances_mm", "reach_advances_mm"):
             value = getattr(self, name)
-            if not (math.isfinite(value) and 0 < value <= 100):
-                raise ValueError(f"ScriptedConfig.{name} must be in (0, 100], got {value!r}")
-        if not (0 <= self.retry_backoff_mm <= 50):
-            raise ValueError(
-                f"ScriptedConfig.retry_backoff_mm must be in [0, 50], got {self.retry_backoff_mm!r}"
-            )
-        if not (0 <= self.final_approach_mm <= 100):
-            raise ValueError(
-                f"ScriptedConfig.final_approach_mm must be in [0, 100], got {self.final_approach_mm!r}"
-            )
-        if not (0 <= self.through_ostium_mm <= 50):
-            raise ValueError(
-                "ScriptedConfig.through_ostium_mm must be in [0, 50], "
-                f"got {self.through_ostium_mm!r}"
-            )
+            if not value or not all(math.isfinite(t) and 0 < abs(t) <= 100 for t in value):
+                raise ValueError(
+                    f"ScriptedConfig.{name} must be a non-empty tuple of nonzero moves of at "
+                    f"most 100 mm, got {value!r}"
+                )
         if not (0 < self.slack_mm < self.max_slack_mm <= 1000):
             raise ValueError(
                 "ScriptedConfig.slack_mm and max_slack_mm must satisfy "
                 f"0 < slack_mm < max_slack_mm <= 1000, got {self.slack_mm!r}, "
                 f"{self.max_slack_mm!r}"
             )
-        if not (0 <= self.min_rotation_deg <= 90):
-            raise ValueError(
-                f"ScriptedConfig.min_rotation_deg must be in [0, 90], got {self.min_rotation_deg!r}"
-            )
-        if not (0 <= self.off_path_margin_mm <= 20):
-            raise ValueError(
-                "ScriptedConfig.off_path_margin_mm must be in [0, 20], "
-                f"got {self.off_path_margin_mm!r}"
-            )
-        if not (isinstance(self.max_steps, int) and 1 <= self.max_steps <= 100000):
-            raise ValueError(
-                f"ScriptedConfig.max_steps must be in [1, 100000], got {self.max_steps!r}"
-            )
+        for name, lo, hi in (
+            ("max_steps", 1, 100000),
+            ("rehearsal_moves", 1, 100),
+            ("max_retries", 0, 1000),
+        ):
+            value = getattr(self, name)
+            if not (isinstance(value, int) and lo <= value <= hi):
+                raise ValueError(f"ScriptedConfig.{name} must be in [{lo}, {hi}], got {value!r}")
         if not (isinstance(self.reference_width_px, int) and self.reference_width_px >= 16):
             raise ValueError(
                 f"ScriptedConfig.reference_width_px must be an int >= 16, got {self.reference_width_px!r}"
             )
+
+
+def _check_range(
+    cfg: ScriptedConfig, name: str, lo: float, hi: float, low_open: bool = False
+) -> None:
+    value = getattr(cfg, name)
+    ok = math.isfinite(value) and (lo < value if low_open else lo <= value) and value <= hi
+    if not ok:
+        bracket = "(" if low_open else "["
+        raise ValueError(
+            f"ScriptedConfig.{name} must be in {bracket}{lo:g}, {hi:g}], got {value!r}"
+        )
 
 
 @dataclass
@@ -138,6 +200,7 @@ class ScriptedResult:
         tip_px: (T+1, 2) the same in pixels.
         reports: The T motion reports.
         retractions: Number of recoveries from a wrong turn.
+        rehearsed_moves: Moves tried on a copy of the bench (not made; not in ``steps``).
         frames: Camera frames after each move, when requested.
     """
 
@@ -149,6 +212,7 @@ class ScriptedResult:
     tip_px: np.ndarray
     reports: list[MotionReport] = field(default_factory=list)
     retractions: int = 0
+    rehearsed_moves: int = 0
     frames: list[np.ndarray] = field(default_factory=list)
 
     @property
@@ -157,263 +221,11 @@ class ScriptedResult:
         return len(self.reports)
 
 
-def target_path_mm(phantom: Any, target: str) -> tuple[np.ndarray, np.ndarray]:
-    """Centerline path from the access end of the aorta to the target, with its radii.
-
-    Uses ``phantom.centerline_path(target)`` when the phantom provides it (radii then come
-    from the nearest vessel samples); otherwise walks up the vessel tree from the target.
-
-    Returns:
-        (points (N, 3), radius_mm (N,)).
-    """
-    if hasattr(phantom, "centerline_path"):
-        pts = np.asarray(phantom.centerline_path(target), dtype=np.float64)
-        # The lumen SDF at the centerline is minus the local radius, also through the ostia.
-        rad = np.maximum(-phantom.sdf.query(pts)[0].astype(np.float64), 0.5)
-        return pts, rad
-    vessels = phantom.vessels
-    goal = np.asarray(phantom.targets_mm[target], dtype=np.float64)
-    chain = []
-    name: str | None = target
-    while name is not None:
-        chain.append(vessels[name])
-        name = vessels[name].parent
-    chain.reverse()  # aorta first
-    pieces: list[np.ndarray] = []
-    radii: list[np.ndarray] = []
-    for i, v in enumerate(chain):
-        c = np.asarray(v.centerline_mm, dtype=np.float64)
-        r = np.asarray(v.radius_mm, dtype=np.float64)
-        if i + 1 < len(chain):
-            end = int(chain[i + 1].ostium_index) + 1
-        else:
-            end = int(np.argmin(np.linalg.norm(c - goal, axis=1))) + 1
-        pieces.append(c[:end])
-        radii.append(r[:end])
-    return np.concatenate(pieces), np.concatenate(radii)
-
-
 def tolerance_mm(calibration: Any, config: ScriptedConfig) -> float:
     """delta (px of the reference frame) in mm, through the calibration of the current frame."""
     return (
         config.delta_px * calibration.mm_per_px * calibration.width_px / config.reference_width_px
     )
-
-
-def _unit(v: np.ndarray) -> np.ndarray:
-    n = float(np.linalg.norm(v))
-    return v / n if n > 1e-12 else v
-
-
-def _rotate(v: np.ndarray, axis: np.ndarray, angle_rad: float) -> np.ndarray:
-    c, s = math.cos(angle_rad), math.sin(angle_rad)
-    return v * c + np.cross(axis, v) * s + axis * float(axis @ v) * (1.0 - c)
-
-
-class _Steering:
-    """Predicts the tip direction after a base rotation and learns the rotation's sign.
-
-    Free-space model: a base rotation turns the curved tip about the shaft axis just
-    proximal to the bend. The sign convention is learned from the first rotations instead of
-    being hard-coded, so the controller works with either handedness of the rod.
-    """
-
-    def __init__(self) -> None:
-        self.sign = -1.0  # first guess; corrected by the first observed rotations
-        self._votes = 0.0
-
-    @staticmethod
-    def shaft_axis(wire_mm: np.ndarray, back_mm: float = 12.0) -> np.ndarray:
-        """Unit direction of the shaft just proximal to the bent tip."""
-        return _Steering.shaft(wire_mm, back_mm)[1]
-
-    @staticmethod
-    def shaft(wire_mm: np.ndarray, back_mm: float = 12.0) -> tuple[np.ndarray, np.ndarray]:
-        """(point where the bent tip starts, shaft direction there)."""
-        seg = np.linalg.norm(np.diff(wire_mm, axis=0), axis=1)
-        from_tip = np.concatenate([[0.0], np.cumsum(seg[::-1])])[::-1]
-        i = int(np.searchsorted(-from_tip, -back_mm))  # first node within back_mm of the tip
-        i = min(max(i, 1), len(wire_mm) - 1)
-        j = max(0, i - 4)
-        return wire_mm[i], _unit(wire_mm[i] - wire_mm[j])
-
-    def final_approach(
-        self,
-        tip_mm: np.ndarray,
-        wire_mm: np.ndarray,
-        goal: np.ndarray,
-        max_deg: float,
-        max_mm: float,
-    ) -> tuple[float, float, float]:
-        """(rotation_deg, translation_mm, predicted miss) that bring the tip nearest the goal.
-
-        The bent tip swings about the shaft axis when the base turns, and moves along the
-        axis when the wire is fed.
-        """
-        base, axis = self.shaft(wire_mm)
-        best = (0.0, 0.0, math.inf)
-        for a in np.linspace(-max_deg, max_deg, 37):
-            p = base + _rotate(tip_mm - base, axis, math.radians(self.sign * a))
-            t = float(np.clip((goal - p) @ axis, -max_mm, max_mm))
-            miss = float(np.linalg.norm(p + t * axis - goal)) + 1e-3 * abs(a) / max_deg
-            if miss < best[2]:
-                best = (float(a), t, miss)
-        return best
-
-    def best_rotation(
-        self, tip_dir: np.ndarray, axis: np.ndarray, goal_dir: np.ndarray, max_deg: float
-    ) -> tuple[float, float, float]:
-        """(rotation_deg, predicted alignment, current alignment) for the best angle."""
-        angles = np.linspace(-max_deg, max_deg, 37)
-        best, best_cos = 0.0, float(tip_dir @ goal_dir)
-        for a in angles:
-            d = _rotate(tip_dir, axis, math.radians(self.sign * a))
-            cos = float(d @ goal_dir)
-            if cos > best_cos + 1e-9:
-                best, best_cos = float(a), cos
-        return best, best_cos, float(tip_dir @ goal_dir)
-
-    def observe(
-        self, before: np.ndarray, after: np.ndarray, axis: np.ndarray, rotation_deg: float
-    ) -> None:
-        if abs(rotation_deg) < 5:
-            return
-        plus = _rotate(before, axis, math.radians(rotation_deg))
-        minus = _rotate(before, axis, math.radians(-rotation_deg))
-        vote = float(after @ plus) - float(after @ minus)
-        self._votes = 0.7 * self._votes + vote
-        self.sign = 1.0 if self._votes >= 0 else -1.0
-
-
-def vessel_at(phantom: Any, point_mm: np.ndarray) -> str:
-    """Name of the vessel a point lies in (smallest wall clearance; branches from ~4 mm
-    past their parent's wall)."""
-    return _Locator(phantom, "LSA").locate(np.asarray(point_mm, dtype=np.float64))[0]
-
-
-class _Locator:
-    """Which vessel the tip is in (smallest wall clearance) and how far along it."""
-
-    def __init__(self, phantom: Any, target: str) -> None:
-        from scipy.spatial import cKDTree
-
-        self.vessels = phantom.vessels
-        # A branch counts from where it leaves its parent's lumen (plus a little), so a tip
-        # in the parent next to an ostium is not taken for a tip in the branch.
-        self.first = {n: self._first_index(n) for n in self.vessels}
-        self.trees = {n: cKDTree(v.centerline_mm[self.first[n] :]) for n, v in self.vessels.items()}
-        self.arclength = {
-            n: np.concatenate(
-                [[0.0], np.cumsum(np.linalg.norm(np.diff(v.centerline_mm, axis=0), axis=1))]
-            )
-            for n, v in self.vessels.items()
-        }
-        chain = [target]
-        while self.vessels[chain[-1]].parent is not None:
-            chain.append(self.vessels[chain[-1]].parent)
-        self.chain = chain[::-1]  # aorta, ..., target
-        self.child = dict(zip(self.chain[:-1], self.chain[1:], strict=True))
-        goal = np.asarray(phantom.targets_mm[target], dtype=np.float64)
-        self.target = target
-        self.target_s = self.arclength[target][
-            int(self.trees[target].query(goal)[1]) + self.first[target]
-        ]
-        # Every ostium: (parent, arclength on the parent, branch, unit direction into it).
-        self.ostia: list[tuple[str, float, str, np.ndarray, float]] = []
-        for n, v in self.vessels.items():
-            if v.parent is None:
-                continue
-            c = v.centerline_mm
-            origin = self.vessels[v.parent].centerline_mm[v.ostium_index]
-            k = min(len(c) - 1, int(getattr(v, "wall_index", None) or 0) + 12)
-            into = _unit(c[k] - origin)
-            s_parent = float(self.arclength[v.parent][v.ostium_index])
-            self.ostia.append((v.parent, s_parent, n, into, float(v.radius_mm[0])))
-
-    def next_ostium(
-        self, vessel: str, s: float, ahead_mm: float
-    ) -> tuple[str, np.ndarray, float] | None:
-        """The nearest ostium on ``vessel`` the tip is approaching: (branch, direction, gap)."""
-        best = None
-        for parent, s_ost, branch, into, r in self.ostia:
-            gap = s_ost - s
-            if parent == vessel and -r - 2.0 <= gap <= ahead_mm:
-                if best is None or gap < best[2]:
-                    best = (branch, into, gap)
-        return best
-
-    def through(self, branch: str, within_mm: float) -> np.ndarray | None:
-        """Direction into the next path branch when it leaves ``branch`` right at its ostium.
-
-        The bovine LCA leaves the common trunk within a few mm of the aortic wall: the tip
-        must face the LCA already when it passes the shared ostium, not the trunk.
-        """
-        child = self.child.get(branch)
-        if child is None:
-            return None
-        v, c = self.vessels[branch], self.vessels[child]
-        s = self.arclength[branch]
-        if s[c.ostium_index] - s[v.wall_index or 0] > within_mm:
-            return None
-        for _, _, name, into, _ in self.ostia:
-            if name == child:
-                return into
-        return None
-
-    def _first_index(self, name: str) -> int:
-        v = self.vessels[name]
-        if v.parent is None:
-            return 0
-        wall = getattr(v, "wall_index", None)
-        if wall is None:
-            # Without a stored wall crossing: the first sample outside the parent's radius.
-            parent = self.vessels[v.parent]
-            r_parent = float(parent.radius_mm[v.ostium_index])
-            origin = parent.centerline_mm[v.ostium_index]
-            out = np.linalg.norm(v.centerline_mm - origin, axis=1) > r_parent
-            wall = int(np.argmax(out)) if out.any() else 0
-        return min(len(v.centerline_mm) - 1, int(wall) + WALL_MARGIN_SAMPLES)
-
-    def locate(self, tip_mm: np.ndarray) -> tuple[str, float]:
-        best, best_c, best_i = "aorta", math.inf, 0
-        for n, tree in self.trees.items():
-            d, i = tree.query(tip_mm)
-            i = int(i) + self.first[n]
-            c = d - float(self.vessels[n].radius_mm[i])
-            if c < best_c:
-                best, best_c, best_i = n, c, int(i)
-        return best, float(self.arclength[best][best_i])
-
-    def ostium_s(self, parent: str) -> tuple[float, float]:
-        """(arclength of the next ostium on ``parent``, radius of that branch there)."""
-        child = self.vessels[self.child[parent]]
-        return float(self.arclength[parent][child.ostium_index]), float(child.radius_mm[0])
-
-    def back_point(
-        self, vessel: str, s: float, status: str, extra_mm: float = 0.0
-    ) -> tuple[str, float]:
-        """Where to pull the tip back to after it went wrong: before the ostium it missed."""
-        if status == "wrong":
-            v = self.vessels[vessel]
-            while v.parent not in self.chain:
-                v = self.vessels[v.parent]
-            parent = v.parent
-            s_ost = float(self.arclength[parent][v.ostium_index])
-            return parent, s_ost - float(v.radius_mm[0]) - 5.0 - extra_mm
-        s_ost, r_branch = self.ostium_s(vessel)
-        return vessel, s_ost - r_branch - 5.0 - extra_mm
-
-    def status(self, tip_mm: np.ndarray) -> tuple[str, str, float]:
-        """('ok' | 'wrong' | 'passed' | 'deep', vessel, arclength along it)."""
-        name, s = self.locate(tip_mm)
-        if name not in self.chain:
-            return "wrong", name, s
-        if name == self.target:
-            return ("deep" if s > self.target_s else "ok"), name, s
-        s_ost, r_branch = self.ostium_s(name)
-        if s > s_ost + r_branch + 3.0:
-            return "passed", name, s
-        return "ok", name, s
 
 
 def drive_to_target(
@@ -437,61 +249,29 @@ def drive_to_target(
         The trajectory and outcome.
     """
     cfg = config or ScriptedConfig()
-    phantom = platform.phantom
-    goal = np.asarray(phantom.targets_mm[target], dtype=np.float64)
-    path, _ = target_path_mm(phantom, target)
-    s_path = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=1))])
-    locator = _Locator(phantom, target)
+    driver = _Driver(platform, target, cfg)
     tol = tolerance_mm(platform.calibration, cfg)
-    steering = _Steering()
-
     gt = platform.ground_truth()
     tips_mm, tips_px = [gt.tip_mm], [gt.tip_px]
     reports: list[MotionReport] = []
     frames: list[np.ndarray] = []
-    retractions = 0
-    recovering: tuple[str, float] | None = None
-    retries: dict[str, int] = {}
-    # Consecutive rotate-only moves, pulls left to unfold a loop, stuck pulls in a row,
-    # unlooping (1 while pulling slack out).
-    spins = [0, 0, 0, 0]
-    dist = _distance(gt.tip_mm, goal, cfg)
+    dist = driver.distance(gt.tip_mm)
     for step in range(cfg.max_steps):
         if dist <= tol:
             break
-        t_mm, r_deg, recovering, new_retraction = _decide(
-            cfg,
-            gt,
-            goal,
-            dist,
-            _slack_mm(gt, path, s_path),
-            path,
-            s_path,
-            locator,
-            steering,
-            platform.limits,
-            recovering,
-            retries,
-            spins,
-        )
-        retractions += int(new_retraction)
+        move = driver.decide(gt, dist)
+        if move is None:
+            break
+        t_mm, r_deg = move
         t_mm = _clip_to_range(platform, t_mm)
         if abs(t_mm) < 1e-9 and r_deg == 0.0:
             break  # at the end of the movement range with nothing left to do
-        before = locator.locate(gt.tip_mm)
         report = platform.move(t_mm, r_deg)
         reports.append(report)
         new = platform.ground_truth()
-        after = locator.locate(new.tip_mm)
-        if t_mm >= 2.0 and after[0] == before[0] and after[1] < before[1] - 2.0:
-            spins[1] = 2
-        stuck_pull = report.stalled and t_mm < 0 and abs(report.translation_mm) < 0.5
-        spins[2] = spins[2] + 1 if stuck_pull else 0
-        if r_deg != 0.0:
-            axis = steering.shaft_axis(gt.wire_mm)
-            steering.observe(_unit(gt.tip_direction), _unit(new.tip_direction), axis, r_deg)
+        driver.observe(gt, new, t_mm, r_deg, report)
         gt = new
-        dist = _distance(gt.tip_mm, goal, cfg)
+        dist = driver.distance(gt.tip_mm)
         tips_mm.append(gt.tip_mm)
         tips_px.append(gt.tip_px)
         if record_frames:
@@ -506,146 +286,349 @@ def drive_to_target(
         tip_mm=np.array(tips_mm),
         tip_px=np.array(tips_px),
         reports=reports,
-        retractions=retractions,
+        retractions=driver.retractions,
+        rehearsed_moves=driver.rehearsed_moves,
         frames=frames,
     )
 
 
-def _decide(
-    cfg: ScriptedConfig,
-    gt: Any,
-    goal: np.ndarray,
-    dist: float,
-    slack_mm: float,
-    path: np.ndarray,
-    s_path: np.ndarray,
-    locator: _Locator,
-    steering: _Steering,
-    limits: Any,
-    recovering: tuple[str, float] | None,
-    retries: dict[str, int],
-    spins: list[int],
-) -> tuple[float, float, tuple[str, float] | None, bool]:
-    """One control decision: (translation_mm, rotation_deg, recovery goal, new retraction).
+@dataclass(frozen=True)
+class _Goal:
+    """What a rehearsal tries to reach.
 
-    The recovery goal is (vessel, arclength) the tip must be pulled back to, or None.
+    Attributes:
+        judge: ``(where, distance_mm) -> True`` (reached), ``False`` (missed for good) or
+            ``None`` (not yet).
+        score: ``(tip_mm, distance_mm) -> float``, higher is better: ranks tries that do not
+            reach the goal.
     """
-    tip = gt.tip_mm
-    status, vessel, s_vessel = locator.status(tip)
-    new_retraction = False
-    if status in ("wrong", "passed"):
-        new_retraction = recovering is None
-        if new_retraction:
-            missed = vessel if status == "wrong" else locator.child[vessel]
-            retries[missed] = retries.get(missed, 0) + 1
-        tries = retries.get(vessel if status == "wrong" else locator.child[vessel], 1)
-        # Each retry starts farther back, so the tip has room to settle its new orientation.
-        extra = cfg.retry_backoff_mm * min(tries - 1, 4)
-        recovering = locator.back_point(vessel, s_vessel, status, extra)
-    elif recovering is not None:
-        # Keep pulling until the tip is back a little before the ostium it missed.
-        back_vessel, back_s = recovering
-        chain = locator.chain
-        if vessel in chain and (
-            chain.index(vessel) < chain.index(back_vessel)
-            or (vessel == back_vessel and s_vessel <= back_s)
-            or vessel == locator.target
-        ):
-            recovering = None
-    if spins[2] > 0:
-        # A pull that did not move at all: the wire is wedged. Loosen it with a short push and
-        # a turn (alternating sides) before pulling again, as one would by hand.
-        turn = limits.max_rotation_deg * (0.5 if spins[2] % 2 else -0.5) if cfg.rotate else 0.0
-        return 2.0, turn, recovering, new_retraction
-    if recovering is not None:
-        return -cfg.retract_mm, 0.0, recovering, new_retraction
-    if slack_mm > cfg.max_slack_mm and not spins[3]:
-        # Far more wire in than the tip has advanced: the shaft is looping while the tip is
-        # held. Pull the loop out and count it as a failed try at the ostium ahead, so the
-        # next approach uses another tip orientation.
-        spins[3] = 1
-        ahead = locator.next_ostium(vessel, s_vessel, cfg.approach_mm)
-        if ahead is not None:
-            retries[ahead[0]] = retries.get(ahead[0], 0) + 1
-        new_retraction = True
-    if spins[3]:
-        if slack_mm > cfg.slack_mm:
-            return -cfg.retract_mm, 0.0, None, new_retraction
-        spins[3] = 0
-    if spins[1] > 0:
-        # The tip went backward while pushing: the wire is folding into a loop, which more
-        # pushing only makes worse. Pull it straight first.
-        spins[1] -= 1
-        return -cfg.retract_mm, 0.0, None, False
-    if vessel == locator.target and dist < cfg.final_approach_mm and cfg.rotate:
-        r_deg, t_mm, _ = steering.final_approach(
-            gt.tip_mm, gt.wire_mm, goal, limits.max_rotation_deg, cfg.slow_advance_mm
+
+    judge: Callable[[Where, float], bool | None]
+    score: Callable[[np.ndarray, float], float]
+
+
+class _Driver:
+    """The decisions of one scripted run and the state they carry from move to move."""
+
+    def __init__(self, platform: Any, target: str, cfg: ScriptedConfig) -> None:
+        phantom = platform.phantom
+        self.platform = platform
+        self.cfg = cfg
+        self.limits = platform.limits
+        self.goal = np.asarray(phantom.targets_mm[target], dtype=np.float64)
+        self.path, _ = target_path_mm(phantom, target)
+        self.s_path = np.concatenate(
+            [[0.0], np.cumsum(np.linalg.norm(np.diff(self.path, axis=0), axis=1))]
+        )
+        self.locator = Locator(phantom, target, cfg.commit_mm)
+        self.tol = tolerance_mm(platform.calibration, cfg)
+        self.steering = Steering()
+        self.plan: list[tuple[float, float]] = []  # rehearsed moves still to make
+        self.recovering: tuple[str, float] | None = None  # (vessel, arclength) to pull back to
+        self.retries: dict[str, int] = {}  # wrong turns per branch
+        self.retractions = 0
+        self.rehearsed_moves = 0
+        self.unfold_pulls = 0  # pulls left to straighten a wire that folds while pushed
+        self.stuck_pulls = 0  # pulls in a row that did not move the wire
+        self.unlooping = False  # pulling slack out of a loop
+        self.spins = 0  # rotate-only moves in a row
+
+    # ------------------------------------------------------------------ measures
+    def distance(self, tip_mm: np.ndarray) -> float:
+        """Tip-to-target distance: in the image plane (as the paper measures it) or in 3D."""
+        d = np.asarray(tip_mm, dtype=np.float64) - self.goal
+        return float(np.linalg.norm(d[:2] if self.cfg.in_plane else d))
+
+    def slack_mm(self, gt: Any) -> float:
+        """Inserted wire length minus the tip's progress along the path (loops show here)."""
+        wire = np.asarray(gt.wire_mm, dtype=np.float64)
+        length = float(np.linalg.norm(np.diff(wire, axis=0), axis=1).sum())
+        return length - self.progress_mm(gt.tip_mm)
+
+    def progress_mm(self, tip_mm: np.ndarray) -> float:
+        """Arclength along the target path of the path point nearest the tip."""
+        i = int(np.argmin(np.linalg.norm(self.path - np.asarray(tip_mm), axis=1)))
+        return float(self.s_path[i])
+
+    # ------------------------------------------------------------------ decisions
+    def decide(self, gt: Any, dist: float) -> tuple[float, float] | None:
+        """The next move: (translation_mm, rotation_deg), or None to give up."""
+        where = self.locator.where(gt.tip_mm)
+        if max(self.retries.values(), default=0) > self.cfg.max_retries:
+            return None  # tried enough: give up, as an operator would
+        if self.plan and where.status not in ("wrong", "passed"):
+            return self.plan.pop(0)
+        self.plan = []
+        move = self._recover(where, gt)
+        if move is not None:
+            return move
+        cfg = self.cfg
+        ostium = None
+        if where.vessel != self.locator.target:
+            ostium = self.locator.next_ostium(where.vessel, where.s_mm, cfg.approach_mm)
+        if cfg.rehearse and (ostium is not None or where.vessel == self.locator.target):
+            if ostium is not None:
+                self.plan, _ = self._rehearse(self._gate(ostium), cfg.gate_advances_mm)
+            else:
+                self.plan, _ = self._rehearse(self._reach(), cfg.reach_advances_mm)
+            if self.plan:
+                return self.plan.pop(0)
+            # No try gets any farther from here: back off (farther each time) and come again.
+            key = self.locator.target if ostium is None else ostium.branch
+            tries = self.retries[key] = self.retries.get(key, 0) + 1
+            self.retractions += 1
+            return -(cfg.retract_mm + cfg.retry_backoff_mm * (tries - 1)), 0.0
+        if where.vessel == self.locator.target and dist < cfg.final_approach_mm and cfg.rotate:
+            return self._final_approach(gt)
+        if where.status == "deep":
+            return -max(1.0, 0.7 * dist), 0.0
+        return self._advance(gt, where, ostium, dist)
+
+    def _recover(self, where: Where, gt: Any) -> tuple[float, float] | None:
+        """Pulls and wiggles that undo a wrong turn, a wedge, a loop or a fold (else None)."""
+        cfg = self.cfg
+        if where.status in ("wrong", "passed"):
+            missed = self.locator.missed_branch(where)
+            if self.recovering is None:
+                self.retries[missed] = self.retries.get(missed, 0) + 1
+                self.retractions += 1
+            # Each retry starts farther back, so the tip has room to settle its new orientation.
+            extra = cfg.retry_backoff_mm * min(self.retries.get(missed, 1) - 1, 4)
+            self.recovering = self.locator.back_point(where, extra)
+        elif self.recovering is not None:
+            # Keep pulling until the tip is back a little before the ostium it missed.
+            back_vessel, back_s = self.recovering
+            chain = self.locator.chain
+            if where.vessel in chain and (
+                chain.index(where.vessel) < chain.index(back_vessel)
+                or (where.vessel == back_vessel and where.s_mm <= back_s)
+                or where.vessel == self.locator.target
+            ):
+                self.recovering = None
+        if self.stuck_pulls > 0:
+            # A pull that did not move at all: the wire is wedged. Loosen it with a short push
+            # and a turn (alternating sides) before pulling again, as one would by hand.
+            side = 0.5 if self.stuck_pulls % 2 else -0.5
+            return 2.0, (self.limits.max_rotation_deg * side if cfg.rotate else 0.0)
+        if self.recovering is not None:
+            return -cfg.retract_mm, 0.0
+        return self._unloop(where, gt)
+
+    def _unloop(self, where: Where, gt: Any) -> tuple[float, float] | None:
+        cfg = self.cfg
+        if not self.unlooping and self.slack_mm(gt) > cfg.max_slack_mm:
+            # Far more wire in than the tip has advanced: the shaft is looping while the tip is
+            # held. Pull the loop out and count it as a failed try at the ostium ahead.
+            self.unlooping = True
+            self.retractions += 1
+            ahead = self.locator.next_ostium(where.vessel, where.s_mm, cfg.approach_mm)
+            if ahead is not None:
+                self.retries[ahead.branch] = self.retries.get(ahead.branch, 0) + 1
+        if self.unlooping:
+            if self.slack_mm(gt) > cfg.slack_mm:
+                return -cfg.retract_mm, 0.0
+            self.unlooping = False
+        if self.unfold_pulls > 0:
+            # The tip went backward while pushing: the wire is folding into a loop, which more
+            # pushing only makes worse. Pull it straight first.
+            self.unfold_pulls -= 1
+            return -cfg.retract_mm, 0.0
+        return None
+
+    def _final_approach(self, gt: Any) -> tuple[float, float]:
+        """Swing the bent tip onto the target and feed to it."""
+        cfg = self.cfg
+        r_deg, t_mm = self.steering.final_approach(
+            gt.tip_mm, gt.wire_mm, self.goal, self.limits.max_rotation_deg, cfg.slow_advance_mm
         )
         if abs(r_deg) < cfg.min_rotation_deg:
             r_deg = 0.0
         if abs(t_mm) < 0.5 and r_deg == 0.0:
             t_mm = float(np.sign(t_mm) or 1.0) * 0.5
-        return t_mm, r_deg, None, False
-    if status == "deep":
-        return -max(1.0, 0.7 * dist), 0.0, None, False
-    axis = steering.shaft_axis(gt.wire_mm)
-    tip_dir = _unit(gt.tip_direction)
-    t_mm = cfg.advance_mm
-    # What the tip should face: into the target's ostium, away from any other ostium ahead,
-    # otherwise along the path (aimed from the shaft, not the tip: the bent tip sits off the
-    # shaft axis, and aiming from it makes the controller chase its own offset).
-    ahead = (
-        locator.next_ostium(vessel, s_vessel, cfg.approach_mm) if vessel != locator.target else None
-    )
-    if ahead is not None:
-        branch, into, gap = ahead
-        enter = branch in locator.chain
-        tries = retries.get(branch, 0)
-        want = into if enter else -into
-        if enter and branch != locator.target:
-            deeper = locator.through(branch, cfg.through_ostium_mm)
-            if deeper is not None:
-                want = deeper
-        if tries:
-            # A retry after a wrong turn: try another tip orientation around the shaft.
-            want = _rotate(want, axis, math.radians(90.0 * ((tries + 1) // 2) * (-1) ** tries))
-        t_mm = cfg.slow_advance_mm
-    else:
-        shaft = gt.wire_mm[max(0, len(gt.wire_mm) - 1 - int(cfg.lookahead_mm // 2))]
-        i = int(np.argmin(np.linalg.norm(path - shaft, axis=1)))
-        s_aim = min(s_path[-1], s_path[i] + 2.0 * cfg.lookahead_mm)
-        j = min(len(path) - 1, int(np.searchsorted(s_path, s_aim)))
-        want = _unit(path[j] - shaft)
-        if vessel == locator.target:
+        return t_mm, r_deg
+
+    def _advance(
+        self, gt: Any, where: Where, ostium: Ostium | None, dist: float
+    ) -> tuple[float, float]:
+        """A push along the path, the tip aimed by the free-space model."""
+        cfg = self.cfg
+        axis = Steering.shaft(gt.wire_mm)[1]
+        t_mm = cfg.advance_mm
+        if ostium is not None:
+            # Without rehearsal: face into the path's branch, away from any other.
+            into = self._into(ostium)
+            enter = ostium.branch in self.locator.chain
+            want = into if enter else -into
+            tries = self.retries.get(ostium.branch, 0)
+            if tries:
+                # A retry after a wrong turn: try another tip orientation around the shaft.
+                want = rotate(want, axis, math.radians(90.0 * ((tries + 1) // 2) * (-1) ** tries))
             t_mm = cfg.slow_advance_mm
-    t_mm = min(t_mm, max(1.0, 0.7 * dist))
-    r_deg = 0.0
-    if cfg.rotate:
-        r_best, cos_best, cos_now = steering.best_rotation(
-            tip_dir, axis, want, limits.max_rotation_deg
+        else:
+            # Aimed from the shaft, not the tip: the bent tip sits off the shaft axis, and
+            # aiming from it makes the controller chase its own offset.
+            shaft = gt.wire_mm[max(0, len(gt.wire_mm) - 1 - int(cfg.lookahead_mm // 2))]
+            i = int(np.argmin(np.linalg.norm(self.path - shaft, axis=1)))
+            s_aim = min(self.s_path[-1], self.s_path[i] + 2.0 * cfg.lookahead_mm)
+            j = min(len(self.path) - 1, int(np.searchsorted(self.s_path, s_aim)))
+            want = unit(self.path[j] - shaft)
+            if where.vessel == self.locator.target:
+                t_mm = cfg.slow_advance_mm
+            else:
+                t_mm = min(t_mm, max(cfg.slow_advance_mm, self._to_next_ostium(where)))
+        t_mm = min(t_mm, max(1.0, 0.7 * dist))
+        r_deg = 0.0
+        # With rehearsal the ostia set the tip's rotation; on the way to them it only matters
+        # inside the target branch.
+        aim = ostium is not None or where.vessel == self.locator.target or not cfg.rehearse
+        if cfg.rotate and aim:
+            r_best, cos_best, cos_now = self.steering.best_rotation(
+                unit(gt.tip_direction), axis, want, self.limits.max_rotation_deg
+            )
+            if abs(r_best) >= cfg.min_rotation_deg and cos_best > cos_now + 0.05:
+                r_deg = r_best
+                if ostium is not None and cos_now < 0.3 and self.spins < 2:
+                    # Turn on the spot before an ostium, but not forever: a tip held by
+                    # the wall does not follow the base rotation until the wire moves.
+                    t_mm = 0.0
+        self.spins = self.spins + 1 if t_mm == 0.0 else 0
+        return t_mm, r_deg
+
+    def _to_next_ostium(self, where: Where) -> float:
+        """Feed that brings the tip a little into the approach zone of the next ostium."""
+        s_next = min(
+            (
+                o.s_mm
+                for o in self.locator.ostia
+                if o.parent == where.vessel and o.s_mm > where.s_mm
+            ),
+            default=math.inf,
         )
-        if abs(r_best) >= cfg.min_rotation_deg and cos_best > cos_now + 0.05:
-            r_deg = r_best
-            if ahead is not None and ahead[2] < 8.0 and cos_now < 0.3 and spins[0] < 2:
-                # Turn on the spot right before an ostium, but not forever: a tip held by
-                # the wall does not follow the base rotation until the wire moves.
-                t_mm = 0.0
-    spins[0] = spins[0] + 1 if t_mm == 0.0 else 0
-    return t_mm, r_deg, None, new_retraction
+        return s_next - where.s_mm - self.cfg.approach_mm + self.cfg.slow_advance_mm
 
+    def _into(self, ostium: Ostium) -> np.ndarray:
+        """Unit direction from a branch's origin into it (through the mouth)."""
+        v = self.locator.vessels[ostium.branch]
+        origin = self.locator.vessels[v.parent].centerline_mm[v.ostium_index]
+        k = min(len(v.centerline_mm) - 1, int(v.wall_index or 0) + 12)
+        return unit(v.centerline_mm[k] - origin)
 
-def _slack_mm(gt: Any, path: np.ndarray, s_path: np.ndarray) -> float:
-    """Inserted wire length minus the tip's progress along the path (loops show here)."""
-    wire = np.asarray(gt.wire_mm, dtype=np.float64)
-    length = float(np.linalg.norm(np.diff(wire, axis=0), axis=1).sum())
-    i = int(np.argmin(np.linalg.norm(path - np.asarray(gt.tip_mm), axis=1)))
-    return length - float(s_path[i])
+    # ------------------------------------------------------------------ rehearsal
+    def _gate(self, ostium: Ostium) -> _Goal:
+        """Getting the right way past ``ostium``; progress along the path scores a try that
+        does not get there."""
 
+        def judge(where: Where, dist: float) -> bool | None:
+            past = self.locator.past(where, ostium)
+            if past and where.vessel == ostium.branch:
+                # Into the path's branch: deep enough that the next push does not pop it out.
+                depth = self.locator.depth_mm(where.vessel, where.s_mm)
+                return True if depth >= self.cfg.enter_mm else None
+            return past
 
-def _distance(tip_mm: np.ndarray, goal_mm: np.ndarray, cfg: ScriptedConfig) -> float:
-    """Tip-to-target distance: in the image plane (as the paper measures it) or in 3D."""
-    d = np.asarray(tip_mm, dtype=np.float64) - goal_mm
-    return float(np.linalg.norm(d[:2] if cfg.in_plane else d))
+        return _Goal(judge, lambda tip, dist: self.progress_mm(tip))
+
+    def _reach(self) -> _Goal:
+        """The tip within the tolerance of the target; nearness scores a try that misses."""
+        target = self.locator.target
+
+        def judge(where: Where, dist: float) -> bool | None:
+            if dist <= self.tol:
+                return True
+            if where.vessel != target or where.status in ("wrong", "passed"):
+                return False
+            # Well past the target: more pushing only gets there by folding the wire against
+            # the branch's closed end, which no operator would do.
+            overshoot = where.s_mm - self.locator.target_s
+            return False if overshoot > self.tol else None
+
+        return _Goal(judge, lambda tip, dist: -dist)
+
+    def _rehearse(
+        self, goal: _Goal, advances_mm: tuple[float, ...]
+    ) -> tuple[list[tuple[float, float]], bool]:
+        """The moves toward ``goal``, found by trying each candidate rotation and push on a
+        copy of the bench (``SimPlatform.state`` / ``set_state``).
+
+        Returns:
+            (moves, whether they reach the goal). The best try reaches it in the fewest moves
+            (then with the smallest rotation); when none does, the best is the try whose
+            score peaked highest, cut at that peak (empty when no try improves on now).
+        """
+        cfg = self.cfg
+        rotations = cfg.rehearsal_rotations_deg if cfg.rotate else (0.0,)
+        saved = self.platform.state()
+        gt = self.platform.ground_truth()
+        now = goal.score(gt.tip_mm, self.distance(gt.tip_mm))
+        best_key: tuple[float, float, float] = (2.0, 0.0, 0.0)
+        best: list[tuple[float, float]] = []
+        try:
+            for rot in sorted(rotations, key=abs):
+                for adv in advances_mm:
+                    # Once a try gets there, a later one (no smaller rotation) must be shorter.
+                    cap = cfg.rehearsal_moves if best_key[0] else int(best_key[1]) - 1
+                    if cap < 1:
+                        continue
+                    moves, ok, peak, n_peak = self._try(goal, rot, adv, cap)
+                    self.platform.set_state(saved)
+                    if ok:
+                        key = (0.0, float(len(moves)), abs(rot))
+                    elif peak > now + 1e-6:
+                        key, moves = (1.0, -peak, abs(rot)), moves[:n_peak]
+                    else:
+                        continue
+                    if key < best_key:
+                        best_key, best = key, moves
+        finally:
+            self.platform.set_state(saved)
+        return best, best_key[0] == 0.0
+
+    def _try(
+        self, goal: _Goal, rotation_deg: float, advance_mm: float, max_moves: int
+    ) -> tuple[list[tuple[float, float]], bool, float, int]:
+        """Turn the tip by ``rotation_deg`` (over as many moves as R needs) while feeding
+        ``advance_mm`` per move until ``goal`` is reached or missed (``max_moves`` at most).
+
+        Returns:
+            (the moves, whether the goal was reached, the best score on the way while not
+            missed, the number of moves to that best).
+        """
+        r_max = self.limits.max_rotation_deg
+        n_turn = math.ceil(abs(rotation_deg) / r_max - 1e-9)
+        moves: list[tuple[float, float]] = []
+        peak, n_peak = -math.inf, 0
+        for k in range(max_moves):
+            r_deg = rotation_deg / n_turn if k < n_turn else 0.0
+            t_mm = _clip_to_range(self.platform, advance_mm)
+            self.platform.move(t_mm, r_deg)
+            self.rehearsed_moves += 1
+            moves.append((t_mm, r_deg))
+            tip = self.platform.ground_truth().tip_mm
+            where, dist = self.locator.where(tip), self.distance(tip)
+            outcome = goal.judge(where, dist)
+            if outcome is False:
+                break
+            score = goal.score(tip, dist)
+            if score > peak:
+                peak, n_peak = score, len(moves)
+            if outcome:
+                return moves, True, peak, n_peak
+        return moves, False, peak, n_peak
+
+    # ------------------------------------------------------------------ feedback
+    def observe(self, before: Any, after: Any, t_mm: float, r_deg: float, report: Any) -> None:
+        """Learn from a move made: folds, wedges and the rotation's sign."""
+        a = self.locator.locate(before.tip_mm)
+        b = self.locator.locate(after.tip_mm)
+        if t_mm >= 2.0 and a[0] == b[0] and b[1] < a[1] - 2.0:
+            self.unfold_pulls = 2
+        stuck = report.stalled and t_mm < 0 and abs(report.translation_mm) < 0.5
+        self.stuck_pulls = self.stuck_pulls + 1 if stuck else 0
+        if r_deg != 0.0:
+            axis = Steering.shaft(before.wire_mm)[1]
+            self.steering.observe(
+                unit(before.tip_direction), unit(after.tip_direction), axis, r_deg
+            )
 
 
 def _clip_to_range(platform: Any, t_mm: float) -> float:
