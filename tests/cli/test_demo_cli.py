@@ -83,6 +83,20 @@ def test_shipped_image_policies_are_the_papers_variant(target):
     assert env.phantom_seeds is None  # trained on the default phantom
 
 
+def test_shipped_generalist_serves_every_target_and_was_trained_on_random_arches():
+    from kvd.cli.demo import shipped_policy_path
+    from kvd.evaluation.rollout import load_policy
+
+    paths = {shipped_policy_path(t, policies="any") for t in ("LSA", "LCA", "BCA")}
+    assert len(paths) == 1 and next(iter(paths)).name == "nav_any.pt"
+    policy = load_policy(next(iter(paths)))
+    env = policy.config.env_config()
+    assert policy.config.target == "any" and policy.config.variant == "state"
+    low, high = env.phantom_seeds
+    assert high <= 10000  # the reserved seeds 10000-99999 were not trained on
+    assert env.randomization.wire and env.randomization.start and env.randomization.tip
+
+
 def test_unknown_policy_set_is_refused():
     from kvd.cli.demo import shipped_policy_path
 

@@ -26,10 +26,12 @@ MODELS_DIR = Path(__file__).resolve().parents[1] / "assets" / "models"
 DEMO_WIDTH_PX, DEMO_HEIGHT_PX = 2448, 2048
 
 
-#: The shipped policy sets: ``state`` (knowledge-state vector, ``kvd/assets/models``) and
-#: ``kvd`` (the paper's image policy: explicit observation through frozen EfficientNet-Lite0,
-#: trained with binned sensor noise, ``kvd/assets/models/kvd``).
-POLICY_SETS = {"state": MODELS_DIR, "kvd": MODELS_DIR / "kvd"}
+#: The shipped policy sets: ``state`` (knowledge-state vector, one policy per target, trained on
+#: arch-I, ``kvd/assets/models``), ``kvd`` (the paper's image policy: explicit observation
+#: through frozen EfficientNet-Lite0, trained with binned sensor noise, ``kvd/assets/models/kvd``)
+#: and ``any`` (one knowledge-state policy for all three targets, trained on 600 random arches
+#: with domain randomization: the one for other anatomies, ``kvd/assets/models/any``).
+POLICY_SETS = {"state": MODELS_DIR, "kvd": MODELS_DIR / "kvd", "any": MODELS_DIR / "any"}
 
 
 def shipped_policy_path(target: str, folder: Path | None = None, policies: str = "state") -> Path:
@@ -62,8 +64,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--policies",
         choices=sorted(POLICY_SETS),
         default=None,
-        help="shipped navigation policies: state (knowledge-state vector; default) or kvd "
-        "(the paper's image policy, explicit observation through a frozen CNN)",
+        help="shipped navigation policies: state (knowledge-state vector, per target, trained "
+        "on arch-I; default), kvd (the paper's image policy, explicit observation through a "
+        "frozen CNN) or any (one state policy for all targets, trained on random arches: use "
+        "it with --phantom random:SEED)",
     )
     p.add_argument(
         "--policy-dir",
