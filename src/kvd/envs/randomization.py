@@ -138,7 +138,7 @@ class RandomizationConfig:
                     k: tuple(v) if isinstance(v, list) else v for k, v in a.items()
                 }
                 if isinstance(fields.get("base"), dict):  # the look it draws around, from JSON
-                    base = {
+                    base: dict[str, Any] = {
                         k: tuple(v) if isinstance(v, list) else v for k, v in fields["base"].items()
                     }
                     fields["base"] = Appearance(**base)
