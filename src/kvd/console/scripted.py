@@ -43,6 +43,12 @@ class ConsoleWire:
         return self.sim.phantom
 
     @property
+    def rehearsal_platform(self) -> Any:
+        """The sim itself: the scripted controller rehearses its moves there (and puts the
+        sim back), then sends the chosen ones through the console."""
+        return self.sim
+
+    @property
     def calibration(self) -> Calibration:
         return self.sim.calibration
 

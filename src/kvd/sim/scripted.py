@@ -17,6 +17,7 @@ tool, not a policy.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -313,6 +314,12 @@ class _Driver:
     def __init__(self, platform: Any, target: str, cfg: ScriptedConfig) -> None:
         phantom = platform.phantom
         self.platform = platform
+        # Where moves are rehearsed: the platform itself, or the simulator behind it when the
+        # real moves go elsewhere (``rehearsal_platform``: the console sends them through the
+        # page). Without ``state`` / ``set_state`` there is nothing to rehearse on.
+        self.bench = getattr(platform, "rehearsal_platform", platform)
+        if cfg.rehearse and not (hasattr(self.bench, "state") and hasattr(self.bench, "set_state")):
+            cfg = dataclasses.replace(cfg, rehearse=False)
         self.cfg = cfg
         self.limits = platform.limits
         self.goal = np.asarray(phantom.targets_mm[target], dtype=np.float64)
@@ -557,8 +564,8 @@ class _Driver:
         """
         cfg = self.cfg
         rotations = cfg.rehearsal_rotations_deg if cfg.rotate else (0.0,)
-        saved = self.platform.state()
-        gt = self.platform.ground_truth()
+        saved = self.bench.state()
+        gt = self.bench.ground_truth()
         now = goal.score(gt.tip_mm, self.distance(gt.tip_mm))
         best_key: tuple[float, float, float] = (2.0, 0.0, 0.0)
         best: list[tuple[float, float]] = []
@@ -570,7 +577,7 @@ class _Driver:
                     if cap < 1:
                         continue
                     moves, ok, peak, n_peak = self._try(goal, rot, adv, cap)
-                    self.platform.set_state(saved)
+                    self.bench.set_state(saved)
                     if ok:
                         key = (0.0, float(len(moves)), abs(rot))
                     elif peak > now + 1e-6:
@@ -580,7 +587,7 @@ class _Driver:
                     if key < best_key:
                         best_key, best = key, moves
         finally:
-            self.platform.set_state(saved)
+            self.bench.set_state(saved)
         return best, best_key[0] == 0.0
 
     def _try(
@@ -599,11 +606,11 @@ class _Driver:
         peak, n_peak = -math.inf, 0
         for k in range(max_moves):
             r_deg = rotation_deg / n_turn if k < n_turn else 0.0
-            t_mm = _clip_to_range(self.platform, advance_mm)
-            self.platform.move(t_mm, r_deg)
+            t_mm = _clip_to_range(self.bench, advance_mm)
+            self.bench.move(t_mm, r_deg)
             self.rehearsed_moves += 1
             moves.append((t_mm, r_deg))
-            tip = self.platform.ground_truth().tip_mm
+            tip = self.bench.ground_truth().tip_mm
             where, dist = self.locator.where(tip), self.distance(tip)
             outcome = goal.judge(where, dist)
             if outcome is False:
