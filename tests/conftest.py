@@ -8,6 +8,7 @@ the hypothesis profiles of the fuzz tests.
 from __future__ import annotations
 
 import os
+import signal
 from pathlib import Path
 from typing import Any
 
@@ -70,3 +71,13 @@ def two_seed_local(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Any]
 
     out = tmp_path_factory.mktemp("two_seed_local")
     return out, reproduce(two_seed_config(), out, platform_factory=FakePlatform)
+
+
+@pytest.fixture
+def default_sigint():
+    """Python's own Ctrl-C handler for the test, whatever the runner inherited: a test runner
+    started in the background of a non-interactive shell has SIGINT ignored, and then
+    ``_thread.interrupt_main()`` does nothing."""
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    yield
+    signal.signal(signal.SIGINT, previous)

@@ -166,7 +166,7 @@ def test_bench_config_targets_and_start_tip_are_validated():
             bench_config_from_dict({**cal, **bad})
 
 
-def test_a_motion_cut_short_by_ctrl_c_is_booked_then_retracted(tmp_path):
+def test_a_motion_cut_short_by_ctrl_c_is_booked_then_retracted(tmp_path, default_sigint):
     """After Ctrl-C on the bench the cut move is booked from the odometry; retraction goes home."""
     import _thread
     import threading

@@ -159,7 +159,7 @@ def test_firmware_watchdog_stops_when_the_host_goes_silent():
         assert not emu.motors_running
 
 
-def test_ctrl_c_during_a_move_stops_the_motors():
+def test_ctrl_c_during_a_move_stops_the_motors(default_sigint):
     with RobotEmulator(time_scale=1.0) as emu:
         robot = SerialRobot(RobotConfig(port=emu.port, **FAST))
         robot.connect()
