@@ -18,7 +18,9 @@ held-out frames), and scored again.
 Prints ``key: value`` lines: ``dice_before``, ``dice_after``, ``cldice_*``,
 ``tip_median_px_*``, ``tip_p95_px_*``, ``tip_miss_*``, ``seg_finetune_s``,
 ``tip_finetune_s``, ``finetune_s`` (wall) and ``*_cpu_s`` (CPU seconds of the process: the
-wall time on an idle core), and the import checks. The fine-tuned weights stay in
+wall time on an idle core), and the import checks. The ``tip_*_sheath`` keys score the same
+frames with the sheath point given to the detector (``BenchConfig.sheath_px`` on a bench:
+candidates at the wire's proximal end are dropped). The fine-tuned weights stay in
 ``OUT/seg/frunet.pt`` and ``OUT/tip/tip_yolov8n.pt`` (for ``benchmarks.adaptation_nav``).
 Phantom seeds 7000-7009 (labelled) and 7100-7149 (held out): below the reserved 10000-99999.
 """
@@ -40,7 +42,7 @@ BOX_MM = 4.0
 
 def foreign_frame(phantom_seed: int, rng: np.random.Generator) -> tuple:
     """One foreign-style frame of ``Phantom.random(phantom_seed)`` after random moves:
-    (frame, lumen mask, tip px, mm per px, calibration)."""
+    (frame, lumen mask, tip px, mm per px, calibration, sheath px)."""
     from kvd.phantom import Phantom
     from kvd.sim import SimPlatform, foreign_style
 
@@ -56,7 +58,8 @@ def foreign_frame(phantom_seed: int, rng: np.random.Generator) -> tuple:
         tip = np.asarray(gt.tip_px, np.float64)
         margin = 40
         if margin <= tip[0] < cal.width_px - margin and margin <= tip[1] < cal.height_px - margin:
-            return plat.capture(), np.array(gt.lumen_mask, bool), tip, cal.mm_per_px, cal
+            frame = plat.capture()
+            return frame, np.array(gt.lumen_mask, bool), tip, cal.mm_per_px, cal, plat.sheath_px
     raise RuntimeError(f"phantom {phantom_seed}: no frame with the tip inside the image")
 
 
@@ -184,6 +187,12 @@ def main(argv: list[str] | None = None) -> int:
     held_tip = [
         [FrameSample(f[0], f[2], np.zeros((0, 2)), f[3], f"sim:{i}")] for i, f in enumerate(held)
     ]
+    # The same frames with the bench's sheath point (``BenchConfig.sheath_px`` on a real
+    # bench): the detector then drops candidates at the wire's proximal end.
+    held_tip_sheath = [
+        [FrameSample(f[0], f[2], np.zeros((0, 2)), f[3], f"sim:{i}", sheath_px=f[5])]
+        for i, f in enumerate(held)
+    ]
 
     def score(prefix: str, seg_weights: Path | None, tip_weights: Path | None) -> None:
         if "seg" in args.parts:
@@ -194,12 +203,12 @@ def main(argv: list[str] | None = None) -> int:
             res[f"dice_min_{prefix}"] = seg["seg_dice_min"]
             res[f"cldice_{prefix}"] = seg["seg_cldice"]
         if "tip" in args.parts:
-            tip = evaluate_tip_detector(
-                YoloTipDetector(tip_weights), held_tip, use_tracker=False, total=len(held_tip)
-            )
-            res[f"tip_median_px_{prefix}"] = tip["tip_median_px"]
-            res[f"tip_p95_px_{prefix}"] = tip["tip_p95_px"]
-            res[f"tip_miss_{prefix}"] = tip["tip_miss_rate"]
+            det = YoloTipDetector(tip_weights)
+            for suffix, samples in (("", held_tip), ("_sheath", held_tip_sheath)):
+                tip = evaluate_tip_detector(det, samples, use_tracker=False, total=len(samples))
+                res[f"tip_median_px_{prefix}{suffix}"] = tip["tip_median_px"]
+                res[f"tip_p95_px_{prefix}{suffix}"] = tip["tip_p95_px"]
+                res[f"tip_miss_{prefix}{suffix}"] = tip["tip_miss_rate"]
 
     score("before", None, None)
 

@@ -66,6 +66,7 @@ targets_px:              # the target point per branch; --target LSA|LCA|BCA nee
   LCA: [1236.4, 277.5]
   BCA: [968.6, 339.8]
 start_tip_px: null       # [x, y] where the tip lies at the start; null: not checked
+sheath_px: null          # [x, y] where the wire leaves the sheath; the tip detector ignores that end
 start_tip_tolerance_px: 50.0  # kvd run refuses to move when the detected start tip is farther
 
 # Perception weights for this bench (`kvd perception train-seg / train-tip --images DIR` fine-tune

@@ -285,8 +285,13 @@ class Knowledge:
         *,
         key: Hashable | None = None,
         mm_per_px: float | None = None,
+        sheath_px: np.ndarray | None = None,
+        sheath_radius_px: float | None = None,
     ) -> KnowledgeResult:
         """Start an episode: vessel map (cached by ``key``), tip, path from the tip to the target.
+
+        ``sheath_px`` (where the wire leaves the sheath, ``Platform.sheath_px``) goes to the
+        tip detector with ``sheath_radius_px`` (:meth:`TipDetector.set_sheath`); None: unknown.
 
         Raises:
             KnowledgeInputError: A frame, target or scale it cannot work from.
@@ -297,6 +302,14 @@ class Knowledge:
         target = check_point("target_px", target_px)
         self.vessels = build_vessel_map(frame, self.segmenter, self.planner_config, key=key)
         self.target_px = target
+        if sheath_px is not None and sheath_radius_px is None:
+            raise KnowledgeInputError("Knowledge.reset: sheath_px needs sheath_radius_px")
+        set_sheath = getattr(self.tracker.detector, "set_sheath", None)  # duck-typed detectors
+        if set_sheath is not None:
+            set_sheath(
+                None if sheath_px is None else check_point("sheath_px", sheath_px),
+                sheath_radius_px or 0.0,
+            )
         self.tracker.reset()
         tip = self.tracker.update(frame)
         if tip is None:

@@ -131,6 +131,13 @@ class Platform(abc.ABC):
     def accumulated_translation_mm(self) -> float:
         """Signed sum of executed translations since the last reset."""
 
+    @property
+    def sheath_px(self) -> np.ndarray | None:
+        """(2,) image point (x, y) px where the wire leaves the introducer sheath, or None
+        when the bench does not know it. The tip detector uses it to tell the tip from the
+        wire's other visible end (:meth:`kvd.perception.tip.TipDetector.set_sheath`)."""
+        return None
+
     def close(self) -> None:  # noqa: B027 - optional hook
         """Release the devices (stop motors, close ports)."""
 

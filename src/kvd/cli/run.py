@@ -197,6 +197,7 @@ def _start_emulators(
     # The emulator's own wire may be read for the start tip: it stands in for the operator
     # who looks at the bench once and writes the start tip into bench.yaml.
     start_tip = config.start_tip_px or tuple(float(v) for v in sim.ground_truth().tip_px)
+    sheath = config.sheath_px or tuple(float(v) for v in sim.sheath_px)
     config = dataclasses.replace(
         config,
         camera=BenchCameraConfig(kind="none", record_dir=config.camera.record_dir),
@@ -205,6 +206,7 @@ def _start_emulators(
         ),
         targets_px=targets,
         start_tip_px=start_tip,
+        sheath_px=sheath,
     )
     print(
         f"emulate: {where}, simulated camera {sim_cal.width_px}x{sim_cal.height_px} px on {phantom.name}"

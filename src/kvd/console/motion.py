@@ -139,6 +139,10 @@ class StoppablePlatform(Platform):
     def accumulated_translation_mm(self) -> float:
         return self.inner.accumulated_translation_mm
 
+    @property
+    def sheath_px(self) -> np.ndarray | None:
+        return self.inner.sheath_px
+
     def reset(self, seed: int | None = None, *, rotation_deg: float = 0.0) -> None:
         self.inner.reset(seed, rotation_deg=rotation_deg)
         self.rotation_deg = rotation_deg

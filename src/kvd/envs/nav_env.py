@@ -26,7 +26,7 @@ from kvd.envs.rewards import (
     step_reward,
 )
 from kvd.knowledge import Knowledge
-from kvd.perception.tip import TrackerSmoothing
+from kvd.perception.tip import SHEATH_RADIUS_MM, TrackerSmoothing
 from kvd.planning import PlannerConfig
 from kvd.platform import MotionReport, Platform
 from kvd.robot import ActionLimits
@@ -531,7 +531,14 @@ class GuidewireNavEnv(gym.Env):
         self._to_full = cfg.reference_width_px / cal.width_px  # frame px -> full-res px
         frame = self.platform.capture()
         self._target = self._target_px(self.target_name)
-        result = self.knowledge.reset(frame, self._target, key=self._map_key())
+        sheath = self.platform.sheath_px
+        result = self.knowledge.reset(
+            frame,
+            self._target,
+            key=self._map_key(),
+            sheath_px=sheath,
+            sheath_radius_px=None if sheath is None else SHEATH_RADIUS_MM / cal.mm_per_px,
+        )
         assert result.tip is not None and result.path is not None
         self._path = result.path
         self._path_px = result.path.points_px.astype(np.float64)

@@ -419,6 +419,10 @@ class PerturbedTipDetector(TipDetector):
         self._rng = np.random.default_rng(seed)
         self._first = True
 
+    def set_sheath(self, sheath_px: np.ndarray | None, radius_px: float) -> None:
+        super().set_sheath(sheath_px, radius_px)
+        self.inner.set_sheath(sheath_px, radius_px)
+
     def detect(self, frame: np.ndarray, hint_px: np.ndarray | None = None) -> TipDetection | None:
         det = self.inner.detect(frame, hint_px)
         # Draw both numbers every frame, so the noise sequence does not depend on the drops.

@@ -76,6 +76,10 @@ class BenchConfig:
             start is farther than ``start_tip_tolerance_px`` from it (wrong camera,
             calibration or detection).
         start_tip_tolerance_px: That tolerance, px of the calibrated frame.
+        sheath_px: Where the wire comes out of the introducer sheath (or enters the view) in
+            the calibrated frame, (x, y) px; None: unknown. The tip detector rejects
+            candidates within ``kvd.perception.tip.SHEATH_RADIUS_MM`` of it, the wire's
+            other visible end (recovering a lost tip would otherwise often pick it).
         seg_weights: FR-UNet weights for this bench (e.g. fine-tuned on its frames with
             ``kvd perception train-seg``); None: the shipped ones. ``--seg-weights`` wins.
         tip_weights: YOLOv8 tip weights for this bench; None: the shipped ones.
@@ -91,6 +95,7 @@ class BenchConfig:
     targets_px: dict[str, tuple[float, float]] = field(default_factory=dict)
     start_tip_px: tuple[float, float] | None = None
     start_tip_tolerance_px: float = 50.0
+    sheath_px: tuple[float, float] | None = None
     seg_weights: str | None = None
     tip_weights: str | None = None
 
@@ -108,6 +113,8 @@ class BenchConfig:
             raise ValueError(f"BenchConfig.targets_px keys must be in {BRANCHES}, got {unknown}")
         if self.start_tip_px is not None:
             points["start_tip_px"] = self.start_tip_px
+        if self.sheath_px is not None:
+            points["sheath_px"] = self.sheath_px
         for name, xy in points.items():
             ok = len(xy) == 2 and all(isinstance(v, (int, float)) and math.isfinite(v) for v in xy)
             if not ok or not (0 <= xy[0] < cal.width_px and 0 <= xy[1] < cal.height_px):

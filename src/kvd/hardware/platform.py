@@ -98,6 +98,12 @@ class BenchPlatform(Platform):
     def accumulated_translation_mm(self) -> float:
         return self.driver.accumulated_translation_mm
 
+    @property
+    def sheath_px(self) -> np.ndarray | None:
+        """The config's ``sheath_px`` (where the wire leaves the sheath), or None."""
+        s = self.config.sheath_px
+        return None if s is None else np.asarray(s, dtype=np.float64)
+
     def reset(self, seed: int | None = None, *, rotation_deg: float = 0.0) -> None:
         """Retract by the accumulated translation (steps of at most S), turn to ``rotation_deg``
         (steps of at most R), and make this the start of the movement range. ``seed`` is unused:

@@ -156,6 +156,11 @@ class SimPlatform(Platform):
         self._start_inserted_mm = float(self.rod.inserted_mm)
         self._accumulated_mm = 0.0
 
+    @property
+    def sheath_px(self) -> np.ndarray:
+        """Where the wire leaves the sheath in the image, px (current view)."""
+        return self.calibration.mm_to_px(self.rod.sheath_position_mm[:2])
+
     def set_appearance(self, appearance: Appearance) -> None:
         """Show the bench with another look and camera pose from now on (the calibration
         follows the appearance's shift and scale)."""

@@ -592,6 +592,11 @@ class Guidewire:
         return _k.n_free(self._scal[0], self.config.segment_length_mm)
 
     @property
+    def sheath_position_mm(self) -> np.ndarray:
+        """(3,) the sheath point the wire is fed from (a copy)."""
+        return self._p0.copy()
+
+    @property
     def nodes_mm(self) -> np.ndarray:
         """(n, 3) wire polyline from the sheath point to the tip (a copy)."""
         nf = self.n_free

@@ -1,6 +1,6 @@
 """Guidewire tip detection: interface, oracle, YOLOv8 detector (lazy), tracker, datasets."""
 
-from kvd.perception.tip.base import TipDetection, TipDetector
+from kvd.perception.tip.base import SHEATH_RADIUS_MM, TipDetection, TipDetector
 from kvd.perception.tip.dataset import (
     Crop,
     CropConfig,
@@ -18,6 +18,7 @@ from kvd.perception.tip.oracle import OracleTipDetector
 from kvd.perception.tip.tracker import TipTracker, TrackerSmoothing
 
 __all__ = [
+    "SHEATH_RADIUS_MM",
     "Crop",
     "CropConfig",
     "FrameSample",

@@ -27,6 +27,8 @@ class FrameSample:
         source: Where the frame came from (e.g. ``"sim:seed=3"``), for the manifest.
         box_px: Side of the labelled tip box, px, when a person drew one (None: the
             ``CropConfig.box_mm`` square).
+        sheath_px: (2,) where the wire leaves the sheath, px, when known; the evaluation then
+            gives it to the detector (:meth:`kvd.perception.tip.TipDetector.set_sheath`).
     """
 
     frame: np.ndarray
@@ -35,6 +37,7 @@ class FrameSample:
     mm_per_px: float
     source: str = ""
     box_px: float | None = None
+    sheath_px: np.ndarray | None = None
 
 
 @dataclass(frozen=True)

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from kvd.perception.tip.base import TipDetector
+from kvd.perception.tip.base import SHEATH_RADIUS_MM, TipDetector
 from kvd.perception.tip.dataset import FrameSample
 from kvd.perception.tip.tracker import TipTracker
 
@@ -154,7 +154,8 @@ def evaluate_tip_detector(
     Each episode runs through a fresh :class:`TipTracker` (or the bare detector with no hint
     when ``use_tracker`` is False). A frame counts as missed when nothing is returned, when
     the tracker only held its last position, or when the error exceeds ``miss_px`` (default:
-    1 mm at the frame's scale); errors are over the frames that were not missed.
+    1 mm at the frame's scale); errors are over the frames that were not missed. A frame's
+    ``sheath_px`` goes to the detector (``SHEATH_RADIUS_MM`` at the frame's scale).
 
     Returns:
         ``tip_median_px``, ``tip_p95_px``, ``tip_mean_px``, ``tip_median_mm``, ``tip_p95_mm``,
@@ -168,6 +169,8 @@ def evaluate_tip_detector(
     for episode in tqdm(episodes, total=total, desc="eval tip", unit="episode"):
         tracker.reset()
         for s in episode:
+            if s.sheath_px is not None or getattr(detector, "sheath_px", None) is not None:
+                detector.set_sheath(s.sheath_px, SHEATH_RADIUS_MM / s.mm_per_px)
             t0 = time.perf_counter()
             det = tracker.update(s.frame) if use_tracker else detector.detect(s.frame)
             times.append(1e3 * (time.perf_counter() - t0))

@@ -176,19 +176,30 @@ class YoloTipDetector(TipDetector):
             out.append((np.array([cx - bw / 2, cy - bh / 2, cx + bw / 2, cy + bh / 2]), conf))
         return out
 
+    def _off_sheath(self, hits: list[tuple[np.ndarray, float]]) -> list[tuple[np.ndarray, float]]:
+        """The boxes whose centre is not at the sheath exit (all of them without one)."""
+        return [(b, c) for b, c in hits if not self.near_sheath(0.5 * (b[:2] + b[2:]))]
+
     def _coarse(
         self, frame: np.ndarray, hint_px: np.ndarray | None
     ) -> list[tuple[np.ndarray, float]]:
         f, n, k = self.config.coarse_factor, self.config.crop_px, self.config.candidates
+        # One more candidate when the sheath is known: the wire's proximal end is often one.
+        k += int(self.sheath_px is not None)
         if hint_px is not None:
             crop, origin = crop_window(frame, hint_px, n, f)
-            hits = self._predict(crop, k)
+            hits = self._off_sheath(
+                [(b * f + np.tile(origin, 2), c) for b, c in self._predict(crop, k)]
+            )
             if hits:
-                return [(b * f + np.tile(origin, 2), c) for b, c in hits]
-        return [(b * f, c) for b, c in self._predict(shrink_frame(frame, f), k)]
+                return hits
+        return self._off_sheath([(b * f, c) for b, c in self._predict(shrink_frame(frame, f), k)])
 
     def detect(self, frame: np.ndarray, hint_px: np.ndarray | None = None) -> TipDetection | None:
-        """Tip in full-resolution px, or None when neither stage finds one."""
+        """Tip in full-resolution px, or None when neither stage finds one.
+
+        With a sheath point (:meth:`set_sheath`), boxes centred within its radius are dropped
+        in both stages: None rather than the wire's proximal end."""
         frame = np.asarray(frame)
         if frame.ndim != 2 or frame.dtype != np.uint8:
             raise ValueError(f"frame must be uint8 (H, W), got {frame.dtype} {frame.shape}")
@@ -206,9 +217,11 @@ class YoloTipDetector(TipDetector):
                 crop, origin = crop_window(
                     frame, 0.5 * (cbox[:2] + cbox[2:]), self.config.crop_px, 1
                 )
-                fine = self._predict(crop)
+                fine = self._off_sheath(
+                    [(b + np.tile(origin, 2), c) for b, c in self._predict(crop)]
+                )
                 if fine and (best is None or fine[0][1] > best[1]):
-                    best = (fine[0][0] + np.tile(origin, 2), fine[0][1])
+                    best = fine[0]
             if best is not None:
                 box, conf = best
                 self.last_stage = "fine"
