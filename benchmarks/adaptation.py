@@ -144,6 +144,18 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, default=Path("runs/adaptation"))
     p.add_argument("--labelled", type=int, default=10, help="labelled (training) frames")
     p.add_argument("--held-out", type=int, default=50, help="held-out frames")
+    p.add_argument(
+        "--held-out-seed0",
+        type=int,
+        default=HELD_OUT_SEED0,
+        help="first held-out phantom seed (another set checks what was tuned on the default one)",
+    )
+    p.add_argument(
+        "--tip-weights",
+        type=Path,
+        default=None,
+        help="score these fine-tuned tip weights as 'after' instead of fine-tuning",
+    )
     p.add_argument("--seg-epochs", type=int, default=10)
     p.add_argument("--seg-iterations", type=int, default=40, help="steps per epoch")
     p.add_argument("--tip-epochs", type=int, default=15)
@@ -177,7 +189,12 @@ def main(argv: list[str] | None = None) -> int:
     res: dict[str, float | str] = {}
     t0 = time.perf_counter()
     user = render_set(range(LABELLED_SEED0, LABELLED_SEED0 + args.labelled), args.seed, "labelled")
-    held = render_set(range(HELD_OUT_SEED0, HELD_OUT_SEED0 + args.held_out), args.seed, "held out")
+    if not LABELLED_SEED0 + args.labelled <= args.held_out_seed0 < 10000 - args.held_out:
+        p.error(
+            "--held-out-seed0: the held-out phantoms must follow the labelled ones, below 10000"
+        )
+    seeds = range(args.held_out_seed0, args.held_out_seed0 + args.held_out)
+    held = render_set(seeds, args.seed, "held out")
     res["render_s"] = time.perf_counter() - t0
     folder = out / "user"
     paths = write_user_folder(folder, user)
@@ -237,7 +254,9 @@ def main(argv: list[str] | None = None) -> int:
         res["seg_train_loss_before"] = seg_sum["train_loss_before"]
         res["seg_train_loss_after"] = seg_sum["train_loss_after"]
         seg_weights = Path(seg_sum["weights"])
-    if "tip" in args.parts:
+    if "tip" in args.parts and args.tip_weights is not None:
+        tip_weights = args.tip_weights
+    elif "tip" in args.parts:
         tips = load_tips(images, paths["yolo"])
         tips.raise_if_errors()
         mm = folder_mm_per_px(images)

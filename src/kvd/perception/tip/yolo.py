@@ -71,6 +71,12 @@ class YoloTipConfig:
             the most confident (two or more times the inference time); False takes the best
             coarse box.
         candidates: Coarse candidates checked at full resolution, >= 1.
+        fallback_factors: Finer whole-frame searches, tried in turn only when the coarse
+            whole-frame search finds no candidate (off the sheath): a tip the network barely
+            sees at ``coarse_factor`` (an unfamiliar look, a thin light wire) can show at 3x
+            or 2x. Each costs about (coarse_factor / f)^2 coarse searches (0.2-0.5 s on one
+            core for a 2448x2048 frame); () turns them off. Integers in [1, coarse_factor);
+            None: those of (3, 2) below ``coarse_factor``.
         refine: Move the fine box centre to the end of the dark wire ridge inside the box.
         refine_max_shift_px: Largest move the refinement may make, px (full resolution).
         device: torch device for inference.
@@ -81,6 +87,7 @@ class YoloTipConfig:
     conf_threshold: float = 0.1
     fine_stage: bool = True
     candidates: int = 3
+    fallback_factors: tuple[int, ...] | None = None
     refine: bool = False
     refine_max_shift_px: float = 12.0
     device: str = "cpu"
@@ -98,6 +105,17 @@ class YoloTipConfig:
             raise ValueError(
                 f"YoloTipConfig.conf_threshold must be in (0, 1), got {self.conf_threshold}"
             )
+        if self.fallback_factors is None:
+            finer = tuple(f for f in (3, 2) if f < self.coarse_factor)
+            object.__setattr__(self, "fallback_factors", finer)
+        bad = [
+            f for f in self.fallback_factors or () if int(f) != f or not 1 <= f < self.coarse_factor
+        ]
+        if bad:
+            raise ValueError(
+                "YoloTipConfig.fallback_factors must be integers in [1, coarse_factor="
+                f"{self.coarse_factor}), got {self.fallback_factors!r}"
+            )
         if self.candidates < 1:
             raise ValueError(f"YoloTipConfig.candidates must be >= 1, got {self.candidates}")
         if not self.refine_max_shift_px >= 0.0:
@@ -111,7 +129,8 @@ class YoloTipDetector(TipDetector):
 
     A 5 MP frame is far larger than the network input, so: (1) coarse search on a
     ``coarse_factor``-downscaled window around the hint (the whole frame when there is none,
-    or when the window finds nothing); (2) a ``crop_px`` full-resolution crop around the
+    or when the window finds nothing; then, if that finds nothing either, the whole frame at
+    the finer ``fallback_factors``); (2) a ``crop_px`` full-resolution crop around the
     coarse hit, whose box centre (3) is optionally refined to the end of the dark wire ridge.
 
     Args:
@@ -141,6 +160,7 @@ class YoloTipDetector(TipDetector):
         if getattr(head, "nc", 1) != 1 or getattr(head, "end2end", False):
             raise ValueError(f"{path}: expected a one-class YOLOv8 detect model (the tip)")
         self.last_stage = ""
+        self.last_fallback_factor = 0  # the fallback factor that found the tip (0: none)
 
     def _predict(self, img: np.ndarray, k: int = 1) -> list[tuple[np.ndarray, float]]:
         """Up to ``k`` boxes (x0, y0, x1, y1) in ``img`` px with confidences, best first.
@@ -193,7 +213,15 @@ class YoloTipDetector(TipDetector):
             )
             if hits:
                 return hits
-        return self._off_sheath([(b * f, c) for b, c in self._predict(shrink_frame(frame, f), k)])
+        for g in (f, *(self.config.fallback_factors or ())):
+            hits = self._off_sheath(
+                [(b * g, c) for b, c in self._predict(shrink_frame(frame, g), k)]
+            )
+            if hits:
+                if g != f:
+                    self.last_fallback_factor = g
+                return hits
+        return []
 
     def detect(self, frame: np.ndarray, hint_px: np.ndarray | None = None) -> TipDetection | None:
         """Tip in full-resolution px, or None when neither stage finds one.
@@ -203,6 +231,7 @@ class YoloTipDetector(TipDetector):
         frame = np.asarray(frame)
         if frame.ndim != 2 or frame.dtype != np.uint8:
             raise ValueError(f"frame must be uint8 (H, W), got {frame.dtype} {frame.shape}")
+        self.last_fallback_factor = 0
         coarse = self._coarse(frame, None if hint_px is None else np.asarray(hint_px, float))
         if not coarse:
             self.last_stage = "none"

@@ -1,4 +1,5 @@
-"""The sheath prior: the wire's proximal end (where it leaves the sheath) is not the tip."""
+"""Whole-frame tip search: the wire's proximal end (where it leaves the sheath) is not the tip,
+and a tip the coarse view misses is looked for at finer scales."""
 
 from __future__ import annotations
 
@@ -72,7 +73,7 @@ def test_yolo_drops_the_candidate_at_the_sheath(monkeypatch, fine_stage):
 
 def test_yolo_finds_nothing_rather_than_the_sheath(monkeypatch):
     det = _fake_yolo(monkeypatch, True)
-    det.config = dataclasses.replace(det.config, candidates=1)
+    det.config = dataclasses.replace(det.config, candidates=1, fallback_factors=())
     inner = det._predict
 
     def only_sheath(img, k=1):
@@ -126,3 +127,43 @@ def test_bench_config_sheath_px(tmp_path):
     assert cfg.sheath_px == (100.0, 200.0)
     with pytest.raises(ValueError, match="sheath_px"):
         BenchConfig(calibration=CalibrationConfig(width_px=640, height_px=480), sheath_px=(700, 10))
+
+
+def test_fallback_factors_default_and_validation():
+    pytest.importorskip("ultralytics")
+    from kvd.perception.tip.yolo import YoloTipConfig
+
+    assert YoloTipConfig().fallback_factors == (3, 2)
+    assert YoloTipConfig(coarse_factor=2).fallback_factors == ()
+    with pytest.raises(ValueError, match="fallback_factors"):
+        YoloTipConfig(fallback_factors=(4,))
+
+
+@pytest.mark.parametrize("fallback", [None, ()])
+def test_finer_whole_frame_search_when_the_coarse_view_sees_only_the_sheath(monkeypatch, fallback):
+    pytest.importorskip("ultralytics")
+    from kvd.perception.tip.dataset import shrink_frame
+    from kvd.perception.tip.yolo import YoloTipConfig, YoloTipDetector
+
+    det = YoloTipDetector(config=YoloTipConfig(fallback_factors=fallback))
+    frame = np.full((2048, 2448), 128, np.uint8)
+    shape3 = shrink_frame(frame, 3).shape
+    half = 12.0
+
+    def predict(img, k=1):
+        h, w = img.shape[:2]
+        if (h, w) == (det.config.crop_px, det.config.crop_px):  # fine stage: a crop
+            c = np.array([w / 2, h / 2])
+            return [(np.r_[c - half, c + half], 0.8)]
+        f = 3 if (h, w) == shape3 else det.config.coarse_factor
+        seen = [(SHEATH, 0.7)] + ([(TIP, 0.2)] if f == 3 else [])  # 4x: only the sheath end
+        return [(np.r_[p / f - half, p / f + half], c) for p, c in seen][:k]
+
+    monkeypatch.setattr(det, "_predict", predict)
+    det.set_sheath(SHEATH, 30.0)
+    found = det.detect(frame)
+    if fallback == ():
+        assert found is None
+    else:
+        assert found is not None and np.hypot(*(found.tip_px - TIP)) < 2
+        assert det.last_fallback_factor == 3
