@@ -147,7 +147,7 @@ def test_finer_whole_frame_search_when_the_coarse_view_sees_only_the_sheath(monk
 
     det = YoloTipDetector(config=YoloTipConfig(fallback_factors=fallback))
     frame = np.full((2048, 2448), 128, np.uint8)
-    shape3 = shrink_frame(frame, 3).shape
+    factor_of = {shrink_frame(frame, f).shape: f for f in (2, 3, 4)}
     half = 12.0
 
     def predict(img, k=1):
@@ -155,8 +155,8 @@ def test_finer_whole_frame_search_when_the_coarse_view_sees_only_the_sheath(monk
         if (h, w) == (det.config.crop_px, det.config.crop_px):  # fine stage: a crop
             c = np.array([w / 2, h / 2])
             return [(np.r_[c - half, c + half], 0.8)]
-        f = 3 if (h, w) == shape3 else det.config.coarse_factor
-        seen = [(SHEATH, 0.7)] + ([(TIP, 0.2)] if f == 3 else [])  # 4x: only the sheath end
+        f = factor_of[(h, w)]
+        seen = [(SHEATH, 0.7)] + ([(TIP, 0.2)] if f == 3 else [])  # 4x, 2x: the sheath end only
         return [(np.r_[p / f - half, p / f + half], c) for p, c in seen][:k]
 
     monkeypatch.setattr(det, "_predict", predict)
@@ -166,4 +166,4 @@ def test_finer_whole_frame_search_when_the_coarse_view_sees_only_the_sheath(monk
         assert found is None
     else:
         assert found is not None and np.hypot(*(found.tip_px - TIP)) < 2
-        assert det.last_fallback_factor == 3
+        assert det.last_fallback

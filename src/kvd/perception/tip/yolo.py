@@ -71,11 +71,12 @@ class YoloTipConfig:
             the most confident (two or more times the inference time); False takes the best
             coarse box.
         candidates: Coarse candidates checked at full resolution, >= 1.
-        fallback_factors: Finer whole-frame searches, tried in turn only when the coarse
-            whole-frame search finds no candidate (off the sheath): a tip the network barely
-            sees at ``coarse_factor`` (an unfamiliar look, a thin light wire) can show at 3x
-            or 2x. Each costs about (coarse_factor / f)^2 coarse searches (0.2-0.5 s on one
-            core for a 2448x2048 frame); () turns them off. Integers in [1, coarse_factor);
+        fallback_factors: Finer whole-frame searches, run only when the coarse whole-frame
+            search finds no candidate (off the sheath): a tip the network barely sees at
+            ``coarse_factor`` (an unfamiliar look, a thin light wire) can show at 3x or 2x.
+            Their candidates are pooled for the full-resolution stage. Each costs about
+            (coarse_factor / f)^2 coarse searches (0.2-0.5 s on one core for a 2448x2048
+            frame); () turns them off. Integers in [1, coarse_factor);
             None: those of (3, 2) below ``coarse_factor``.
         refine: Move the fine box centre to the end of the dark wire ridge inside the box.
         refine_max_shift_px: Largest move the refinement may make, px (full resolution).
@@ -160,7 +161,7 @@ class YoloTipDetector(TipDetector):
         if getattr(head, "nc", 1) != 1 or getattr(head, "end2end", False):
             raise ValueError(f"{path}: expected a one-class YOLOv8 detect model (the tip)")
         self.last_stage = ""
-        self.last_fallback_factor = 0  # the fallback factor that found the tip (0: none)
+        self.last_fallback = False  # the last detect() ran the finer whole-frame searches
 
     def _predict(self, img: np.ndarray, k: int = 1) -> list[tuple[np.ndarray, float]]:
         """Up to ``k`` boxes (x0, y0, x1, y1) in ``img`` px with confidences, best first.
@@ -213,15 +214,21 @@ class YoloTipDetector(TipDetector):
             )
             if hits:
                 return hits
-        for g in (f, *(self.config.fallback_factors or ())):
-            hits = self._off_sheath(
+        hits = self._off_sheath([(b * f, c) for b, c in self._predict(shrink_frame(frame, f), k)])
+        if hits or not self.config.fallback_factors:
+            return hits
+        # Nothing at the coarse scale: pool the candidates of every finer whole-frame search
+        # (one scale alone may offer only a wrong one) and let the full-resolution stage pick.
+        self.last_fallback = True
+        pool: list[tuple[np.ndarray, float]] = []
+        for g in self.config.fallback_factors:
+            for b, c in self._off_sheath(
                 [(b * g, c) for b, c in self._predict(shrink_frame(frame, g), k)]
-            )
-            if hits:
-                if g != f:
-                    self.last_fallback_factor = g
-                return hits
-        return []
+            ):
+                centre = 0.5 * (b[:2] + b[2:])
+                if all(np.hypot(*(centre - 0.5 * (q[:2] + q[2:]))) > n / 4 for q, _ in pool):
+                    pool.append((b, c))
+        return sorted(pool, key=lambda h: -h[1])
 
     def detect(self, frame: np.ndarray, hint_px: np.ndarray | None = None) -> TipDetection | None:
         """Tip in full-resolution px, or None when neither stage finds one.
@@ -231,7 +238,7 @@ class YoloTipDetector(TipDetector):
         frame = np.asarray(frame)
         if frame.ndim != 2 or frame.dtype != np.uint8:
             raise ValueError(f"frame must be uint8 (H, W), got {frame.dtype} {frame.shape}")
-        self.last_fallback_factor = 0
+        self.last_fallback = False
         coarse = self._coarse(frame, None if hint_px is None else np.asarray(hint_px, float))
         if not coarse:
             self.last_stage = "none"
