@@ -30,6 +30,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import time
 from pathlib import Path
 
@@ -88,6 +89,8 @@ def write_user_folder(folder: Path, frames: list[tuple]) -> dict[str, Path]:
         write_yolo,
     )
 
+    if folder.exists():  # an earlier (interrupted) run's recording would be appended to
+        shutil.rmtree(folder)
     images = folder / "images"
     with FrameRecording(images, frames[0][4], {"kind": "sim", "style": "foreign"}) as rec:
         for f in frames:
