@@ -38,6 +38,24 @@ def test_set_sheath_validates_and_clears():
     assert det.sheath_px is None and not det.near_sheath(SHEATH)
 
 
+HALF = 12.0  # half side of the fake network's boxes, px
+
+
+def _fake_net(det, boxes_at):
+    """A stand-in for the detector network: a full-resolution crop answers with a box at its
+    centre; any other (downscaled) view with ``boxes_at(view) -> [(frame point, conf)]``."""
+
+    def predict(img, k=1):
+        h, w = img.shape[:2]
+        if (h, w) == (det.config.crop_px, det.config.crop_px):  # fine stage: a crop
+            c = np.array([w / 2, h / 2])
+            return [(np.r_[c - HALF, c + HALF], 0.8)]
+        f, seen = boxes_at(img)
+        return [(np.r_[p / f - HALF, p / f + HALF], c) for p, c in seen][:k]
+
+    return predict
+
+
 def _fake_yolo(monkeypatch, fine_stage: bool):
     """A YoloTipDetector whose network answers with two boxes: the wire's proximal end (the
     more confident one) and the tip; a full-resolution crop answers with a box at its centre."""
@@ -45,18 +63,10 @@ def _fake_yolo(monkeypatch, fine_stage: bool):
     from kvd.perception.tip.yolo import YoloTipConfig, YoloTipDetector
 
     det = YoloTipDetector(config=YoloTipConfig(fine_stage=fine_stage))
-    f = det.config.coarse_factor
-    half = 12.0
-
-    def predict(img, k=1):
-        h, w = img.shape[:2]
-        if (h, w) == (det.config.crop_px, det.config.crop_px):  # fine stage: a crop
-            c = np.array([w / 2, h / 2])
-            return [(np.r_[c - half, c + half], 0.8)]
-        out = [(np.r_[p / f - half, p / f + half], c) for p, c in ((SHEATH, 0.7), (TIP, 0.5))]
-        return out[:k]
-
-    monkeypatch.setattr(det, "_predict", predict)
+    both = [(SHEATH, 0.7), (TIP, 0.5)]
+    monkeypatch.setattr(
+        det, "_predict", _fake_net(det, lambda img: (det.config.coarse_factor, both))
+    )
     return det
 
 
@@ -148,18 +158,12 @@ def test_finer_whole_frame_search_when_the_coarse_view_sees_only_the_sheath(monk
     det = YoloTipDetector(config=YoloTipConfig(fallback_factors=fallback))
     frame = np.full((2048, 2448), 128, np.uint8)
     factor_of = {shrink_frame(frame, f).shape: f for f in (2, 3, 4)}
-    half = 12.0
 
-    def predict(img, k=1):
-        h, w = img.shape[:2]
-        if (h, w) == (det.config.crop_px, det.config.crop_px):  # fine stage: a crop
-            c = np.array([w / 2, h / 2])
-            return [(np.r_[c - half, c + half], 0.8)]
-        f = factor_of[(h, w)]
-        seen = [(SHEATH, 0.7)] + ([(TIP, 0.2)] if f == 3 else [])  # 4x, 2x: the sheath end only
-        return [(np.r_[p / f - half, p / f + half], c) for p, c in seen][:k]
+    def boxes_at(img):
+        f = factor_of[img.shape[:2]]
+        return f, [(SHEATH, 0.7)] + ([(TIP, 0.2)] if f == 3 else [])  # 4x, 2x: the sheath end
 
-    monkeypatch.setattr(det, "_predict", predict)
+    monkeypatch.setattr(det, "_predict", _fake_net(det, boxes_at))
     det.set_sheath(SHEATH, 30.0)
     found = det.detect(frame)
     if fallback == ():
