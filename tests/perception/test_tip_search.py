@@ -143,8 +143,9 @@ def test_fallback_factors_default_and_validation():
     pytest.importorskip("ultralytics")
     from kvd.perception.tip.yolo import YoloTipConfig
 
-    assert YoloTipConfig().fallback_factors == (3, 2)
-    assert YoloTipConfig(coarse_factor=2).fallback_factors == ()
+    assert YoloTipConfig().fallback_factors == (3, 2, 1)
+    assert YoloTipConfig(coarse_factor=2).fallback_factors == (1,)
+    assert YoloTipConfig(coarse_factor=1).fallback_factors == ()
     with pytest.raises(ValueError, match="fallback_factors"):
         YoloTipConfig(fallback_factors=(4,))
 
@@ -157,7 +158,7 @@ def test_finer_whole_frame_search_when_the_coarse_view_sees_only_the_sheath(monk
 
     det = YoloTipDetector(config=YoloTipConfig(fallback_factors=fallback))
     frame = np.full((2048, 2448), 128, np.uint8)
-    factor_of = {shrink_frame(frame, f).shape: f for f in (2, 3, 4)}
+    factor_of = {shrink_frame(frame, f).shape: f for f in (1, 2, 3, 4)}
 
     def boxes_at(img):
         f = factor_of[img.shape[:2]]

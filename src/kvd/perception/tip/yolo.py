@@ -73,11 +73,11 @@ class YoloTipConfig:
         candidates: Coarse candidates checked at full resolution, >= 1.
         fallback_factors: Finer whole-frame searches, run only when the coarse whole-frame
             search finds no candidate (off the sheath): a tip the network barely sees at
-            ``coarse_factor`` (an unfamiliar look, a thin light wire) can show at 3x or 2x.
-            Their candidates are pooled for the full-resolution stage. Each costs about
-            (coarse_factor / f)^2 coarse searches (0.2-0.5 s on one core for a 2448x2048
-            frame); () turns them off. Integers in [1, coarse_factor);
-            None: those of (3, 2) below ``coarse_factor``.
+            ``coarse_factor`` (an unfamiliar look, a thin light wire) can show at 3x, 2x or
+            full resolution. Their candidates are pooled for the full-resolution stage. Each
+            costs about (coarse_factor / f)^2 coarse searches (together 2.6 s on one core for
+            a 2448x2048 frame, 3x 0.2 s, 2x 0.5 s, 1x 1.9 s); () turns them off. Integers in
+            [1, coarse_factor); None: those of (3, 2, 1) below ``coarse_factor``.
         refine: Move the fine box centre to the end of the dark wire ridge inside the box.
         refine_max_shift_px: Largest move the refinement may make, px (full resolution).
         device: torch device for inference.
@@ -107,7 +107,7 @@ class YoloTipConfig:
                 f"YoloTipConfig.conf_threshold must be in (0, 1), got {self.conf_threshold}"
             )
         if self.fallback_factors is None:
-            finer = tuple(f for f in (3, 2) if f < self.coarse_factor)
+            finer = tuple(f for f in (3, 2, 1) if f < self.coarse_factor)
             object.__setattr__(self, "fallback_factors", finer)
         bad = [
             f for f in self.fallback_factors or () if int(f) != f or not 1 <= f < self.coarse_factor
