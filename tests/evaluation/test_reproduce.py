@@ -195,3 +195,30 @@ def test_config_errors_name_the_command_line_options(tmp_path, capsys):
         err = capsys.readouterr().err.strip()
         assert err.startswith(f"kvd reproduce: {want}") and "\n" not in err, err
     assert not (tmp_path / "o").exists()
+
+
+def test_progress_speed_waits_for_enough_timed_learning_steps(tmp_path, monkeypatch):
+    """A speed from the first few updates (one-off costs, a stalled first step) is not reported:
+    it made the remaining estimate jump to hours; once enough steps are timed it is."""
+    from kvd.evaluation.reproduce import task
+
+    clock = {"t": 0.0}
+    monkeypatch.setattr(task.time, "perf_counter", lambda: clock["t"])
+    path = tmp_path / "progress.json"
+    cb = task.ProgressFileCallback(path, {"attempt": 1}, learning_starts=100, every_s=0.0)
+
+    def at(steps: int, t: float) -> dict:
+        cb.num_timesteps, clock["t"] = steps, t
+        cb._on_step()
+        return json.loads(path.read_text())
+
+    assert at(50, 1.0)["learn_steps_per_s"] is None  # collecting
+    at(100, 2.0)
+    # the first update stalls (30 s): inside the warm-up, so it is not timed
+    assert at(101, 32.0)["learn_steps_per_s"] is None
+    at(100 + task.RATE_WARMUP_STEPS, 33.0)
+    assert at(100 + task.RATE_WARMUP_STEPS + 10, 34.0)["learn_steps_per_s"] is None
+    n0 = 100 + task.RATE_WARMUP_STEPS
+    got = at(n0 + task.RATE_MIN_STEPS, 33.0 + task.RATE_MIN_STEPS / 20.0)
+    assert got["learn_steps_per_s"] == pytest.approx(20.0)
+    assert got["steps"] == n0 + task.RATE_MIN_STEPS

@@ -60,10 +60,21 @@ def read_progress(run_dir: Path) -> dict[str, Any] | None:
         return None
 
 
+RATE_WARMUP_STEPS = 20
+"""Learning steps not timed by :class:`ProgressFileCallback` (one-off costs of the first updates)."""
+RATE_MIN_STEPS = 100
+"""Learning steps :class:`ProgressFileCallback` times before it reports a speed."""
+
+
 class ProgressFileCallback(BaseCallback):
     """Rewrite ``progress.json`` at most every ``every_s`` seconds with the step count and the
     learning speed this attempt measured (env steps per second since learning started or since
     the resume, whichever is later): what the driver's remaining estimate is made of.
+
+    The speed is measured from ``RATE_WARMUP_STEPS`` after learning starts (the first updates
+    carry one-off costs, e.g. fitting the principal components) and reported only once
+    ``RATE_MIN_STEPS`` have been timed: a speed from a handful of steps once made the estimate
+    jump to 15 h for a run that took 18 min.
 
     Args:
         path: The file.
@@ -84,12 +95,16 @@ class ProgressFileCallback(BaseCallback):
     def _on_step(self) -> bool:
         now = time.perf_counter()
         n = int(self.num_timesteps)
-        if self._learn0 is None and n >= self.learning_starts:
+        if self._learn0 is None and n >= self.learning_starts + RATE_WARMUP_STEPS:
             self._learn0 = (n, now)
         if now - self._last >= self.every_s:
             self._last = now
             rate = None
-            if self._learn0 is not None and n > self._learn0[0] and now > self._learn0[1]:
+            if (
+                self._learn0 is not None
+                and n - self._learn0[0] >= RATE_MIN_STEPS
+                and now > self._learn0[1]
+            ):
                 rate = (n - self._learn0[0]) / (now - self._learn0[1])
             fields = {"phase": "training", "steps": n, "learn_steps_per_s": rate}
             write_json_atomic(self.path, {**self.base, **fields, "time": time.time()})
