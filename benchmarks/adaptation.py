@@ -172,6 +172,14 @@ def main(argv: list[str] | None = None) -> int:
         help="measure FR-UNet, the tip detector or both",
     )
     args = p.parse_args(argv)
+    # Checked before anything is rendered: the held-out set must not overlap the labelled one
+    # nor reach the reserved seeds (its last phantom is held_out_seed0 + held_out - 1).
+    if not LABELLED_SEED0 + args.labelled <= args.held_out_seed0 <= 10000 - args.held_out:
+        p.error(
+            "--held-out-seed0: the held-out phantoms must follow the labelled ones, below 10000"
+        )
+    if args.tip_weights is not None and "tip" not in args.parts:
+        p.error("--tip-weights scores the tip detector: add 'tip' to --parts")
 
     import torch
 
@@ -192,10 +200,6 @@ def main(argv: list[str] | None = None) -> int:
     res: dict[str, float | str] = {}
     t0 = time.perf_counter()
     user = render_set(range(LABELLED_SEED0, LABELLED_SEED0 + args.labelled), args.seed, "labelled")
-    if not LABELLED_SEED0 + args.labelled <= args.held_out_seed0 < 10000 - args.held_out:
-        p.error(
-            "--held-out-seed0: the held-out phantoms must follow the labelled ones, below 10000"
-        )
     seeds = range(args.held_out_seed0, args.held_out_seed0 + args.held_out)
     held = render_set(seeds, args.seed, "held out")
     res["render_s"] = time.perf_counter() - t0

@@ -201,6 +201,15 @@ class YoloTipDetector(TipDetector):
         """The boxes whose centre is not at the sheath exit (all of them without one)."""
         return [(b, c) for b, c in hits if not self.near_sheath(0.5 * (b[:2] + b[2:]))]
 
+    def _whole_frame(
+        self, frame: np.ndarray, factor: int, k: int
+    ) -> list[tuple[np.ndarray, float]]:
+        """Up to ``k`` boxes off the sheath from the whole frame downscaled by ``factor``, in
+        full-resolution px."""
+        return self._off_sheath(
+            [(b * factor, c) for b, c in self._predict(shrink_frame(frame, factor), k)]
+        )
+
     def _coarse(
         self, frame: np.ndarray, hint_px: np.ndarray | None
     ) -> list[tuple[np.ndarray, float]]:
@@ -214,7 +223,7 @@ class YoloTipDetector(TipDetector):
             )
             if hits:
                 return hits
-        hits = self._off_sheath([(b * f, c) for b, c in self._predict(shrink_frame(frame, f), k)])
+        hits = self._whole_frame(frame, f, k)
         if hits or not self.config.fallback_factors:
             return hits
         # Nothing at the coarse scale: pool the candidates of every finer whole-frame search
@@ -222,9 +231,7 @@ class YoloTipDetector(TipDetector):
         self.last_fallback = True
         pool: list[tuple[np.ndarray, float]] = []
         for g in self.config.fallback_factors:
-            for b, c in self._off_sheath(
-                [(b * g, c) for b, c in self._predict(shrink_frame(frame, g), k)]
-            ):
+            for b, c in self._whole_frame(frame, g, k):
                 centre = 0.5 * (b[:2] + b[2:])
                 if all(np.hypot(*(centre - 0.5 * (q[:2] + q[2:]))) > n / 4 for q, _ in pool):
                     pool.append((b, c))
