@@ -190,3 +190,17 @@ def test_phantoms_target_any_and_randomize_options(tmp_path, capsys):
         assert main(["train", "--out", str(tmp_path / "x"), *bad]) == 2
         err = capsys.readouterr().err
         assert message in err and err.count("\n") == 1, err
+
+
+def test_state_heading_and_target_weights_go_into_the_env_config_and_the_command(tmp_path):
+    from kvd.agents.export import train_command
+
+    argv = "--target any --variant state --state-heading --target-weights 1 2 3".split()
+    cfg = _config(_args("--out", str(tmp_path), *argv))
+    assert cfg.env["state_heading"] is True and cfg.env["target_weights"] == (1.0, 2.0, 3.0)
+    cfg.env_config()  # a valid NavEnvConfig
+    command = train_command(cfg)
+    assert "--state-heading" in command and "--target-weights 1 2 3" in command
+    assert "state_heading" not in _config(_args("--out", str(tmp_path), "--target", "any")).env
+    with pytest.raises(ValueError, match="--target any"):
+        _config(_args("--out", str(tmp_path), "--target", "LCA", "--target-weights", "1", "1", "1"))

@@ -267,3 +267,36 @@ def test_binned_noise_reaches_the_sim_camera():
     assert _sim_platform(small).camera.config.sensor_width_px == 2448  # `kvd eval`'s platform
     with pytest.raises(ValueError, match="binned_noise"):
         NavEnvConfig(binned_noise="yes")
+
+
+def test_state_heading_appends_where_the_tip_points(sim_platform):
+    from kvd.envs import STATE_HEADING_FEATURES
+
+    env = GuidewireNavEnv(
+        platform=sim_platform, target="LSA", knowledge_state=True, state_heading=True
+    )
+    assert env.state_features == (*STATE_FEATURES, *STATE_HEADING_FEATURES)
+    obs, _ = env.reset(seed=5)
+    assert obs["state"].shape == (len(STATE_FEATURES) + 2,) and env.observation_space.contains(obs)
+    plain = GuidewireNavEnv(platform=sim_platform, target="LSA", knowledge_state=True)
+    base, _ = plain.reset(seed=5)
+    np.testing.assert_array_equal(obs["state"][: len(STATE_FEATURES)], base["state"])
+    for _ in range(3):
+        obs, *_ = env.step(np.array([0.6, 0.2], dtype=np.float32))
+        gt = sim_platform.ground_truth()
+        want = np.array([gt.tip_direction[0], -gt.tip_direction[1]])  # px y points down
+        heading = obs["state"][-2:]
+        assert np.hypot(*heading) > 0.3
+        assert float(heading @ want) / np.hypot(*heading) / np.hypot(*want) > 0.8
+
+
+def test_target_weights_set_how_often_each_target_is_drawn():
+    kw = dict(platform=FakePlatform(), obs_width_px=32, obs_height_px=32, target="any")
+    only_bca = GuidewireNavEnv(target_weights=(0.0, 0.0, 1.0), **kw)
+    assert {only_bca.reset(seed=s)[1]["target"] for s in range(10)} == {"BCA"}
+    skewed = GuidewireNavEnv(target_weights=(1, 1, 8), **kw)
+    drawn = [skewed.reset(seed=s)[1]["target"] for s in range(60)]
+    assert drawn.count("BCA") > 30 and {"LSA", "LCA"} & set(drawn)
+    for bad in [(1, 1), (1, -1, 1), (0, 0, 0), (1, float("nan"), 1)]:
+        with pytest.raises(ValueError, match="target_weights"):
+            NavEnvConfig(target="any", target_weights=bad)

@@ -121,3 +121,39 @@ def test_the_table_does_not_round_a_difference_away():
     b = CheckpointScore(200, Path("b.zip"), 1.0, -5.0, 1.0, -52.0, 14.0)
     table = selection_table(b, [a, b])
     assert "| 100 | 100 | 99.5 |" in table and "| 200 (chosen) | 100 | 100 |" in table
+
+
+def test_selection_on_unseen_phantoms_scores_every_target_and_is_reused(
+    run, phantom_pool, monkeypatch
+):
+    import os
+
+    import kvd.evaluation.generalization as generalization
+
+    for zip_path in (run / "checkpoints").glob("sac_*_steps.zip"):
+        os.utime(zip_path, (1e9, 1e9))  # older than any validation written below
+    kw = dict(top=2, phantom_seeds=[1], pool_dir=phantom_pool.folder, progress=False)
+    chosen, scores = select_checkpoint(run, target="LCA", **kw)
+    assert [c.steps for c in scores] == [10, 30]
+    # One episode on phantom 1 per candidate: the rate is 0 or 1, the tie-break the movement.
+    assert all(c.val_sr in (0.0, 1.0) and c.val_reward < 0 for c in scores)
+    record = json.loads((run / "validation" / "selection.json").read_text())
+    assert record["phantom_seeds"] == [1] and record["target"] == "LCA"
+    assert record["chosen"]["steps"] == chosen.steps == 30  # equal scores: the later step
+    report = run / "validation" / "phantoms" / "sac_10_steps" / "report.json"
+    assert json.loads(report.read_text())["summary"]["targets"].keys() == {"LCA"}
+    calls = []
+    monkeypatch.setattr(
+        generalization, "evaluate_on_phantoms", lambda *a, **k: calls.append(a) or None
+    )
+    select_checkpoint(run, target="LCA", **kw)
+    assert calls == []  # finished validations are reused
+
+
+def test_cli_selection_on_phantoms_refuses_reserved_seeds(run, capsys):
+    from kvd.cli.main import main
+
+    assert main(["select-checkpoint", str(run), "--phantoms", "random:10000-10010"]) == 2
+    assert "reserved" in capsys.readouterr().err
+    assert main(["select-checkpoint", str(run), "--arch-types", "I"]) == 2
+    assert "belong to --phantoms" in capsys.readouterr().err

@@ -209,6 +209,10 @@ def train_command(config: Any) -> str:
             parts.append("(randomization set in code: see below)")
     if env.get("binned_noise"):
         parts.append("--binned-noise")
+    if env.get("state_heading"):
+        parts.append("--state-heading")
+    if env.get("target_weights") is not None:
+        parts.append("--target-weights " + " ".join(f"{w:g}" for w in env["target_weights"]))
     if config.normalize_features:
         parts.append("--normalize-features")
     return " ".join(parts)
@@ -221,7 +225,7 @@ def model_card(
     training targets and phantoms, domain randomization), where it came from, and the
     metrics stored with it. Written by ``kvd export-policy`` next to the ``.pt``; add the
     measured figures (``kvd eval``) by hand."""
-    from kvd.envs import STATE_FEATURES
+    from kvd.envs import STATE_FEATURES, STATE_HEADING_FEATURES
     from kvd.envs.randomization import RandomizationConfig
 
     p = Path(path)
@@ -250,7 +254,14 @@ def model_card(
         f"- **What it is**: the actor of a SAC policy (stable-baselines3, {list(config.net_arch)} "
         "ReLU, deterministic mean in test mode), input "
         + (
-            f"the {len(STATE_FEATURES)}-entry knowledge state vector (`kvd.envs.STATE_FEATURES`)"
+            (
+                f"the {len(STATE_FEATURES) + len(STATE_HEADING_FEATURES)}-entry knowledge state "
+                "vector (`kvd.envs.STATE_FEATURES` and the tip heading, "
+                "`kvd.envs.STATE_HEADING_FEATURES`)"
+                if env.get("state_heading")
+                else f"the {len(STATE_FEATURES)}-entry knowledge state vector "
+                "(`kvd.envs.STATE_FEATURES`)"
+            )
             if config.variant == "state"
             else f"the `{config.variant}` observation (encoder {config.encoder})"
         )

@@ -188,6 +188,20 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--first-seed", type=int, default=None, help="default: 20000")
     p.add_argument("--target", choices=_TARGETS, default=None, help="default: the policy's")
     p.add_argument("--tip", choices=("oracle", "detector"), default="oracle")
+    p.add_argument(
+        "--phantoms",
+        default=None,
+        metavar="random:LOW-HIGH",
+        help="validate on these unseen anatomies instead (one episode per phantom and target; "
+        "all three targets for a --target any run); keep them apart from your test seeds",
+    )
+    p.add_argument("--pool", type=Path, default=None, help="load --phantoms from this pool")
+    p.add_argument(
+        "--arch-types",
+        nargs="+",
+        default=None,
+        help="with --phantoms: only these (I II III bovine)",
+    )
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=_select)
 
@@ -338,7 +352,19 @@ def _select(args: argparse.Namespace) -> int:
     )
 
     first = VALIDATION_FIRST_SEED if args.first_seed is None else args.first_seed
-    if first < 20:  # `kvd eval` tests on seeds 0..19 by default
+    phantom_seeds = None
+    if args.phantoms is not None:
+        try:
+            phantom_seeds = _validation_phantoms(args)
+        except ValueError as exc:
+            print(f"kvd select-checkpoint: {exc}", file=sys.stderr)
+            return 2
+    elif args.pool is not None or args.arch_types is not None:
+        print(
+            "kvd select-checkpoint: --pool and --arch-types belong to --phantoms", file=sys.stderr
+        )
+        return 2
+    if first < 20 and phantom_seeds is None:  # `kvd eval` tests on seeds 0..19 by default
         print(
             f"kvd select-checkpoint: warning: seeds {first}..{first + args.episodes - 1} overlap "
             "the default test seeds 0..19 of `kvd eval`: choosing on them biases the test",
@@ -353,6 +379,8 @@ def _select(args: argparse.Namespace) -> int:
             target=args.target,
             tip=args.tip,
             progress=not args.no_progress,
+            phantom_seeds=phantom_seeds,
+            pool_dir=args.pool,
         )
     except (FileNotFoundError, ValueError) as exc:
         print(f"kvd select-checkpoint: {exc}", file=sys.stderr)
@@ -361,6 +389,30 @@ def _select(args: argparse.Namespace) -> int:
     print(f"chosen: {chosen.path} (validation success {format_pct(chosen.val_sr)}%)")
     print(f"wrote {args.run_dir / 'validation' / 'selection.json'}")
     return 0
+
+
+def _validation_phantoms(args: argparse.Namespace) -> list[int]:
+    """The phantom seeds of ``select-checkpoint --phantoms random:LOW-HIGH [--arch-types]``."""
+    from kvd.evaluation.generalization import select_seeds
+    from kvd.phantom.pool import RESERVED_SEEDS, PhantomPool, parse_phantoms, reserved
+
+    chosen = parse_phantoms(args.phantoms, args.pool)
+    if chosen.seeds is None:
+        raise ValueError(f"--phantoms must be random:LOW-HIGH or pool:DIR, got {args.phantoms!r}")
+    seeds = chosen.seed_list
+    if args.arch_types is not None:
+        pool = None if chosen.folder is None else PhantomPool(chosen.folder)
+        lo, hi = chosen.seeds
+        seeds = select_seeds(lo, hi - lo, args.arch_types, pool=pool, limit=hi - lo)
+    if not seeds:
+        raise ValueError(f"no phantom of types {args.arch_types} among {chosen.describe()}")
+    if reserved(seeds):
+        r0, r1 = RESERVED_SEEDS
+        raise ValueError(
+            f"seeds {r0}-{r1 - 1} are reserved for independent checks: choosing a checkpoint "
+            "on them would tune on the check"
+        )
+    return seeds
 
 
 def _reproduce(args: argparse.Namespace) -> int:

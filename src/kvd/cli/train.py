@@ -95,6 +95,21 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "docs/generalization.md gives the ranges",
     )
     p.add_argument(
+        "--state-heading",
+        action="store_true",
+        default=None,
+        help="add where the tip points (measured on the frame around the tip) to the "
+        "knowledge state vector (variants with the state; what a policy for many anatomies "
+        "needs to know which way its tip faces)",
+    )
+    p.add_argument(
+        "--target-weights",
+        type=float,
+        nargs=3,
+        metavar=("LSA", "LCA", "BCA"),
+        help="with --target any: how often each target is drawn (default: equally)",
+    )
+    p.add_argument(
         "--binned-noise",
         action="store_true",
         default=None,
@@ -181,6 +196,8 @@ DEFAULTS: dict[str, Any] = {
     "phantom_repeat": None,
     "randomize": None,
     "binned_noise": False,
+    "state_heading": False,
+    "target_weights": None,
     "normalize_features": False,
     "project_features": None,
 }
@@ -195,6 +212,8 @@ _ENV_OPTIONS = (
     "tip_noise_px",
     "phantom_seeds",
     "binned_noise",
+    "state_heading",
+    "target_weights",
     "phantoms",
     "pool",
     "phantom_repeat",
@@ -223,6 +242,12 @@ def _config(args: argparse.Namespace) -> TrainConfig:
         env["phantom_seeds"] = tuple(a["phantom_seeds"])
     if a["binned_noise"]:
         env["binned_noise"] = True
+    if a["state_heading"]:
+        env["state_heading"] = True
+    if a["target_weights"] is not None:
+        if a["target"] not in ("any", "random"):
+            raise ValueError("--target-weights belongs to --target any")
+        env["target_weights"] = tuple(a["target_weights"])
     env.update(_phantom_env(a["phantoms"], a["pool"], a["phantom_seeds"]))
     if a["phantom_repeat"] not in (None, 1):
         env["phantom_repeat"] = a["phantom_repeat"]

@@ -13,6 +13,7 @@ Registered ids (all take ``NavEnvConfig`` fields as keyword overrides, and ``pla
 from kvd.envs.nav_env import (
     REWARD_MODELS,
     STATE_FEATURES,
+    STATE_HEADING_FEATURES,
     TARGETS,
     ActionError,
     GuidewireNavEnv,
@@ -29,6 +30,7 @@ __all__ = [
     "OBSERVATION_MODELS",
     "REWARD_MODELS",
     "STATE_FEATURES",
+    "STATE_HEADING_FEATURES",
     "TARGETS",
     "ExplicitMarks",
     "GuidewireNavEnv",

@@ -56,6 +56,10 @@ STATE_FEATURES = (
     "last_rotation",
     "time",  # step / max_episode_steps
 )
+#: Entries appended to the state vector with ``NavEnvConfig.state_heading``: where the tip
+#: points in the frame (:func:`kvd.perception.tip.heading.tip_heading`; unit direction times
+#: the in-plane fraction).
+STATE_HEADING_FEATURES = ("tip_heading_x", "tip_heading_y")
 #: Every state entry is clipped to +-this (all stay well inside on the phantoms).
 STATE_BOUND = 5.0
 
@@ -132,6 +136,14 @@ class NavEnvConfig:
             0.75, ``python -m benchmarks.encoder_probe``), and they move more with sensor
             noise than with one step of the wire; the state gives these numbers exactly.
         state_lookahead_mm: How far along the path the state's path direction looks.
+        state_heading: Append :data:`STATE_HEADING_FEATURES` to the state vector: the
+            direction the tip points in, measured on the frame from the wire behind the
+            detected tip (the same code on the sim and on a bench). Which branch a push enters
+            depends on it, and without it a policy trained on many anatomies cannot tell
+            which way its tip faces (the start rotation is drawn per episode). Off by default:
+            runs trained before the option have the shorter vector.
+        target_weights: With ``target="any"``, the probabilities of drawing LSA, LCA and BCA
+            (normalized; ``None``: equal). The harder branches can be drawn more often.
         platform_cache_size: Sim platforms kept when phantoms are drawn per episode (an LRU
             cache; each holds its phantom's lumen SDF, ~35-45 MiB, and its vessel map).
         randomization: Domain randomization drawn per episode (wire, start pose, camera,
@@ -172,6 +184,8 @@ class NavEnvConfig:
     planner: PlannerConfig = field(default_factory=PlannerConfig)
     knowledge_state: bool = False
     state_lookahead_mm: float = 10.0
+    state_heading: bool = False
+    target_weights: tuple[float, float, float] | None = None
     platform_cache_size: int = 4
     phantom_pool: str | None = None
     phantom_repeat: int = 1
@@ -230,6 +244,18 @@ class NavEnvConfig:
             v = getattr(self, name)
             if not (math.isfinite(v) and 0 <= v <= 1e3):
                 raise ValueError(f"NavEnvConfig.{name} must be in [0, 1000], got {v!r}")
+        if self.target_weights is not None:
+            w = tuple(float(x) for x in self.target_weights)
+            if (
+                len(w) != len(TARGETS)
+                or not all(math.isfinite(x) and x >= 0 for x in w)
+                or not sum(w) > 0
+            ):
+                raise ValueError(
+                    "NavEnvConfig.target_weights must be three weights >= 0 (LSA, LCA, BCA) with "
+                    f"a positive sum, got {self.target_weights!r}"
+                )
+            object.__setattr__(self, "target_weights", w)
         if not math.isfinite(self.success_reward):
             raise ValueError(
                 f"NavEnvConfig.success_reward must be finite, got {self.success_reward!r}"
@@ -385,7 +411,7 @@ class GuidewireNavEnv(gym.Env):
         )
         self.observation_space: gym.spaces.Space = image_space
         if config.knowledge_state:
-            n = len(STATE_FEATURES)
+            n = len(self.state_features)
             self.observation_space = gym.spaces.Dict(
                 {
                     "image": image_space,
@@ -397,6 +423,7 @@ class GuidewireNavEnv(gym.Env):
         self._steps = 0
         self._last_action = np.zeros(2)
         self._tip_delta_px = np.zeros(2)
+        self._heading = np.zeros(2)
 
     # ------------------------------------------------------------------ building
     @property
@@ -511,7 +538,13 @@ class GuidewireNavEnv(gym.Env):
                 self.phantom_seed = int(rng.integers(*cfg.phantom_seeds))
                 self._world = self._sim_world(self.phantom_seed)
             self._phantom_uses += 1
-        self.target_name = cfg.target if cfg.target in TARGETS else str(rng.choice(TARGETS))
+        if cfg.target in TARGETS:
+            self.target_name = cfg.target
+        elif cfg.target_weights is None:
+            self.target_name = str(rng.choice(TARGETS))
+        else:
+            p = np.asarray(cfg.target_weights) / sum(cfg.target_weights)
+            self.target_name = str(rng.choice(TARGETS, p=p))
         if options and options.get("target") is not None:
             # The episode's target chosen by the caller (e.g. one any-target policy tested on
             # each branch); the draw above still happens, so the rest of the episode is the
@@ -545,6 +578,7 @@ class GuidewireNavEnv(gym.Env):
         self._path_full = self._path_px * self._to_full
         self._tip = result.tip.tip_px
         self._tip_detected = True
+        self._heading = self._tip_heading(frame)
         self._accumulated_mm = 0.0
         self._steps = 0
         self._last_action = np.zeros(2)
@@ -605,6 +639,7 @@ class GuidewireNavEnv(gym.Env):
         previous_tip = self._tip
         if det is not None:
             self._tip = det.tip_px
+            self._heading = self._tip_heading(frame)
         self._tip_delta_px = np.asarray(self._tip - previous_tip, dtype=np.float64)
         self._last_action = a
         self._obs = self._observe(frame)
@@ -655,6 +690,22 @@ class GuidewireNavEnv(gym.Env):
             return self._obs
         return {"image": self._obs, "state": self.knowledge_state(info)}
 
+    @property
+    def state_features(self) -> tuple[str, ...]:
+        """Names of the state vector's entries under this config."""
+        extra = STATE_HEADING_FEATURES if self.config.state_heading else ()
+        return (*STATE_FEATURES, *extra)
+
+    def _tip_heading(self, frame: np.ndarray) -> np.ndarray:
+        """Where the tip points (:data:`STATE_HEADING_FEATURES`), zeros when not observed."""
+        if not (self.config.knowledge_state and self.config.state_heading):
+            return np.zeros(2)
+        from kvd.perception.tip.heading import HEADING_RADIUS_MM, tip_heading
+
+        vessels = self.knowledge.vessels
+        radius = HEADING_RADIUS_MM / self.platform.calibration.mm_per_px
+        return tip_heading(frame, self._tip, radius, None if vessels is None else vessels.mask)
+
     def knowledge_state(self, info: dict[str, Any]) -> np.ndarray:
         """The knowledge state vector (:data:`STATE_FEATURES`) of the current step.
 
@@ -687,6 +738,7 @@ class GuidewireNavEnv(gym.Env):
                 [info["path_remaining_px"] / total, inserted],
                 self._last_action,
                 [self._steps / cfg.max_episode_steps],
+                self._heading if cfg.state_heading else [],
             ]
         )
         return np.clip(state, -STATE_BOUND, STATE_BOUND).astype(np.float32)

@@ -81,8 +81,17 @@ def select_checkpoint(
     tip: str = "oracle",
     platform_factory: Any = None,
     progress: bool = True,
+    phantom_seeds: list[int] | None = None,
+    pool_dir: str | Path | None = None,
 ) -> tuple[CheckpointScore, list[CheckpointScore]]:
     """Validate the ``top`` checkpoints of a run (by periodic evaluation) and choose one.
+
+    With ``phantom_seeds`` (a policy for many anatomies) each candidate instead runs one
+    deterministic episode per phantom ``Phantom.random(seed)`` and target (the run's target, or
+    all three for a ``--target any`` run), through :func:`evaluate_on_phantoms`, which refuses
+    the run's training phantoms; its validation success is the rate over all those episodes
+    and its "reward" the negative mean movement over the BDA-star path (the tie-break). Keep
+    these seeds apart from the ones the policy is tested on.
 
     Candidates are the checkpoints with a periodic evaluation, ranked by its success rate, then
     mean reward, then step (:func:`kvd.agents.sac.evaluated_checkpoints`). Each runs
@@ -99,10 +108,14 @@ def select_checkpoint(
         episodes: Validation episodes per candidate.
         first_seed: Reset seed of the first validation episode; keep it apart from the test
             seeds (``kvd eval`` starts at 0).
-        target: None: the policy's training target.
+        target: None: the policy's training target (with ``phantom_seeds`` and a run trained
+            on any target: all three).
         tip: ``"oracle"`` or ``"detector"``.
         platform_factory: Builds the platform (tests: a fake); None: the policy's sim.
         progress: tqdm bars over the episodes.
+        phantom_seeds: Validate on these unseen anatomies instead of reset seeds of the
+            training phantom(s).
+        pool_dir: Load those phantoms from this pool (built there when missing).
 
     Returns:
         ``(chosen, candidates)``; candidates in the order validated.
@@ -127,6 +140,11 @@ def select_checkpoint(
             "a multiple of --checkpoint-every)"
         )
     trained = TrainConfig.from_json((run / "config.json").read_text("utf-8")).target
+    ranked = sorted(rows, key=lambda t: (t[2], t[3], t[0]), reverse=True)[:top]
+    if phantom_seeds is not None:
+        return _select_on_phantoms(
+            run, ranked, trained, target, phantom_seeds, tip, pool_dir, progress
+        )
     target = target or (trained if trained in TARGETS else None)
     if target not in TARGETS:
         raise ValueError(
@@ -136,7 +154,6 @@ def select_checkpoint(
     # A run trained on one target keeps its validation in RUN/validation; other targets
     # (a run trained on random targets) get a folder each.
     folder = run / "validation" if target == trained else run / "validation" / target
-    ranked = sorted(rows, key=lambda t: (t[2], t[3], t[0]), reverse=True)[:top]
     eval_kw = dict(
         target=target,
         episodes=episodes,
@@ -171,6 +188,81 @@ def select_checkpoint(
         "candidates": [c.to_dict() for c in scores],
     }
     write_json(folder / "selection.json", record, indent=1)
+    return chosen, scores
+
+
+def _select_on_phantoms(
+    run: Path,
+    ranked: list[tuple[int, Path, float, float]],
+    trained: str,
+    target: str | None,
+    seeds: list[int],
+    tip: str,
+    pool_dir: str | Path | None,
+    progress: bool,
+) -> tuple[CheckpointScore, list[CheckpointScore]]:
+    """:func:`select_checkpoint` on unseen phantoms (``phantom_seeds``)."""
+    from kvd.envs import TARGETS
+    from kvd.evaluation.generalization import evaluate_on_phantoms
+
+    if not seeds:
+        raise ValueError("select_checkpoint: phantom_seeds is empty")
+    if target is not None:
+        targets: tuple[str, ...] = (target,)
+    else:
+        targets = TARGETS if trained not in TARGETS else (trained,)
+    folder = run / "validation" / "phantoms"
+    scores = []
+    for steps, zip_path, sr, reward in ranked:
+        out = folder / zip_path.stem
+        done = out / "report.json"
+        report = None
+        if done.is_file() and done.stat().st_mtime >= zip_path.stat().st_mtime:
+            saved = json.loads(done.read_text("utf-8"))
+            same = (
+                saved.get("meta", {}).get("seeds") == list(seeds)
+                and saved["meta"].get("tip") == tip
+                and sorted(saved["summary"]["targets"]) == sorted(targets)
+            )
+            report = saved if same else None
+        if report is None:
+            if out.exists():
+                shutil.rmtree(out)
+            rep = evaluate_on_phantoms(
+                {t: zip_path for t in targets}, seeds, out, tip=tip, pool_dir=pool_dir,
+                progress=progress,
+            )  # fmt: skip
+            report = {"meta": rep.meta, "summary": rep.summary()}
+        per_target = report["summary"]["targets"]
+        n = sum(v["n"] for v in per_target.values())
+        k = sum(v["successes"] for v in per_target.values())
+        ratios = [v["movement_ratio"] for v in per_target.values()]
+        scores.append(
+            CheckpointScore(
+                steps=steps,
+                path=zip_path,
+                eval_sr=sr,
+                eval_reward=reward,
+                val_sr=k / n if n else 0.0,
+                val_reward=-sum(ratios) / len(ratios),
+                val_length=sum(v["steps"] * v["n"] for v in per_target.values()) / max(n, 1),
+            )
+        )
+    chosen = max(scores, key=lambda c: (c.val_sr, c.val_reward, c.steps))
+    record = {
+        "rule": "highest success over the validation phantoms and targets, then the lower "
+        "movement over the BDA-star path, then the later step",
+        "episodes": len(seeds) * len(targets),
+        "seeds": [min(seeds), max(seeds)],
+        "phantom_seeds": list(seeds),
+        "tip": tip,
+        "target": targets[0] if len(targets) == 1 else "any",
+        "chosen": chosen.to_dict(),
+        "candidates": [c.to_dict() for c in scores],
+    }
+    write_json(folder / "selection.json", record, indent=1)
+    # `kvd export-policy --validated` reads RUN/validation/selection.json.
+    write_json(run / "validation" / "selection.json", record, indent=1)
     return chosen, scores
 
 

@@ -309,13 +309,16 @@ def make_plan(config: ReproduceConfig, out: Path) -> list[RunSpec]:
 def describe_training(config: Any) -> str:
     """One line saying how a run was sized (policy, input, batch, update ratio, buffer)."""
     from kvd.agents.sac import VARIANTS
-    from kvd.envs import STATE_FEATURES
+    from kvd.envs import STATE_FEATURES, STATE_HEADING_FEATURES
 
     v = VARIANTS[config.variant]
+    n_state = len(STATE_FEATURES) + (
+        len(STATE_HEADING_FEATURES) if config.env.get("state_heading") else 0
+    )
     side = config.obs_size_px or v.obs_size_px
-    state = f" + {len(STATE_FEATURES)}-entry knowledge state" if v.knowledge_state else ""
+    state = f" + {n_state}-entry knowledge state" if v.knowledge_state else ""
     if not v.image:
-        net, inputs = "knowledge state vector, no image", f"{len(STATE_FEATURES)} entries"
+        net, inputs = "knowledge state vector, no image", f"{n_state} entries"
     elif v.pretrained_cnn:
         norm = ", inputs standardized" if config.normalize_features else ""
         if config.feature_projection:
