@@ -9,7 +9,8 @@ and ``sr_high_T`` (95% Wilson interval), ``sr_type_A`` per arch type, ``movement
 episodes), ``failed_T`` (the seeds missed) and ``wall_s``; the report, trajectories and a
 picture of every failure go to --out.
 
-Default: the shipped `kvd demo` policies, oracle tip and segmentation, 20 phantoms from seed 0.
+Default: the shipped `kvd demo` policy (`any/nav_any.pt`, trained on seeds 0-599), oracle tip
+and segmentation, 20 phantoms from seed 5000.
 Run by hand: ``python -m benchmarks.generalization --policy P --first-seed S --phantoms 100
 [--arch-types I II III] [--tip detector --segmenter frunet]``. Keep your own evaluations
 below seed 10000 (10000-99999 are reserved for independent checks).
@@ -32,7 +33,7 @@ def main() -> None:
     parser.add_argument("--policy", type=Path, default=None, help="default: the demo's policies")
     parser.add_argument("--policy-dir", type=Path, default=None, help="(old name of --policy)")
     parser.add_argument("--phantoms", type=int, default=20)
-    parser.add_argument("--first-seed", type=int, default=0)
+    parser.add_argument("--first-seed", type=int, default=5000)
     parser.add_argument("--episode-seed", type=int, default=0)
     parser.add_argument("--targets", nargs="+", default=["LSA", "LCA", "BCA"])
     parser.add_argument("--arch-types", nargs="+", default=None, help="I II III bovine")
@@ -49,7 +50,7 @@ def main() -> None:
     from kvd.evaluation.generalization import evaluate_on_phantoms, policy_paths, select_seeds
     from kvd.phantom.pool import PhantomPool
 
-    source = args.policy or args.policy_dir or POLICY_SETS["state"]
+    source = args.policy or args.policy_dir or POLICY_SETS["any"]
     paths = policy_paths(source, args.targets)
     pool = None if args.pool is None else PhantomPool(args.pool)
     seeds = select_seeds(args.first_seed, args.phantoms, args.arch_types, pool=pool)

@@ -58,7 +58,7 @@ def test_demo_names_the_missing_policy(tmp_path, capsys):
     assert "not both" in capsys.readouterr().err
 
 
-@pytest.mark.parametrize("policies", ["state", "kvd"])
+@pytest.mark.parametrize("policies", ["any", "state", "kvd"])
 def test_shipped_models_reach_the_lsa(policies, tmp_path, capsys):
     # The shipped FR-UNet, YOLOv8 detector and LSA policy, as a new user runs them.
     out = tmp_path / "demo"
@@ -66,7 +66,8 @@ def test_shipped_models_reach_the_lsa(policies, tmp_path, capsys):
     text = capsys.readouterr().out
     assert rc == 0, text
     assert "reached 1/1 targets" in text
-    assert f"| LSA | {policies} | yes |" in (out / "metrics.md").read_text()
+    variant = "state" if policies == "any" else policies  # the generalist is a state policy
+    assert f"| LSA | {variant} | yes |" in (out / "metrics.md").read_text()
     traj = json.loads((out / "trajectories" / "LSA.json").read_text())
     assert traj["summary"]["success"] and traj["summary"]["final_distance_to_target_px"] <= 40
 
@@ -95,6 +96,7 @@ def test_shipped_generalist_serves_every_target_and_was_trained_on_random_arches
     low, high = env.phantom_seeds
     assert high <= 10000  # the reserved seeds 10000-99999 were not trained on
     assert env.randomization.wire and env.randomization.start and env.randomization.tip
+    assert env.knowledge_state and env.state_heading  # it sees where its tip points
 
 
 def test_unknown_policy_set_is_refused():

@@ -64,10 +64,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--policies",
         choices=sorted(POLICY_SETS),
         default=None,
-        help="shipped navigation policies: state (knowledge-state vector, per target, trained "
-        "on arch-I; default), kvd (the paper's image policy, explicit observation through a "
-        "frozen CNN) or any (one state policy for all targets, trained on random arches: use "
-        "it with --phantom random:SEED)",
+        help="shipped navigation policies: any (default: one knowledge-state policy for all "
+        "three targets, trained on 600 random arches, for arch-I and --phantom random:SEED "
+        "alike), state (knowledge-state vector, one per target, trained on arch-I only) or kvd "
+        "(the paper's image policy, explicit observation through a frozen CNN, arch-I)",
     )
     p.add_argument(
         "--policy-dir",
@@ -117,7 +117,7 @@ class DemoConfig:
     out: Path = Path("kvd_out/demo")
     policy_dir: Path | None = None
     policy: Path | None = None
-    policies: str = "state"
+    policies: str = "any"
     max_steps: int | None = None
     seed: int = 0
     tip: str = "yolo"
@@ -429,7 +429,7 @@ def _demo(args: argparse.Namespace) -> int:
         out=args.out,
         policy_dir=args.policy_dir,
         policy=args.policy,
-        policies=args.policies or "state",
+        policies=args.policies or "any",
         max_steps=args.max_steps,
         seed=args.seed,
         tip=args.tip,
