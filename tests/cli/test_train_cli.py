@@ -204,3 +204,8 @@ def test_state_heading_and_target_weights_go_into_the_env_config_and_the_command
     assert "state_heading" not in _config(_args("--out", str(tmp_path), "--target", "any")).env
     with pytest.raises(ValueError, match="--target any"):
         _config(_args("--out", str(tmp_path), "--target", "LCA", "--target-weights", "1", "1", "1"))
+
+
+def test_state_heading_needs_a_variant_that_sees_the_state(tmp_path):
+    with pytest.raises(ValueError, match="does not observe"):
+        _config(_args("--out", str(tmp_path), "--variant", "kvd", "--state-heading"))
