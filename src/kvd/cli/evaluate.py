@@ -295,26 +295,13 @@ def _eval_phantoms(args: argparse.Namespace, base: Path) -> int:
     from kvd.evaluation.generalization import (
         evaluate_on_phantoms,
         policy_paths,
-        select_seeds,
         trained_target,
     )
-    from kvd.phantom.pool import RESERVED_SEEDS, PhantomPool, parse_phantoms, reserved
+    from kvd.phantom.pool import RESERVED_SEEDS, reserved
 
     if args.episodes is not None:
         raise ValueError("--phantoms runs one episode per phantom and target; drop --episodes")
-    chosen = parse_phantoms(args.phantoms, args.pool)
-    if chosen.seeds is None:
-        raise ValueError(
-            f"--phantoms {args.phantoms}: give random:LOW-HIGH or pool:DIR (for a named phantom, "
-            "run kvd eval without --phantoms)"
-        )
-    seeds = chosen.seed_list
-    if args.arch_types is not None:
-        pool = None if chosen.folder is None else PhantomPool(chosen.folder)
-        lo, hi = chosen.seeds
-        seeds = select_seeds(lo, hi - lo, args.arch_types, pool=pool, limit=hi - lo)
-        if not seeds:
-            raise ValueError(f"no phantom of types {args.arch_types} among {chosen.describe()}")
+    seeds, folder = phantom_seeds_of(args, "run kvd eval without --phantoms")
     targets = args.targets or ([args.target] if args.target else None)
     if targets is None:
         single = args.policy.is_file() or (args.policy / "config.json").is_file()
@@ -332,7 +319,7 @@ def _eval_phantoms(args: argparse.Namespace, base: Path) -> int:
         tip=args.tip,
         segmenter=args.segmenter,
         episode_seed=args.first_seed,
-        pool_dir=chosen.folder,
+        pool_dir=folder,
         progress=not args.no_progress,
         log=lambda line: print(line, file=sys.stderr),
     )
@@ -352,10 +339,10 @@ def _select(args: argparse.Namespace) -> int:
     )
 
     first = VALIDATION_FIRST_SEED if args.first_seed is None else args.first_seed
-    phantom_seeds = None
+    phantom_seeds, pool_dir = None, None
     if args.phantoms is not None:
         try:
-            phantom_seeds = _validation_phantoms(args)
+            phantom_seeds, pool_dir = _validation_phantoms(args)
         except ValueError as exc:
             print(f"kvd select-checkpoint: {exc}", file=sys.stderr)
             return 2
@@ -380,7 +367,7 @@ def _select(args: argparse.Namespace) -> int:
             tip=args.tip,
             progress=not args.no_progress,
             phantom_seeds=phantom_seeds,
-            pool_dir=args.pool,
+            pool_dir=pool_dir,
         )
     except (FileNotFoundError, ValueError) as exc:
         print(f"kvd select-checkpoint: {exc}", file=sys.stderr)
@@ -391,28 +378,46 @@ def _select(args: argparse.Namespace) -> int:
     return 0
 
 
-def _validation_phantoms(args: argparse.Namespace) -> list[int]:
-    """The phantom seeds of ``select-checkpoint --phantoms random:LOW-HIGH [--arch-types]``."""
+def phantom_seeds_of(args: argparse.Namespace, named_hint: str) -> tuple[list[int], Path | None]:
+    """The phantom seeds of ``--phantoms random:LOW-HIGH | pool:DIR [--pool] [--arch-types]``
+    and the pool folder they load from (None: built in memory).
+
+    Raises:
+        ValueError: A named phantom (``named_hint`` says what to do instead), or no phantom of
+            the asked types.
+    """
     from kvd.evaluation.generalization import select_seeds
-    from kvd.phantom.pool import RESERVED_SEEDS, PhantomPool, parse_phantoms, reserved
+    from kvd.phantom.pool import PhantomPool, parse_phantoms
 
     chosen = parse_phantoms(args.phantoms, args.pool)
     if chosen.seeds is None:
-        raise ValueError(f"--phantoms must be random:LOW-HIGH or pool:DIR, got {args.phantoms!r}")
+        raise ValueError(
+            f"--phantoms {args.phantoms}: give random:LOW-HIGH or pool:DIR (for a named phantom, "
+            f"{named_hint})"
+        )
     seeds = chosen.seed_list
     if args.arch_types is not None:
         pool = None if chosen.folder is None else PhantomPool(chosen.folder)
         lo, hi = chosen.seeds
         seeds = select_seeds(lo, hi - lo, args.arch_types, pool=pool, limit=hi - lo)
-    if not seeds:
-        raise ValueError(f"no phantom of types {args.arch_types} among {chosen.describe()}")
+        if not seeds:
+            raise ValueError(f"no phantom of types {args.arch_types} among {chosen.describe()}")
+    return seeds, None if chosen.folder is None else Path(chosen.folder)
+
+
+def _validation_phantoms(args: argparse.Namespace) -> tuple[list[int], Path | None]:
+    """The phantom seeds (and pool) of ``select-checkpoint --phantoms``, refusing the reserved
+    seeds."""
+    from kvd.phantom.pool import RESERVED_SEEDS, reserved
+
+    seeds, folder = phantom_seeds_of(args, "run kvd select-checkpoint without --phantoms")
     if reserved(seeds):
         r0, r1 = RESERVED_SEEDS
         raise ValueError(
             f"seeds {r0}-{r1 - 1} are reserved for independent checks: choosing a checkpoint "
             "on them would tune on the check"
         )
-    return seeds
+    return seeds, folder
 
 
 def _reproduce(args: argparse.Namespace) -> int:

@@ -166,17 +166,12 @@ def select_checkpoint(
     for steps, zip_path, sr, reward in ranked:
         summary = _validate(zip_path, folder / zip_path.stem, **eval_kw)
         m = summary["metrics"]
-        scores.append(
-            CheckpointScore(
-                steps=steps,
-                path=zip_path,
-                eval_sr=sr,
-                eval_reward=reward,
-                val_sr=m["sr_pct"]["mean"] / 100.0,
-                val_reward=m["episode_reward"]["mean"],
-                val_length=m["episode_length"]["mean"],
-            )
+        validation = (
+            m["sr_pct"]["mean"] / 100.0,
+            m["episode_reward"]["mean"],
+            m["episode_length"]["mean"],
         )
+        scores.append(CheckpointScore(steps, zip_path, sr, reward, *validation))
     chosen = max(scores, key=lambda c: (c.val_sr, c.val_reward, c.steps))
     record = {
         "rule": "highest validation success rate, then mean reward, then the later step",
@@ -237,17 +232,12 @@ def _select_on_phantoms(
         n = sum(v["n"] for v in per_target.values())
         k = sum(v["successes"] for v in per_target.values())
         ratios = [v["movement_ratio"] for v in per_target.values()]
-        scores.append(
-            CheckpointScore(
-                steps=steps,
-                path=zip_path,
-                eval_sr=sr,
-                eval_reward=reward,
-                val_sr=k / n if n else 0.0,
-                val_reward=-sum(ratios) / len(ratios),
-                val_length=sum(v["steps"] * v["n"] for v in per_target.values()) / max(n, 1),
-            )
+        validation = (
+            k / n if n else 0.0,
+            -sum(ratios) / len(ratios),  # the tie-break: less movement over the path
+            sum(v["steps"] * v["n"] for v in per_target.values()) / max(n, 1),
         )
+        scores.append(CheckpointScore(steps, zip_path, sr, reward, *validation))
     chosen = max(scores, key=lambda c: (c.val_sr, c.val_reward, c.steps))
     record = {
         "rule": "highest success over the validation phantoms and targets, then the lower "
