@@ -5,13 +5,13 @@ from __future__ import annotations
 import math
 from collections import OrderedDict
 from collections.abc import Hashable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Literal, Protocol
 
 import numpy as np
 
 from kvd.perception.tip import TipDetection, TipDetector, TipTracker, TrackerSmoothing
-from kvd.planning import BDAStarPlanner, PlannedPath, PlannerConfig
+from kvd.planning import BDAStarPlanner, PlannedPath, PlannerConfig, geodesic_distance_field
 
 MIN_FRAME_PX = 8
 
@@ -127,6 +127,28 @@ class VesselMap:
 
     mask: np.ndarray
     planner: BDAStarPlanner
+    _geodesic: dict[tuple[int, int], np.ndarray] = field(default_factory=dict, repr=False)
+
+    def geodesic_field(self, target_px: np.ndarray) -> np.ndarray:
+        """Lumen geodesic distance (px) of every pixel to ``target_px`` (cached per target pixel).
+
+        See :func:`kvd.planning.geodesic_distance_field`.
+        """
+        t = np.asarray(target_px, dtype=np.float64).reshape(2)
+        key = (int(np.floor(t[0])), int(np.floor(t[1])))
+        if key not in self._geodesic:
+            if len(self._geodesic) >= 3:  # the three branches; bounds memory at full res
+                self._geodesic.pop(next(iter(self._geodesic)))
+            self._geodesic[key] = geodesic_distance_field(self.mask, t)
+        return self._geodesic[key]
+
+    def geodesic_at(self, point_px: np.ndarray, target_px: np.ndarray) -> float:
+        """Lumen geodesic distance (px) from ``point_px`` to ``target_px`` (clamped to the image)."""
+        f = self.geodesic_field(target_px)
+        h, w = f.shape
+        x = min(max(int(np.floor(point_px[0])), 0), w - 1)
+        y = min(max(int(np.floor(point_px[1])), 0), h - 1)
+        return float(f[y, x])
 
     @property
     def ndt(self) -> np.ndarray:

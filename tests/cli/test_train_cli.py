@@ -206,6 +206,16 @@ def test_state_heading_and_target_weights_go_into_the_env_config_and_the_command
         _config(_args("--out", str(tmp_path), "--target", "LCA", "--target-weights", "1", "1", "1"))
 
 
+def test_remaining_geodesic_goes_into_the_env_config_and_the_command(tmp_path):
+    from kvd.agents.export import train_command
+
+    cfg = _config(_args("--out", str(tmp_path), "--variant", "state", "--remaining", "geodesic"))
+    assert cfg.env["remaining"] == "geodesic" and cfg.env_config().remaining == "geodesic"
+    assert "--remaining geodesic" in train_command(cfg)
+    default = _config(_args("--out", str(tmp_path), "--remaining", "path"))
+    assert "remaining" not in default.env and "--remaining" not in train_command(default)
+
+
 def test_state_heading_needs_a_variant_that_sees_the_state(tmp_path):
     with pytest.raises(ValueError, match="does not observe"):
         _config(_args("--out", str(tmp_path), "--variant", "kvd", "--state-heading"))

@@ -300,3 +300,35 @@ def test_target_weights_set_how_often_each_target_is_drawn():
     for bad in [(1, 1), (1, -1, 1), (0, 0, 0), (1, float("nan"), 1)]:
         with pytest.raises(ValueError, match="target_weights"):
             NavEnvConfig(target="any", target_weights=bad)
+
+
+def test_remaining_geodesic_pays_the_way_through_the_lumen(sim_platform):
+    import math
+
+    with pytest.raises(ValueError, match="remaining"):
+        NavEnvConfig(remaining="euclid")
+    plain = GuidewireNavEnv(platform=sim_platform, target="LCA", knowledge_state=True)
+    _, info = plain.reset(seed=3)
+    assert "geodesic_remaining_px" not in info
+    assert info["remaining_px"] == info["path_remaining_px"]
+    env = GuidewireNavEnv(
+        platform=sim_platform, target="LCA", knowledge_state=True, remaining="geodesic"
+    )
+    obs, info = env.reset(seed=3)
+    assert info["remaining_px"] == info["geodesic_remaining_px"]
+    assert obs["state"][STATE_FEATURES.index("path_remaining")] == pytest.approx(1.0)
+    # the straight way through the lumen is no longer than the centred BDA-star path
+    assert (
+        0.7 * info["path_remaining_px"] < info["geodesic_remaining_px"] <= info["path_remaining_px"]
+    )
+    start = info["geodesic_remaining_px"]
+    obs, reward, terminated, _, info = env.step(np.array([1.0, 0.0], dtype=np.float32))
+    assert not terminated and info["geodesic_remaining_px"] < start - 50  # 20 mm pushed in
+    cfg = env.config
+    want = -(
+        math.exp(cfg.w1 * info["distance_to_path_px"]) + cfg.w2 * info["geodesic_remaining_px"]
+    )
+    assert reward == pytest.approx(want)
+    assert obs["state"][STATE_FEATURES.index("path_remaining")] == pytest.approx(
+        info["geodesic_remaining_px"] / start, abs=1e-6
+    )

@@ -103,6 +103,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "needs to know which way its tip faces)",
     )
     p.add_argument(
+        "--remaining",
+        choices=("path", "geodesic"),
+        help="what the path-navigation reward and the state count as the way left: path "
+        "(paper, default: along the path planned at reset, from its point nearest the tip) or "
+        "geodesic (through the vessel lumen to the target, so a wrong branch costs the way "
+        "back out)",
+    )
+    p.add_argument(
         "--target-weights",
         type=float,
         nargs=3,
@@ -198,6 +206,7 @@ DEFAULTS: dict[str, Any] = {
     "binned_noise": False,
     "state_heading": False,
     "target_weights": None,
+    "remaining": "path",
     "normalize_features": False,
     "project_features": None,
 }
@@ -214,6 +223,7 @@ _ENV_OPTIONS = (
     "binned_noise",
     "state_heading",
     "target_weights",
+    "remaining",
     "phantoms",
     "pool",
     "phantom_repeat",
@@ -225,6 +235,7 @@ _ENV_KEYS = {
     "pool": ("phantom_pool",),
     "phantom_repeat": ("phantom_repeat",),
     "randomize": ("randomization",),
+    "remaining": ("remaining",),
 }
 
 
@@ -244,6 +255,8 @@ def _config(args: argparse.Namespace) -> TrainConfig:
         env["binned_noise"] = True
     if a["state_heading"]:
         env["state_heading"] = True
+    if a["remaining"] != "path":
+        env["remaining"] = a["remaining"]
     if a["target_weights"] is not None:
         if a["target"] not in ("any", "random"):
             raise ValueError("--target-weights belongs to --target any")

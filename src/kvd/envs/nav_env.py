@@ -27,7 +27,7 @@ from kvd.envs.rewards import (
 )
 from kvd.knowledge import Knowledge
 from kvd.perception.tip import SHEATH_RADIUS_MM, TrackerSmoothing
-from kvd.planning import PlannerConfig
+from kvd.planning import PlannerConfig, PlanningError
 from kvd.platform import MotionReport, Platform
 from kvd.robot import ActionLimits
 
@@ -35,6 +35,7 @@ TARGETS = ("LSA", "LCA", "BCA")
 #: ``NavEnvConfig.target`` values that draw the target per episode ("random" is the old name).
 ANY_TARGET = ("any", "random")
 REWARD_MODELS = ("pnr", "euclidean")
+REMAINING_MEASURES = ("path", "geodesic")
 TIP_SOURCES = ("oracle", "detector")
 #: Entries of the knowledge state vector (``NavEnvConfig.knowledge_state``), each scaled to
 #: roughly [-1, 1]: positions over the frame, displacements over S or 10 mm, ranges over
@@ -121,6 +122,15 @@ class NavEnvConfig:
         w1: Path-deviation weight (paper: 0.005 per full-res px).
         w2: Remaining-path weight (paper: 0.01 per full-res px).
         euclidean_weight: Baseline reward per full-res px of tip-target distance.
+        remaining: What "remaining" means in the path-navigation reward and the state's
+            ``path_remaining``. ``"path"`` (paper): the length of the BDA-star path (planned
+            once, at reset) from the path point nearest the tip. ``"geodesic"`` (not in the
+            paper): the tip's distance to the target through the lumen of the vessel map
+            (:meth:`kvd.knowledge.VesselMap.geodesic_field`). In a wrong branch the nearest
+            path point can lie far along the path (a branch running beside the right one in
+            the projection), so with ``"path"`` a tip pushed into it loses little reward and
+            retracting out earns little; the geodesic distance counts the way back out plus
+            the way on, so backing out of a wrong branch is paid for. Both are full-res px.
         max_episode_steps: Truncation (paper: 50).
         initial_rotation_deg: Initial wire rotation drawn uniformly in +-this per episode.
         mark_tip: ``"current"`` marks the tracked tip in EO; ``"initial"`` the path start
@@ -177,6 +187,7 @@ class NavEnvConfig:
     w1: float = 0.005
     w2: float = 0.01
     euclidean_weight: float = 0.01
+    remaining: str = "path"
     max_episode_steps: int = 50
     initial_rotation_deg: float = 180.0
     mark_tip: str = "current"
@@ -206,6 +217,7 @@ class NavEnvConfig:
             "target": (*TARGETS, *ANY_TARGET),
             "observation": OBSERVATION_MODELS,
             "reward": REWARD_MODELS,
+            "remaining": REMAINING_MEASURES,
             "tip_source": TIP_SOURCES,
             "mark_tip": ("current", "initial"),
         }
@@ -577,6 +589,12 @@ class GuidewireNavEnv(gym.Env):
         self._path_px = result.path.points_px.astype(np.float64)
         self._path_full = self._path_px * self._to_full
         self._tip = result.tip.tip_px
+        self._remaining_total = max(float(result.path.length_px) * self._to_full, 1e-9)
+        if cfg.remaining == "geodesic":
+            geodesic = result.vessels.geodesic_at(self._tip, self._target) * self._to_full
+            if not math.isfinite(geodesic):
+                raise PlanningError("the tip is not connected to the target through the vessels")
+            self._remaining_total = max(geodesic, 1e-9)
         self._tip_detected = True
         self._heading = self._tip_heading(frame)
         self._accumulated_mm = 0.0
@@ -647,7 +665,7 @@ class GuidewireNavEnv(gym.Env):
         success = info["distance_to_target_px"] <= cfg.success_distance_px
         shaping = dict(
             distance_to_path_px=info["distance_to_path_px"],
-            remaining_px=info["path_remaining_px"],
+            remaining_px=info["remaining_px"],
             distance_to_target_px=info["distance_to_target_px"],
             w1=cfg.w1,
             w2=cfg.w2,
@@ -724,7 +742,7 @@ class GuidewireNavEnv(gym.Env):
         direction = path[k] - path[j]
         norm = float(np.hypot(*direction))
         direction = direction / norm if norm > 0 else np.zeros(2)
-        total = max(float(self._path.length_px) * self._to_full, 1e-9)
+        total = self._remaining_total
         limits = cfg.limits
         span = limits.forward_range_mm + limits.backward_range_mm
         inserted = 2.0 * (self._accumulated_mm + limits.backward_range_mm) / span - 1.0
@@ -735,7 +753,7 @@ class GuidewireNavEnv(gym.Env):
                 np.clip((path[j] - self._tip) * mm / 10.0, -3.0, 3.0),
                 direction,
                 (self._target - self._tip) * mm / 100.0,
-                [info["path_remaining_px"] / total, inserted],
+                [info["remaining_px"] / total, inserted],
                 self._last_action,
                 [self._steps / cfg.max_episode_steps],
                 self._heading if cfg.state_heading else [],
@@ -762,6 +780,16 @@ class GuidewireNavEnv(gym.Env):
         j, d_path = nearest_path_point(tip_full, self._path_full)
         ndt, boundary = self._world.knowledge.vessels.boundary_at(self._tip)  # type: ignore[union-attr]
         d_target = float(np.hypot(*(self._tip - self._target))) * self._to_full
+        path_remaining = remaining_path_length(self._path_full, j)
+        extra: dict[str, float] = {}
+        if self.config.remaining == "geodesic":
+            vessels = self._world.knowledge.vessels
+            geodesic = vessels.geodesic_at(self._tip, self._target) * self._to_full  # type: ignore[union-attr]
+            # a tip tracked onto a piece of vessel cut off from the target: as far as the start
+            extra["geodesic_remaining_px"] = (
+                geodesic if math.isfinite(geodesic) else self._remaining_total
+            )
+        remaining = extra.get("geodesic_remaining_px", path_remaining)
         return {
             "tip_px": self._tip.copy(),
             "tip_fullres_px": tip_full,
@@ -773,7 +801,9 @@ class GuidewireNavEnv(gym.Env):
             "distance_to_target_mm": d_target / self._to_full * cal.mm_per_px,
             "distance_to_path_px": d_path,
             "path_index": j,
-            "path_remaining_px": remaining_path_length(self._path_full, j),
+            "path_remaining_px": path_remaining,
+            **extra,
+            "remaining_px": remaining,
             "tip_ndt": ndt,
             "tip_boundary_px": boundary * self._to_full,
             "tip_boundary_mm": boundary * cal.mm_per_px,

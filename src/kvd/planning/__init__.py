@@ -7,6 +7,7 @@ from kvd.planning.bda_star import (
     plan_path,
     resample_polyline,
 )
+from kvd.planning.geodesic import geodesic_distance_field
 from kvd.planning.mask import PlanningError, as_vessel_mask
 from kvd.planning.ndt import (
     NDT_METHODS,
@@ -23,6 +24,7 @@ __all__ = [
     "PlanningError",
     "as_vessel_mask",
     "boundary_distance",
+    "geodesic_distance_field",
     "local_thickness",
     "normalized_distance_transform",
     "plan_path",
