@@ -6,7 +6,8 @@ FIRST.. (the first N of the chosen arch types), through the same code as ``kvd e
 policy's training phantoms). Prints ``key: value`` lines: ``sr_T`` per target, ``sr_low_T``
 and ``sr_high_T`` (95% Wilson interval), ``sr_type_A`` per arch type, ``movement_mm_T``,
 ``path_length_mm_T`` (BDA-star), ``movement_ratio_T``, ``retraction_mm_T`` (means over the
-episodes), ``failed_T`` (the seeds missed) and ``wall_s``; the report, trajectories and a
+episodes), ``failed_T`` (the seeds missed), ``failed_T_by`` (how those episodes ended:
+pushed_out / pulled_out of the movement range, timed_out) and ``wall_s``; the report, trajectories and a
 picture of every failure go to --out.
 
 Default: the shipped `kvd demo` policy (`any/nav_any.pt`, trained on seeds 0-599), oracle tip

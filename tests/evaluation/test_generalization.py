@@ -8,9 +8,11 @@ import shutil
 import pytest
 
 from kvd.evaluation.generalization import (
+    ENDINGS,
     EpisodeRecord,
     GeneralizationReport,
     check_unseen,
+    episode_ending,
     evaluate_on_phantoms,
     policy_paths,
     wilson_interval,
@@ -115,6 +117,7 @@ def test_evaluation_report_and_failure_pictures(tiny_run, phantom_pool, tmp_path
         assert (r.picture is not None) == (not r.success)
         if r.picture:
             assert (out / r.picture).stat().st_size > 0
+        assert (r.ending == "reached") == r.success and r.ending in ENDINGS
     lines = dict(line.split(": ", 1) for line in report.lines())
     for key in (
         "sr_LSA",
@@ -123,6 +126,7 @@ def test_evaluation_report_and_failure_pictures(tiny_run, phantom_pool, tmp_path
         "movement_ratio_LSA",
         "retraction_mm_LCA",
         "failed_LSA",
+        "failed_LSA_by",
     ):
         assert key in lines, key
     saved = json.loads((out / "report.json").read_text())
@@ -150,3 +154,24 @@ def test_report_summary_by_target_and_arch_type():
         "wilson_low": pytest.approx(wilson_interval(2, 2)[0]),
     }
     assert "III" not in s["arch_types"]
+
+
+def test_episode_endings_say_how_a_failure_ended():
+    assert episode_ending(True, {"out_of_range": True}) == "reached"
+    push = {"out_of_range": True, "commanded_translation_mm": 17.0}
+    assert episode_ending(False, push) == "pushed_out"
+    assert episode_ending(False, {**push, "commanded_translation_mm": -5.0}) == "pulled_out"
+    assert episode_ending(False, {"out_of_range": False}) == "timed_out"
+    recs = [
+        EpisodeRecord(1, "I", "LCA", False, 30, 400.0, 150.0, 2.7, 0.0, 35.0, ending="pushed_out"),
+        EpisodeRecord(2, "I", "LCA", False, 50, 200.0, 150.0, 1.3, 5.0, 8.0, ending="timed_out"),
+        EpisodeRecord(3, "I", "LCA", False, 28, 380.0, 150.0, 2.5, 0.0, 30.0, ending="pushed_out"),
+        EpisodeRecord(4, "I", "LCA", True, 12, 160.0, 150.0, 1.1, 0.0, 3.0, ending="reached"),
+    ]
+    report = GeneralizationReport(recs)
+    assert report.summary()["targets"]["LCA"]["failure_endings"] == {
+        "pushed_out": 2,
+        "timed_out": 1,
+    }
+    assert "failed_LCA_by: pushed_out=2 timed_out=1" in report.lines()
+    assert "- LCA: 1 2 3 (pushed out 2, timed out 1)" in report.markdown()

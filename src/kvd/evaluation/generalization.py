@@ -205,6 +205,10 @@ class EpisodeRecord:
         final_distance_mm: Tip-to-target distance at the end.
         trajectory: The saved trajectory (relative to the output folder).
         picture: The failure picture (relative), or None.
+        ending: How the episode ended (:data:`ENDINGS`): ``reached``, ``pushed_out`` (a push
+            past the movement range's forward end: the wire fed on while the tip stayed, e.g.
+            stuck in a wrong branch), ``pulled_out`` (a pull past its backward end) or
+            ``timed_out`` (the step limit).
     """
 
     seed: int
@@ -219,6 +223,24 @@ class EpisodeRecord:
     final_distance_mm: float
     trajectory: str = ""
     picture: str | None = None
+    ending: str = ""
+
+
+#: :attr:`EpisodeRecord.ending` values.
+ENDINGS = ("reached", "pushed_out", "pulled_out", "timed_out")
+
+
+def episode_ending(success: bool, last_step: dict[str, Any]) -> str:
+    """How an episode ended (:data:`ENDINGS`), from its last step's info."""
+    if success:
+        return "reached"
+    if last_step.get("out_of_range"):
+        return (
+            "pushed_out"
+            if float(last_step.get("commanded_translation_mm", 0.0)) > 0
+            else "pulled_out"
+        )
+    return "timed_out"
 
 
 @dataclass
@@ -263,6 +285,11 @@ class GeneralizationReport:
                 "retraction_mm": _mean(r.retraction_mm for r in recs),
                 "steps": _mean(r.steps for r in recs),
                 "failed_seeds": [r.seed for r in recs if not r.success],
+                "failure_endings": {
+                    e: n
+                    for e in ENDINGS[1:]
+                    if (n := sum(r.ending == e for r in recs if not r.success))
+                },
             }
         for a in ARCH_TYPES:
             recs = self.select(arch_type=a)
@@ -297,6 +324,8 @@ class GeneralizationReport:
             out.append(f"retraction_mm_{t}: {v['retraction_mm']:.1f}")
         for t, v in s["targets"].items():
             out.append(f"failed_{t}: {' '.join(map(str, v['failed_seeds'])) or '-'}")
+            ends = v["failure_endings"]
+            out.append(f"failed_{t}_by: {' '.join(f'{e}={n}' for e, n in ends.items()) or '-'}")
         return out
 
     def markdown(self) -> str:
@@ -331,11 +360,13 @@ class GeneralizationReport:
                 f"| {a} | {v['phantoms']} | {100 * v['sr']:.1f} ({v['successes']}/{v['n']}) | "
                 f"{100 * v['wilson_low']:.1f} |"
             )
-        fails = [
-            f"- {t}: {' '.join(map(str, v['failed_seeds']))}"
-            for t, v in s["targets"].items()
-            if v["failed_seeds"]
-        ]
+        fails = []
+        for t, v in s["targets"].items():
+            if v["failed_seeds"]:
+                ends = ", ".join(
+                    f"{e.replace('_', ' ')} {n}" for e, n in v["failure_endings"].items()
+                )
+                fails.append(f"- {t}: {' '.join(map(str, v['failed_seeds']))} ({ends})")
         tail = (
             "\n\nFailed phantom seeds (pictures in failures/):\n" + "\n".join(fails)
             if fails
@@ -509,6 +540,7 @@ def evaluate_on_phantoms(
                         retraction_mm=float(m.retracement_distance_mm),
                         final_distance_mm=float(last.get("distance_to_target_mm") or math.nan),
                         trajectory=f"trajectories/{name}.json",
+                        ending=episode_ending(bool(m.success), last),
                     )
                     if not rec.success:
                         pic = plot_trajectories(
