@@ -214,6 +214,12 @@ def test_remaining_geodesic_goes_into_the_env_config_and_the_command(tmp_path):
     assert "--remaining geodesic" in train_command(cfg)
     default = _config(_args("--out", str(tmp_path), "--remaining", "path"))
     assert "remaining" not in default.env and "--remaining" not in train_command(default)
+    argv = ("--variant", "state", "--remaining", "geodesic", "--slack-margin", "20")
+    slack = _config(_args("--out", str(tmp_path), *argv))
+    assert slack.env["slack_margin_mm"] == 20.0 and slack.env_config().slack_margin_mm == 20.0
+    assert "--remaining geodesic --slack-margin 20" in train_command(slack)
+    with pytest.raises(ValueError, match="--remaining geodesic"):
+        _config(_args("--out", str(tmp_path), "--slack-margin", "20"))
 
 
 def test_state_heading_needs_a_variant_that_sees_the_state(tmp_path):

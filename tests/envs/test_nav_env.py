@@ -332,3 +332,29 @@ def test_remaining_geodesic_pays_the_way_through_the_lumen(sim_platform):
     assert obs["state"][STATE_FEATURES.index("path_remaining")] == pytest.approx(
         info["geodesic_remaining_px"] / start, abs=1e-6
     )
+
+
+def test_slack_counts_wire_fed_into_a_stall_as_way_left(sim_platform):
+    for bad in (dict(slack_margin_mm=20.0), dict(remaining="geodesic", slack_margin_mm=-1.0)):
+        with pytest.raises(ValueError, match="slack_margin_mm"):
+            NavEnvConfig(**bad)
+    env = GuidewireNavEnv(
+        platform=sim_platform,
+        target="LCA",
+        knowledge_state=True,
+        remaining="geodesic",
+        slack_margin_mm=5.0,
+    )
+    _, info = env.reset(seed=3)
+    assert info["slack_mm"] == 0.0 and info["remaining_px"] == info["geodesic_remaining_px"]
+    start = info["geodesic_remaining_px"]
+    for _ in range(14):  # straight pushes: past the LCA the tip runs into the ascending aorta
+        _, reward, terminated, truncated, info = env.step(np.array([1.0, 0.0], dtype=np.float32))
+        if terminated or truncated:
+            break
+        k = info["distance_to_target_px"] / info["distance_to_target_mm"]  # full-res px per mm
+        progress_mm = (start - info["geodesic_remaining_px"]) / k
+        assert info["slack_mm"] == pytest.approx(info["accumulated_translation_mm"] - progress_mm)
+        excess = max(0.0, info["slack_mm"] - 5.0) * k
+        assert info["remaining_px"] == pytest.approx(info["geodesic_remaining_px"] + excess)
+    assert info["slack_mm"] > 30  # the pushes did not all bring the tip closer

@@ -213,6 +213,8 @@ def train_command(config: Any) -> str:
         parts.append("--state-heading")
     if env.get("remaining", "path") != "path":
         parts.append(f"--remaining {env['remaining']}")
+    if env.get("slack_margin_mm") is not None:
+        parts.append(f"--slack-margin {env['slack_margin_mm']:g}")
     if env.get("target_weights") is not None:
         parts.append("--target-weights " + " ".join(f"{w:g}" for w in env["target_weights"]))
     if config.normalize_features:

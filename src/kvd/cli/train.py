@@ -111,6 +111,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "back out)",
     )
     p.add_argument(
+        "--slack-margin",
+        type=float,
+        metavar="MM",
+        help="with --remaining geodesic: count the wire fed in beyond MM that did not bring the "
+        "tip closer (pushing into a stall) as way left too (default: off)",
+    )
+    p.add_argument(
         "--target-weights",
         type=float,
         nargs=3,
@@ -207,6 +214,7 @@ DEFAULTS: dict[str, Any] = {
     "state_heading": False,
     "target_weights": None,
     "remaining": "path",
+    "slack_margin": None,
     "normalize_features": False,
     "project_features": None,
 }
@@ -224,6 +232,7 @@ _ENV_OPTIONS = (
     "state_heading",
     "target_weights",
     "remaining",
+    "slack_margin",
     "phantoms",
     "pool",
     "phantom_repeat",
@@ -236,6 +245,7 @@ _ENV_KEYS = {
     "phantom_repeat": ("phantom_repeat",),
     "randomize": ("randomization",),
     "remaining": ("remaining",),
+    "slack_margin": ("slack_margin_mm",),
 }
 
 
@@ -257,6 +267,10 @@ def _config(args: argparse.Namespace) -> TrainConfig:
         env["state_heading"] = True
     if a["remaining"] != "path":
         env["remaining"] = a["remaining"]
+    if a["slack_margin"] is not None:
+        if a["remaining"] != "geodesic":
+            raise ValueError("--slack-margin belongs to --remaining geodesic")
+        env["slack_margin_mm"] = float(a["slack_margin"])
     if a["target_weights"] is not None:
         if a["target"] not in ("any", "random"):
             raise ValueError("--target-weights belongs to --target any")

@@ -131,6 +131,18 @@ class NavEnvConfig:
             the projection), so with ``"path"`` a tip pushed into it loses little reward and
             retracting out earns little; the geodesic distance counts the way back out plus
             the way on, so backing out of a wrong branch is paid for. Both are full-res px.
+        slack_margin_mm: With ``remaining="geodesic"``: also count as way left the wire fed in
+            that did not bring the tip closer (the slack: accumulated translation minus the
+            tip's geodesic progress since reset), beyond this margin. ``None`` (default, and
+            the paper): off. Not in the paper. A tip stuck in a wrong branch or against a
+            wall does not move when pushed: the fed wire buckles in the aorta, and without
+            the term feeding it costs what standing still costs, so a policy learns nothing
+            against it and pushes until it leaves the movement range (measured: every LCA
+            miss of the first geodesic generalist on its validation arches). With it, each
+            millimetre pushed into a stall costs like a millimetre away from the target and
+            each millimetre pulled back out of it is paid. The slack of reached episodes
+            ends within -7..+4 mm (10-90%) and peaks at a median 18 mm on the way; a margin
+            of about 20 mm leaves those alone.
         max_episode_steps: Truncation (paper: 50).
         initial_rotation_deg: Initial wire rotation drawn uniformly in +-this per episode.
         mark_tip: ``"current"`` marks the tracked tip in EO; ``"initial"`` the path start
@@ -188,6 +200,7 @@ class NavEnvConfig:
     w2: float = 0.01
     euclidean_weight: float = 0.01
     remaining: str = "path"
+    slack_margin_mm: float | None = None
     max_episode_steps: int = 50
     initial_rotation_deg: float = 180.0
     mark_tip: str = "current"
@@ -256,6 +269,17 @@ class NavEnvConfig:
             v = getattr(self, name)
             if not (math.isfinite(v) and 0 <= v <= 1e3):
                 raise ValueError(f"NavEnvConfig.{name} must be in [0, 1000], got {v!r}")
+        if self.slack_margin_mm is not None:
+            v = self.slack_margin_mm
+            if not (isinstance(v, int | float) and math.isfinite(v) and 0 <= v <= 1e4):
+                raise ValueError(
+                    f"NavEnvConfig.slack_margin_mm must be None or a number >= 0, got {v!r}"
+                )
+            if self.remaining != "geodesic":
+                raise ValueError(
+                    "NavEnvConfig.slack_margin_mm needs remaining='geodesic' (the slack is measured "
+                    "against the tip's progress through the lumen)"
+                )
         if self.target_weights is not None:
             w = tuple(float(x) for x in self.target_weights)
             if (
@@ -790,6 +814,12 @@ class GuidewireNavEnv(gym.Env):
                 geodesic if math.isfinite(geodesic) else self._remaining_total
             )
         remaining = extra.get("geodesic_remaining_px", path_remaining)
+        if self.config.slack_margin_mm is not None:
+            full_px_per_mm = self._to_full / cal.mm_per_px
+            progress_px = self._remaining_total - remaining
+            slack_mm = self._accumulated_mm - progress_px / full_px_per_mm
+            extra["slack_mm"] = slack_mm
+            remaining += max(0.0, slack_mm - self.config.slack_margin_mm) * full_px_per_mm
         return {
             "tip_px": self._tip.copy(),
             "tip_fullres_px": tip_full,
