@@ -222,6 +222,17 @@ def test_remaining_geodesic_goes_into_the_env_config_and_the_command(tmp_path):
         _config(_args("--out", str(tmp_path), "--slack-margin", "20"))
 
 
+def test_demos_option_sets_the_episodes_and_the_command_says_it(tmp_path):
+    from kvd.agents.export import train_command
+
+    cfg = _config(_args("--out", str(tmp_path), "--variant", "state", "--demos", "40"))
+    assert cfg.demo_episodes == 40 and "--demos 40" in train_command(cfg)
+    default = _config(_args("--out", str(tmp_path), "--variant", "state"))
+    assert default.demo_episodes == 0 and "--demos" not in train_command(default)
+    with pytest.raises(ValueError, match="demo_episodes"):
+        _config(_args("--out", str(tmp_path), "--demos", "-1"))
+
+
 def test_state_heading_needs_a_variant_that_sees_the_state(tmp_path):
     with pytest.raises(ValueError, match="does not observe"):
         _config(_args("--out", str(tmp_path), "--variant", "kvd", "--state-heading"))

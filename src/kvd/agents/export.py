@@ -181,6 +181,7 @@ def train_command(config: Any) -> str:
         "eval_every": config.eval_every,
         "eval_episodes": config.eval_episodes,
         "n_envs": config.n_envs,
+        "demos": config.demo_episodes,
     }
     for k, v in options.items():
         if v != DEFAULTS[k]:

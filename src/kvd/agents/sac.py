@@ -128,6 +128,10 @@ class TrainConfig:
         eval_every: Steps between evaluations; 0 disables.
         eval_episodes: Episodes per evaluation.
         n_envs: Parallel envs (SubprocVecEnv when > 1).
+        demo_episodes: Episodes of the ground-truth scripted controller, run through the
+            run's own env and put into the replay buffer before learning starts
+            (:mod:`kvd.agents.demos`; saved as ``demos.npz``); 0: none (the paper's SAC).
+            Needs the sim platform.
         env: Extra ``NavEnvConfig`` fields (e.g. ``{"tip_source": "detector"}``). Its
             ``phantom_seeds`` are the run's training phantoms (``kvd eval --phantoms`` refuses
             them); seeds 10000-99999 are refused (reserved for independent checks).
@@ -156,6 +160,7 @@ class TrainConfig:
     eval_every: int = 10_000
     eval_episodes: int = 5
     n_envs: int = 1
+    demo_episodes: int = 0
     env: dict[str, Any] = dataclasses.field(default_factory=dict)
     progress: bool = True
 
@@ -186,6 +191,7 @@ class TrainConfig:
             "eval_episodes": 1,
             "n_envs": 1,
             "feature_projection": 0,
+            "demo_episodes": 0,
         }
         for name, lo in ints.items():
             v = getattr(self, name)
@@ -243,6 +249,7 @@ class TrainConfig:
         d["net_arch"] = tuple(d["net_arch"])
         d.setdefault("normalize_features", False)  # runs from before the options: none
         d.setdefault("feature_projection", 0)
+        d.setdefault("demo_episodes", 0)
         for k, v in d[
             "env"
         ].items():  # JSON has no tuples; the config compares equal only with them
@@ -758,6 +765,8 @@ def train(
         env.seed(config.seed + model.num_timesteps)
     else:
         model = make_model(config, env, out, device)
+        if config.demo_episodes:
+            _add_demonstrations(model, config, out, platform_factory, device)
     callbacks: list[Any] = list(extra_callbacks)
     from kvd.agents.callbacks import (
         FitProjectionCallback,
@@ -810,6 +819,30 @@ def train(
         final,
         tuple(skipped),
     )
+
+
+def _add_demonstrations(
+    model: Any,
+    config: TrainConfig,
+    out: Path,
+    platform_factory: PlatformFactory | None,
+    device: str,
+) -> None:
+    """Scripted episodes into a new model's replay buffer (``OUT/demos.npz``, collected once:
+    a run restarted before its first checkpoint reuses them; a resumed run has them in its
+    checkpointed buffer)."""
+    from kvd.agents.demos import add_to_replay_buffer, load_or_collect
+
+    demos = load_or_collect(
+        out / "demos.npz",
+        functools.partial(make_env, config, platform_factory=platform_factory, device=device),
+        config.demo_episodes,
+        config.seed,
+        progress=config.progress,
+    )
+    n = add_to_replay_buffer(model.replay_buffer, demos)
+    if config.progress:
+        print(f"replay buffer starts with {n} demonstration transitions ({demos.summary()})")
 
 
 def _load_checkpoint(

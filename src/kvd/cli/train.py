@@ -118,6 +118,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "tip closer (pushing into a stall) as way left too (default: off)",
     )
     p.add_argument(
+        "--demos",
+        type=int,
+        metavar="N",
+        help="put N episodes of the ground-truth scripted controller, run through the "
+        "training env, into the replay buffer before learning starts (saved as OUT/demos.npz; "
+        "default: 0, the paper's SAC)",
+    )
+    p.add_argument(
         "--target-weights",
         type=float,
         nargs=3,
@@ -203,6 +211,7 @@ DEFAULTS: dict[str, Any] = {
     "eval_every": 10_000,
     "eval_episodes": 5,
     "n_envs": 1,
+    "demos": 0,
     "tip_source": "oracle",
     "tip_noise_px": 0.0,
     "phantom_seeds": None,
@@ -223,6 +232,7 @@ _FIELD = {
     "steps": "total_steps",
     "obs_size": "obs_size_px",
     "project_features": "feature_projection",
+    "demos": "demo_episodes",
 }
 _ENV_OPTIONS = (
     "tip_source",

@@ -13,73 +13,11 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Any
 
-from kvd.platform import Calibration, MotionReport
+from kvd.platform import MotionReport
+from kvd.sim.scripted import RelayedWire as ConsoleWire
+from kvd.sim.scripted import Send, StopDriving
 
-#: ``send(translation_mm, rotation_deg) -> report``: the console's move report (a dict with
-#: ``translation_mm``, ``rotation_deg``, ``stalled``, ``refused``, ``motor_time_ms``).
-Send = Callable[[float, float], dict[str, Any]]
-
-
-class StopDriving(Exception):
-    """Raised by a callback to end the drive early (e.g. the tip is in the branch)."""
-
-
-class ConsoleWire:
-    """What :func:`kvd.sim.scripted.drive_to_target` needs of a platform, with the moves sent
-    through the console.
-
-    Args:
-        sim: The session's :class:`kvd.sim.SimPlatform` (ground truth, phantom, limits).
-        send: Sends one move through the console and returns its report.
-    """
-
-    def __init__(self, sim: Any, send: Send) -> None:
-        self.sim = sim
-        self.send = send
-        self.moves = 0
-
-    @property
-    def phantom(self) -> Any:
-        return self.sim.phantom
-
-    @property
-    def rehearsal_platform(self) -> Any:
-        """The sim itself: the scripted controller rehearses its moves there (and puts the
-        sim back), then sends the chosen ones through the console."""
-        return self.sim
-
-    @property
-    def calibration(self) -> Calibration:
-        return self.sim.calibration
-
-    @property
-    def limits(self) -> Any:
-        return self.sim.limits
-
-    @property
-    def accumulated_translation_mm(self) -> float:
-        return float(self.sim.accumulated_translation_mm)
-
-    def ground_truth(self) -> Any:
-        return self.sim.ground_truth()
-
-    def capture(self) -> Any:
-        return self.sim.capture()
-
-    def move(self, translation_mm: float, rotation_deg: float) -> MotionReport:
-        r = self.send(float(translation_mm), float(rotation_deg))
-        self.moves += 1
-        return MotionReport(
-            commanded_translation_mm=float(translation_mm),
-            commanded_rotation_deg=float(rotation_deg),
-            translation_mm=float(r.get("translation_mm") or 0.0),
-            rotation_deg=float(r.get("rotation_deg") or 0.0),
-            push_time_ms=float(r.get("motor_time_ms") or 0.0),
-            rotate_time_ms=0.0,
-            stalled=bool(r.get("stalled")),
-            refused=bool(r.get("refused")),
-            message=str(r.get("message") or ""),
-        )
+__all__ = ["ConsoleWire", "Send", "StopDriving", "drive"]
 
 
 def drive(

@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from kvd.platform import MotionReport
+from kvd.platform import Calibration, MotionReport
 from kvd.sim._navigation import (
     WALL_MARGIN_SAMPLES,
     Locator,
@@ -43,7 +43,10 @@ __all__ = [
     "REFERENCE_WIDTH_PX",
     "WALL_MARGIN_SAMPLES",
     "ScriptedConfig",
+    "RelayedWire",
     "ScriptedResult",
+    "Send",
+    "StopDriving",
     "drive_to_target",
     "target_path_mm",
     "tolerance_mm",
@@ -291,6 +294,79 @@ def drive_to_target(
         rehearsed_moves=driver.rehearsed_moves,
         frames=frames,
     )
+
+
+#: ``send(translation_mm, rotation_deg) -> report``: a move made elsewhere (the console's
+#: control link, a training env's ``step``) and its report, a dict with ``translation_mm``,
+#: ``rotation_deg``, ``stalled``, ``refused``, ``motor_time_ms`` (missing keys read as 0/False).
+Send = Callable[[float, float], dict[str, Any]]
+
+
+class StopDriving(Exception):
+    """Raised by ``send`` or ``on_step`` to end a drive early (the tip is in the branch, the
+    episode the moves go to has ended)."""
+
+
+class RelayedWire:
+    """What :func:`drive_to_target` needs of a platform, with the moves made elsewhere.
+
+    The controller reads the simulator (ground truth, phantom, limits) and rehearses on it;
+    the moves it chooses go out through ``send``: the console's control link (an operator's
+    path, for trials), or a training env's ``step`` (scripted demonstrations,
+    :mod:`kvd.agents.demos`), where the reward and the observation of each move are taken.
+
+    Args:
+        sim: The :class:`kvd.sim.SimPlatform` the moves act on in the end.
+        send: Makes one move and returns its report.
+    """
+
+    def __init__(self, sim: Any, send: Send) -> None:
+        self.sim = sim
+        self.send = send
+        self.moves = 0
+
+    @property
+    def phantom(self) -> Any:
+        return self.sim.phantom
+
+    @property
+    def rehearsal_platform(self) -> Any:
+        """The sim itself: the scripted controller rehearses its moves there (and puts the
+        sim back), then sends the chosen ones."""
+        return self.sim
+
+    @property
+    def calibration(self) -> Calibration:
+        return self.sim.calibration
+
+    @property
+    def limits(self) -> Any:
+        return self.sim.limits
+
+    @property
+    def accumulated_translation_mm(self) -> float:
+        return float(self.sim.accumulated_translation_mm)
+
+    def ground_truth(self) -> Any:
+        return self.sim.ground_truth()
+
+    def capture(self) -> Any:
+        return self.sim.capture()
+
+    def move(self, translation_mm: float, rotation_deg: float) -> MotionReport:
+        r = self.send(float(translation_mm), float(rotation_deg))
+        self.moves += 1
+        return MotionReport(
+            commanded_translation_mm=float(translation_mm),
+            commanded_rotation_deg=float(rotation_deg),
+            translation_mm=float(r.get("translation_mm") or 0.0),
+            rotation_deg=float(r.get("rotation_deg") or 0.0),
+            push_time_ms=float(r.get("motor_time_ms") or 0.0),
+            rotate_time_ms=0.0,
+            stalled=bool(r.get("stalled")),
+            refused=bool(r.get("refused")),
+            message=str(r.get("message") or ""),
+        )
 
 
 @dataclass(frozen=True)
