@@ -77,6 +77,7 @@ def test_policy_sets(tiny_run, tmp_path):
     assert main(["export-policy", str(generalist), "--out", str(folder / "nav_any.pt")]) == 0
     card = (folder / "nav_any.md").read_text()
     assert "every target" in card and "--target any" in card and "randomization**: off" in card
+    assert "Demonstrations**: none" in card
     assert policy_paths(folder, ["LSA", "BCA"]) == {
         t: folder / "nav_any.pt" for t in ("LSA", "BCA")
     }

@@ -277,6 +277,14 @@ def model_card(
         + (f", oracle noise {env['tip_noise_px']:g} full-res px" if env.get("tip_noise_px") else "")
         + (", binned sensor noise" if env.get("binned_noise") else ""),
         "- **Domain randomization**: " + ("off" if not rand else "; ".join(rand)),
+        "- **Demonstrations**: "
+        + (
+            f"{config.demo_episodes} episodes of the ground-truth scripted controller, run "
+            "through the training env, in the replay buffer before learning started "
+            "(`--demos`, `kvd.agents.demos`)"
+            if getattr(config, "demo_episodes", 0)
+            else "none (SAC from its own experience only)"
+        ),
         f"- **Exported from**: `{source}`",
     ]
     selection = evaluation.get("selection")
