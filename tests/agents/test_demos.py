@@ -16,7 +16,7 @@ from kvd.agents.demos import (
     add_to_replay_buffer,
     collect_scripted,
 )
-from kvd.agents.sac import TrainConfig, make_env, train
+from kvd.agents.sac import ResumeError, TrainConfig, make_env, train
 from kvd.envs.testing import FakePlatform
 from tests.helpers import TINY_TRAIN
 
@@ -128,6 +128,9 @@ def test_a_run_with_demos_starts_from_them_and_reuses_the_saved_file(tmp_path, m
     train(dataclasses.replace(cfg, total_steps=60, checkpoint_every=0), tmp_path / "again")
     with pytest.raises(AssertionError, match="collected again"):  # a folder without the file
         train(dataclasses.replace(cfg, total_steps=60, checkpoint_every=0), tmp_path / "new")
+    # Cut short before the first checkpoint: --resume says how to go on without losing them.
+    with pytest.raises(ResumeError, match="without --resume.*demos.npz"):
+        train(cfg, tmp_path / "again", resume=True)
 
 
 def test_config_refuses_negative_demos_and_old_configs_load_without_them():

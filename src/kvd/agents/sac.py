@@ -702,7 +702,7 @@ def train(
 
     Writes ``config.json``, ``monitor/*.monitor.csv`` (episode reward, length, success),
     TensorBoard logs in ``tb/``, checkpoints (model + replay buffer) in ``checkpoints/``,
-    evaluations in ``eval/`` and ``final_model.zip``.
+    evaluations in ``eval/``, ``final_model.zip`` and, with ``demo_episodes``, ``demos.npz``.
 
     Args:
         config: The run; on resume the saved ``config.json`` must match it, except
@@ -734,8 +734,14 @@ def train(
         logger.warning("--resume: %s", line)
     if resume:
         if ckpt is None and not skipped:
+            kept = (
+                "; run the same command without --resume to start it: the scripted "
+                "demonstrations collected so far (demos.npz) are kept"
+                if (out / "demos.npz").exists()
+                else ""
+            )
             raise ResumeError(
-                f"--resume: no checkpoint (model + replay buffer) in {out}/checkpoints"
+                f"--resume: no checkpoint (model + replay buffer) in {out}/checkpoints{kept}"
             )
         saved = TrainConfig.from_json(cfg_file.read_text())
         same = dataclasses.replace(saved, total_steps=config.total_steps, progress=config.progress)
