@@ -5,7 +5,7 @@ default phantom (episode seeds 0..E-1, median moves), then ``sr_random_T``, ``me
 and ``failed_random_T`` over ``Phantom.random(FIRST .. FIRST+N-1)`` (one episode each), and
 ``sr_type_A_T`` per arch type A. ``--arch-types bovine`` takes the first N phantoms of those
 types from FIRST on instead. Run by hand: ``python -m benchmarks.scripted [--phantoms 20]
-[--first-seed 0] [--arch-types bovine] [--episodes 0]``; keep seeds below 10000
+[--first-seed 0] [--arch-types bovine] [--episodes 0] [--max-moves 50]``; keep seeds below 10000
 (10000-99999 are reserved for independent checks).
 """
 
@@ -30,7 +30,15 @@ def main() -> None:
         action="store_true",
         help="a guidewire drawn per episode from `kvd train --randomize wire`'s ranges",
     )
+    parser.add_argument(
+        "--max-moves",
+        type=int,
+        default=400,
+        help="moves the controller may make per episode (default 400; the env's episodes have 50)",
+    )
     args = parser.parse_args()
+    if args.max_moves < 1:
+        raise SystemExit("--max-moves must be >= 1")
     if args.first_seed + args.phantoms > 10000 and args.first_seed < 100000:
         raise SystemExit("seeds 10000-99999 are reserved for independent checks")
 
@@ -40,7 +48,9 @@ def main() -> None:
     from kvd.evaluation.generalization import select_seeds
     from kvd.phantom import Phantom
     from kvd.sim import CameraConfig, SimPlatform
-    from kvd.sim.scripted import drive_to_target
+    from kvd.sim.scripted import ScriptedConfig, drive_to_target
+
+    scripted = ScriptedConfig(max_steps=args.max_moves)
 
     def new_wire(plat, seed: int) -> None:
         """Draw the episode's wire (``--randomize-wire``): the env's randomization code."""
@@ -71,7 +81,7 @@ def main() -> None:
         for ep in range(args.episodes):
             new_wire(plat, ep)
             plat.reset(seed=ep)
-            res = drive_to_target(plat, target)
+            res = drive_to_target(plat, target, scripted)
             moves.append(res.steps)
             ok += int(res.success)
         print(f"moves_arch-I_{target}: {np.median(moves):.0f} ({' '.join(map(str, moves))})")
@@ -85,7 +95,7 @@ def main() -> None:
         for k, target in enumerate(args.targets):
             new_wire(plat, 1000 * seed + k)
             plat.reset(seed=0)
-            res = drive_to_target(plat, target)
+            res = drive_to_target(plat, target, scripted)
             moves, failed = results[target]
             by_type.setdefault((phantom.arch_type, target), []).append(bool(res.success))
             if args.randomize_wire and not res.success:
