@@ -128,6 +128,8 @@ def test_a_run_with_demos_starts_from_them_and_reuses_the_saved_file(tmp_path, m
     train(dataclasses.replace(cfg, total_steps=60, checkpoint_every=0), tmp_path / "again")
     with pytest.raises(AssertionError, match="collected again"):  # a folder without the file
         train(dataclasses.replace(cfg, total_steps=60, checkpoint_every=0), tmp_path / "new")
+    with pytest.raises(AssertionError, match="collected again"):  # another seed's file
+        train(dataclasses.replace(cfg, total_steps=60, seed=1), tmp_path / "again")
     # Cut short before the first checkpoint: --resume says how to go on without losing them.
     with pytest.raises(ResumeError, match="without --resume.*demos.npz"):
         train(cfg, tmp_path / "again", resume=True)

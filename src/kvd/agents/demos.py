@@ -260,9 +260,15 @@ def load_or_collect(
     progress: bool = True,
 ) -> Demonstrations:
     """The run's demonstrations: ``path`` when it holds ``episodes`` of them, else collected
-    (going on from what ``path`` holds) and saved there after every episode."""
+    (going on from what ``path`` holds) and saved there after every episode. A file whose
+    episodes were drawn for another run seed is collected anew."""
     path = Path(path)
     start = Demonstrations.load(path) if path.exists() else None
+    if start is not None:
+        expected = seed + DEMO_SEED_OFFSET + np.arange(start.episodes)
+        if not np.array_equal(start.seeds, expected):  # another run's file: not reused
+            print(f"{path}: demonstrations of another run seed, collected again")
+            start = None
     if start is not None and start.episodes >= episodes:
         return start.head(episodes)
     env = env_factory()
