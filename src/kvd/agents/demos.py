@@ -38,7 +38,9 @@ __all__ = [
 #: run's training draws, ``seed + step``, and its evaluations, ``10000 + seed``).
 DEMO_SEED_OFFSET = 1_000_000
 
-_FIELDS = ("observations", "next_observations", "actions", "rewards", "terminated", "episode")
+#: What each move records, then the per-transition episode index.
+_STEP_FIELDS = ("observations", "next_observations", "actions", "rewards", "terminated")
+_FIELDS = (*_STEP_FIELDS, "episode")
 
 
 @dataclass
@@ -161,7 +163,7 @@ def _one_episode(env: Any, seed: int, scripted_config: Any) -> Demonstrations:
     target = str(info["target"])
     max_t = nav.config.max_translation_mm
     max_r = nav.config.max_rotation_deg
-    rows: dict[str, list[Any]] = {k: [] for k in _FIELDS[:-1]}
+    rows: dict[str, list[Any]] = {k: [] for k in _STEP_FIELDS}
     end = {"success": False, "over": False}
 
     def send(t_mm: float, r_deg: float) -> dict[str, Any]:
@@ -170,7 +172,7 @@ def _one_episode(env: Any, seed: int, scripted_config: Any) -> Demonstrations:
         action = np.clip(np.array([t_mm / max_t, r_deg / max_r]), -1.0, 1.0).astype(np.float32)
         nonlocal obs
         new_obs, reward, terminated, truncated, step_info = env.step(action)
-        for k, v in zip(_FIELDS[:-1], (obs, new_obs, action, reward, terminated), strict=True):
+        for k, v in zip(_STEP_FIELDS, (obs, new_obs, action, reward, terminated), strict=True):
             rows[k].append(v)
         obs = new_obs
         if terminated or truncated:
