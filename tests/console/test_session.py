@@ -144,3 +144,30 @@ def test_the_efficiency_table_from_console_trials(make_session, tiny_policy, cap
     data = json.loads((s.out_dir / "efficiency.json").read_text())
     assert {t["mode"] for t in data["trials"]} == {"manual", "autonomous"}
     assert main(["table", "--trials", str(s.out_dir / "nothing")]) == 2
+
+
+def test_every_state_that_counts_a_key_move_names_its_press(make_session):
+    # A page measures key -> move latency from the state that reports its press done; a
+    # state that counted the move before naming the press lost the measure of that press.
+    s = make_session(repeat_delay_s=60.0)  # taps, never held repeats
+    s.start_trial("manual", "LSA").result(timeout=30)
+    seen: list[tuple[int, int]] = []
+    start = s.state()["moves"]
+
+    def note() -> None:
+        state = s.state()
+        seen.append((state["moves"], state["last_press"]))
+
+    remove = s.add_listener(note)
+    try:
+        for press in range(1, 6):
+            moves = s.state()["moves"]
+            s.jog(1.0, 0.0, 0.5, press)
+            s.jog(0.0, 0.0, 0.5, press)  # released at once, as a tap
+            wait_for(lambda m=moves: s.state()["moves"] > m, what=f"press {press} to move")
+    finally:
+        remove()
+    first_seen = {}
+    for moves, press in seen:
+        first_seen.setdefault(moves, press)
+    assert [first_seen.get(start + k) for k in range(1, 6)] == [1, 2, 3, 4, 5]

@@ -497,14 +497,17 @@ class ConsoleSession:
             cfg = self.config
             try:
                 report = self._operator_step(
-                    push * speed * cfg.jog_translation_mm, rotate * speed * cfg.jog_rotation_deg
+                    push * speed * cfg.jog_translation_mm,
+                    rotate * speed * cfg.jog_rotation_deg,
+                    press=press,
                 )
             except ConsoleError as exc:
                 self._event("warning", str(exc))
                 report = None
-            with self._lock:
-                self._last_press = press
-                self._changed()
+            if report is None:  # nothing moved: still report the press as handled
+                with self._lock:
+                    self._last_press = press
+                    self._changed()
             return report is not None
         return False
 
@@ -666,9 +669,18 @@ class ConsoleSession:
         self._env_step(t, action, "policy", 1000.0 * (t1 - t0))
 
     def _operator_step(
-        self, translation_mm: float, rotation_deg: float, *, strict: bool = False
+        self,
+        translation_mm: float,
+        rotation_deg: float,
+        *,
+        strict: bool = False,
+        press: int | None = None,
     ) -> dict[str, Any] | None:
-        """One operator move as an env step; None (and an event) when it cannot run."""
+        """One operator move as an env step; None (and an event) when it cannot run.
+
+        ``press`` (a key press of the page) is reported done in the same state update that
+        counts the move, so a page never sees the move without the press that made it.
+        """
         t = self._trial
         if self._fault is not None:
             raise ConsoleError(f"fault: {self._fault}")
@@ -712,12 +724,21 @@ class ConsoleSession:
             with self._lock:
                 self._last_report = result
                 self._moves += 1
+                if press is not None:
+                    self._last_press = press
             self._event("refused", f"refused: {report.message}")
             return result
         action = np.array([translation_mm / s_mm, rotation_deg / r_deg], dtype=np.float32)
-        return self._env_step(t, action, "operator", 0.0)
+        return self._env_step(t, action, "operator", 0.0, press)
 
-    def _env_step(self, t: _Trial, action: np.ndarray, actor: str, policy_ms: float) -> dict:
+    def _env_step(
+        self,
+        t: _Trial,
+        action: np.ndarray,
+        actor: str,
+        policy_ms: float,
+        press: int | None = None,
+    ) -> dict:
         t1 = time.perf_counter()
         obs, reward, terminated, truncated, info = t.env.step(action)
         t2 = time.perf_counter()
@@ -753,6 +774,8 @@ class ConsoleSession:
             self._last_step = report
             self._last_report = report
             self._moves += 1
+            if press is not None:
+                self._last_press = press
             self._changed()
         if record["stalled"]:
             self._event("warning", f"step {record['step']}: the wire stalled")

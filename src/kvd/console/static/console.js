@@ -84,7 +84,7 @@ function onState(s) {
   // Key press -> move executed: the state that reports the press done.
   if (pressTimes.has(s.last_press)) {
     kvd.latencies.push(performance.now() - pressTimes.get(s.last_press));
-    pressTimes.delete(s.last_press);
+    for (const p of pressTimes.keys()) if (p <= s.last_press) pressTimes.delete(p);
     const l = kvd.latencies.slice(-20).sort((a, b) => a - b);
     $("r-latency").textContent = `${l[Math.floor(l.length / 2)].toFixed(0)} ms`;
   }
