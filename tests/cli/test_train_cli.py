@@ -220,6 +220,12 @@ def test_remaining_geodesic_goes_into_the_env_config_and_the_command(tmp_path):
     assert "--remaining geodesic --slack-margin 20" in train_command(slack)
     with pytest.raises(ValueError, match="--remaining geodesic"):
         _config(_args("--out", str(tmp_path), "--slack-margin", "20"))
+    seen = _config(_args("--out", str(tmp_path), *argv[:4], "--state-slack"))
+    assert seen.env["state_slack"] is True and seen.env_config().state_slack
+    assert "--remaining geodesic --state-slack" in train_command(seen)
+    assert "state_slack" not in slack.env and "--state-slack" not in train_command(slack)
+    with pytest.raises(ValueError, match="--remaining geodesic"):
+        _config(_args("--out", str(tmp_path), "--state-slack"))
 
 
 def test_demos_option_sets_the_episodes_and_the_command_says_it(tmp_path):

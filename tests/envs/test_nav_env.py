@@ -358,3 +358,32 @@ def test_slack_counts_wire_fed_into_a_stall_as_way_left(sim_platform):
         excess = max(0.0, info["slack_mm"] - 5.0) * k
         assert info["remaining_px"] == pytest.approx(info["geodesic_remaining_px"] + excess)
     assert info["slack_mm"] > 30  # the pushes did not all bring the tip closer
+
+
+def test_state_slack_appends_the_slack_to_the_state(sim_platform):
+    from kvd.envs import STATE_HEADING_FEATURES, STATE_SLACK_FEATURES, state_feature_names
+
+    with pytest.raises(ValueError, match="state_slack"):
+        NavEnvConfig(state_slack=True)  # the slack is measured through the lumen
+    env = GuidewireNavEnv(
+        platform=sim_platform,
+        target="LCA",
+        knowledge_state=True,
+        remaining="geodesic",
+        state_heading=True,
+        state_slack=True,
+    )
+    names = (*STATE_FEATURES, *STATE_HEADING_FEATURES, *STATE_SLACK_FEATURES)
+    assert env.state_features == names == state_feature_names(True, True)
+    obs, info = env.reset(seed=3)
+    assert obs["state"].shape == (len(names),) and env.observation_space.contains(obs)
+    assert obs["state"][-1] == 0.0 and "slack_mm" in info
+    # without a margin the slack is observed only: the reward's way left is the geodesic one
+    assert info["remaining_px"] == info["geodesic_remaining_px"]
+    for _ in range(14):  # past the LCA the tip runs into the ascending aorta: slack grows
+        obs, _, terminated, truncated, info = env.step(np.array([1.0, 0.0], dtype=np.float32))
+        assert obs["state"][-1] == pytest.approx(info["slack_mm"] / 100.0, abs=1e-6)
+        assert info["remaining_px"] == info["geodesic_remaining_px"]
+        if terminated or truncated:
+            break
+    assert obs["state"][-1] > 0.3

@@ -216,6 +216,8 @@ def train_command(config: Any) -> str:
         parts.append(f"--remaining {env['remaining']}")
     if env.get("slack_margin_mm") is not None:
         parts.append(f"--slack-margin {env['slack_margin_mm']:g}")
+    if env.get("state_slack"):
+        parts.append("--state-slack")
     if env.get("target_weights") is not None:
         parts.append("--target-weights " + " ".join(f"{w:g}" for w in env["target_weights"]))
     if config.normalize_features:
@@ -230,7 +232,7 @@ def model_card(
     training targets and phantoms, domain randomization), where it came from, and the
     metrics stored with it. Written by ``kvd export-policy`` next to the ``.pt``; add the
     measured figures (``kvd eval``) by hand."""
-    from kvd.envs import STATE_FEATURES, STATE_HEADING_FEATURES
+    from kvd.envs import state_feature_names
     from kvd.envs.randomization import RandomizationConfig
 
     p = Path(path)
@@ -253,20 +255,22 @@ def model_card(
     else:
         phantoms = f"the fixed phantom `{env.get('phantom', 'arch-I')}` only"
     rand = RandomizationConfig.from_any(env.get("randomization")).describe()
+    n_state = len(state_feature_names(bool(env.get("state_heading")), bool(env.get("state_slack"))))
+    extras = "".join(
+        f", {what} `kvd.envs.{name}`"
+        for key, what, name in (
+            ("state_heading", "the tip heading", "STATE_HEADING_FEATURES"),
+            ("state_slack", "the slack", "STATE_SLACK_FEATURES"),
+        )
+        if env.get(key)
+    )
     lines = [
         f"# {p.name}: navigation policy to {what_target} (SAC actor, `{config.variant}` variant)",
         "",
         f"- **What it is**: the actor of a SAC policy (stable-baselines3, {list(config.net_arch)} "
         "ReLU, deterministic mean in test mode), input "
         + (
-            (
-                f"the {len(STATE_FEATURES) + len(STATE_HEADING_FEATURES)}-entry knowledge state "
-                "vector (`kvd.envs.STATE_FEATURES` and the tip heading, "
-                "`kvd.envs.STATE_HEADING_FEATURES`)"
-                if env.get("state_heading")
-                else f"the {len(STATE_FEATURES)}-entry knowledge state vector "
-                "(`kvd.envs.STATE_FEATURES`)"
-            )
+            f"the {n_state}-entry knowledge state vector (`kvd.envs.STATE_FEATURES`{extras})"
             if config.variant == "state"
             else f"the `{config.variant}` observation (encoder {config.encoder})"
         )

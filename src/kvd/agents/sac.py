@@ -208,11 +208,12 @@ class TrainConfig:
         if not (0 < self.learning_rate < 1 and 0 < self.gamma <= 1):
             raise ValueError("TrainConfig.learning_rate must be in (0, 1) and gamma in (0, 1]")
         env_cfg = NavEnvConfig(**self.env)  # unknown or invalid env fields fail here, not mid-run
-        if env_cfg.state_heading and not VARIANTS[self.variant].knowledge_state:
-            raise ValueError(
-                f"TrainConfig: state_heading (--state-heading) adds to the knowledge state vector, "
-                f"which the {self.variant!r} variant does not observe (use state or kvd+state)"
-            )
+        for name, flag in (("state_heading", "--state-heading"), ("state_slack", "--state-slack")):
+            if getattr(env_cfg, name) and not VARIANTS[self.variant].knowledge_state:
+                raise ValueError(
+                    f"TrainConfig: {name} ({flag}) adds to the knowledge state vector, which "
+                    f"the {self.variant!r} variant does not observe (use state or kvd+state)"
+                )
         if "randomization" in self.env:  # one form (a dict), so saved and new configs compare
             env = {**self.env, "randomization": env_cfg.randomization.to_dict()}
             object.__setattr__(self, "env", env)

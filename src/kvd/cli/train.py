@@ -103,6 +103,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "needs to know which way its tip faces)",
     )
     p.add_argument(
+        "--state-slack",
+        action="store_true",
+        default=None,
+        help="with --remaining geodesic: add the slack (wire fed in that did not bring the tip "
+        "closer through the lumen, mm / 100) to the knowledge state vector",
+    )
+    p.add_argument(
         "--remaining",
         choices=("path", "geodesic"),
         help="what the path-navigation reward and the state count as the way left: path "
@@ -221,6 +228,7 @@ DEFAULTS: dict[str, Any] = {
     "randomize": None,
     "binned_noise": False,
     "state_heading": False,
+    "state_slack": False,
     "target_weights": None,
     "remaining": "path",
     "slack_margin": None,
@@ -240,6 +248,7 @@ _ENV_OPTIONS = (
     "phantom_seeds",
     "binned_noise",
     "state_heading",
+    "state_slack",
     "target_weights",
     "remaining",
     "slack_margin",
@@ -256,6 +265,7 @@ _ENV_KEYS = {
     "randomize": ("randomization",),
     "remaining": ("remaining",),
     "slack_margin": ("slack_margin_mm",),
+    "state_slack": ("state_slack",),
 }
 
 
@@ -277,6 +287,10 @@ def _config(args: argparse.Namespace) -> TrainConfig:
         env["state_heading"] = True
     if a["remaining"] != "path":
         env["remaining"] = a["remaining"]
+    if a["state_slack"]:
+        if a["remaining"] != "geodesic":
+            raise ValueError("--state-slack belongs to --remaining geodesic")
+        env["state_slack"] = True
     if a["slack_margin"] is not None:
         if a["remaining"] != "geodesic":
             raise ValueError("--slack-margin belongs to --remaining geodesic")

@@ -14,10 +14,12 @@ from kvd.envs.nav_env import (
     REWARD_MODELS,
     STATE_FEATURES,
     STATE_HEADING_FEATURES,
+    STATE_SLACK_FEATURES,
     TARGETS,
     ActionError,
     GuidewireNavEnv,
     NavEnvConfig,
+    state_feature_names,
 )
 from kvd.envs.observations import OBSERVATION_MODELS, ExplicitMarks, explicit_observation
 from kvd.registration import ENV_IDS, register_envs
@@ -31,9 +33,11 @@ __all__ = [
     "REWARD_MODELS",
     "STATE_FEATURES",
     "STATE_HEADING_FEATURES",
+    "STATE_SLACK_FEATURES",
     "TARGETS",
     "ExplicitMarks",
     "GuidewireNavEnv",
     "NavEnvConfig",
     "explicit_observation",
+    "state_feature_names",
 ]

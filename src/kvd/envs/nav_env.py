@@ -61,6 +61,21 @@ STATE_FEATURES = (
 #: points in the frame (:func:`kvd.perception.tip.heading.tip_heading`; unit direction times
 #: the in-plane fraction).
 STATE_HEADING_FEATURES = ("tip_heading_x", "tip_heading_y")
+#: Entry appended (after the heading) with ``NavEnvConfig.state_slack``: the wire fed in that
+#: did not bring the tip closer through the lumen (accumulated translation minus geodesic
+#: progress since reset), mm / 100.
+STATE_SLACK_FEATURES = ("slack",)
+
+
+def state_feature_names(state_heading: bool = False, state_slack: bool = False) -> tuple[str, ...]:
+    """Names of the knowledge state vector's entries with these options (in order)."""
+    return (
+        *STATE_FEATURES,
+        *(STATE_HEADING_FEATURES if state_heading else ()),
+        *(STATE_SLACK_FEATURES if state_slack else ()),
+    )
+
+
 #: Every state entry is clipped to +-this (all stay well inside on the phantoms).
 STATE_BOUND = 5.0
 
@@ -164,6 +179,12 @@ class NavEnvConfig:
             depends on it, and without it a policy trained on many anatomies cannot tell
             which way its tip faces (the start rotation is drawn per episode). Off by default:
             runs trained before the option have the shorter vector.
+        state_slack: With ``remaining="geodesic"``: append :data:`STATE_SLACK_FEATURES`, the
+            slack of ``slack_margin_mm`` (fed wire that did not bring the tip closer), to the
+            state vector. Not in the paper. Without it the state cannot tell a wire fed into
+            a stall from one on its way: the accumulated translation says how much was fed,
+            not how much an anatomy needs. A bench has both numbers (the robot's encoder and
+            the tip on the vessel map). Off by default.
         target_weights: With ``target="any"``, the probabilities of drawing LSA, LCA and BCA
             (normalized; ``None``: equal). The harder branches can be drawn more often.
         platform_cache_size: Sim platforms kept when phantoms are drawn per episode (an LRU
@@ -209,6 +230,7 @@ class NavEnvConfig:
     knowledge_state: bool = False
     state_lookahead_mm: float = 10.0
     state_heading: bool = False
+    state_slack: bool = False
     target_weights: tuple[float, float, float] | None = None
     platform_cache_size: int = 4
     phantom_pool: str | None = None
@@ -280,6 +302,11 @@ class NavEnvConfig:
                     "NavEnvConfig.slack_margin_mm needs remaining='geodesic' (the slack is measured "
                     "against the tip's progress through the lumen)"
                 )
+        if self.state_slack and self.remaining != "geodesic":
+            raise ValueError(
+                "NavEnvConfig.state_slack needs remaining='geodesic' (the slack is measured "
+                "against the tip's progress through the lumen)"
+            )
         if self.target_weights is not None:
             w = tuple(float(x) for x in self.target_weights)
             if (
@@ -735,8 +762,7 @@ class GuidewireNavEnv(gym.Env):
     @property
     def state_features(self) -> tuple[str, ...]:
         """Names of the state vector's entries under this config."""
-        extra = STATE_HEADING_FEATURES if self.config.state_heading else ()
-        return (*STATE_FEATURES, *extra)
+        return state_feature_names(self.config.state_heading, self.config.state_slack)
 
     def _tip_heading(self, frame: np.ndarray) -> np.ndarray:
         """Where the tip points (:data:`STATE_HEADING_FEATURES`), zeros when not observed."""
@@ -781,6 +807,7 @@ class GuidewireNavEnv(gym.Env):
                 self._last_action,
                 [self._steps / cfg.max_episode_steps],
                 self._heading if cfg.state_heading else [],
+                [info["slack_mm"] / 100.0] if cfg.state_slack else [],
             ]
         )
         return np.clip(state, -STATE_BOUND, STATE_BOUND).astype(np.float32)
@@ -814,12 +841,13 @@ class GuidewireNavEnv(gym.Env):
                 geodesic if math.isfinite(geodesic) else self._remaining_total
             )
         remaining = extra.get("geodesic_remaining_px", path_remaining)
-        if self.config.slack_margin_mm is not None:
+        if self.config.slack_margin_mm is not None or self.config.state_slack:
             full_px_per_mm = self._to_full / cal.mm_per_px
             progress_px = self._remaining_total - remaining
             slack_mm = self._accumulated_mm - progress_px / full_px_per_mm
             extra["slack_mm"] = slack_mm
-            remaining += max(0.0, slack_mm - self.config.slack_margin_mm) * full_px_per_mm
+            if self.config.slack_margin_mm is not None:
+                remaining += max(0.0, slack_mm - self.config.slack_margin_mm) * full_px_per_mm
         return {
             "tip_px": self._tip.copy(),
             "tip_fullres_px": tip_full,

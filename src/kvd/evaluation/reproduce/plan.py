@@ -309,11 +309,13 @@ def make_plan(config: ReproduceConfig, out: Path) -> list[RunSpec]:
 def describe_training(config: Any) -> str:
     """One line saying how a run was sized (policy, input, batch, update ratio, buffer)."""
     from kvd.agents.sac import VARIANTS
-    from kvd.envs import STATE_FEATURES, STATE_HEADING_FEATURES
+    from kvd.envs import state_feature_names
 
     v = VARIANTS[config.variant]
-    n_state = len(STATE_FEATURES) + (
-        len(STATE_HEADING_FEATURES) if config.env.get("state_heading") else 0
+    n_state = len(
+        state_feature_names(
+            bool(config.env.get("state_heading")), bool(config.env.get("state_slack"))
+        )
     )
     side = config.obs_size_px or v.obs_size_px
     state = f" + {n_state}-entry knowledge state" if v.knowledge_state else ""
