@@ -226,6 +226,10 @@ def test_remaining_geodesic_goes_into_the_env_config_and_the_command(tmp_path):
     assert "state_slack" not in slack.env and "--state-slack" not in train_command(slack)
     with pytest.raises(ValueError, match="--remaining geodesic"):
         _config(_args("--out", str(tmp_path), "--state-slack"))
+    near = _config(_args("--out", str(tmp_path), "--variant", "state", "--state-near-target"))
+    assert near.env_config().state_near_target and "--state-near-target" in train_command(near)
+    with pytest.raises(ValueError, match="does not observe"):
+        _config(_args("--out", str(tmp_path), "--variant", "kvd", "--state-near-target"))
 
 
 def test_demos_option_sets_the_episodes_and_the_command_says_it(tmp_path):

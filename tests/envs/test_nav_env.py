@@ -387,3 +387,24 @@ def test_state_slack_appends_the_slack_to_the_state(sim_platform):
         if terminated or truncated:
             break
     assert obs["state"][-1] > 0.3
+
+
+def test_state_near_target_appends_the_offset_to_the_target_at_a_finer_scale(sim_platform):
+    from kvd.envs import STATE_NEAR_FEATURES, state_feature_names
+
+    env = GuidewireNavEnv(
+        platform=sim_platform, target="LSA", knowledge_state=True, state_near_target=True
+    )
+    assert env.state_features == state_feature_names(state_near_target=True)
+    assert env.state_features[-2:] == STATE_NEAR_FEATURES
+    obs, _ = env.reset(seed=5)
+    assert env.observation_space.contains(obs)
+    i = STATE_FEATURES.index("to_target_x")
+    for _ in range(8):
+        state = obs["state"]
+        coarse, fine = state[i : i + 2], state[-2:]
+        # ten times the coarse offset, clipped: far away it saturates, near it resolves
+        np.testing.assert_allclose(fine, np.clip(10.0 * coarse, -2.0, 2.0), atol=1e-5)
+        obs, _, terminated, truncated, _ = env.step(np.array([0.8, 0.1], dtype=np.float32))
+        if terminated or truncated:
+            break

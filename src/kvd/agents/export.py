@@ -218,6 +218,8 @@ def train_command(config: Any) -> str:
         parts.append(f"--slack-margin {env['slack_margin_mm']:g}")
     if env.get("state_slack"):
         parts.append("--state-slack")
+    if env.get("state_near_target"):
+        parts.append("--state-near-target")
     if env.get("target_weights") is not None:
         parts.append("--target-weights " + " ".join(f"{w:g}" for w in env["target_weights"]))
     if config.normalize_features:
@@ -255,14 +257,14 @@ def model_card(
     else:
         phantoms = f"the fixed phantom `{env.get('phantom', 'arch-I')}` only"
     rand = RandomizationConfig.from_any(env.get("randomization")).describe()
-    n_state = len(state_feature_names(bool(env.get("state_heading")), bool(env.get("state_slack"))))
+    extra_state = (
+        ("state_heading", "the tip heading", "STATE_HEADING_FEATURES"),
+        ("state_slack", "the slack", "STATE_SLACK_FEATURES"),
+        ("state_near_target", "the near target offset", "STATE_NEAR_FEATURES"),
+    )
+    n_state = len(state_feature_names(*(bool(env.get(key)) for key, _, _ in extra_state)))
     extras = "".join(
-        f", {what} `kvd.envs.{name}`"
-        for key, what, name in (
-            ("state_heading", "the tip heading", "STATE_HEADING_FEATURES"),
-            ("state_slack", "the slack", "STATE_SLACK_FEATURES"),
-        )
-        if env.get(key)
+        f", {what} `kvd.envs.{name}`" for key, what, name in extra_state if env.get(key)
     )
     lines = [
         f"# {p.name}: navigation policy to {what_target} (SAC actor, `{config.variant}` variant)",

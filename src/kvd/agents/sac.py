@@ -208,7 +208,8 @@ class TrainConfig:
         if not (0 < self.learning_rate < 1 and 0 < self.gamma <= 1):
             raise ValueError("TrainConfig.learning_rate must be in (0, 1) and gamma in (0, 1]")
         env_cfg = NavEnvConfig(**self.env)  # unknown or invalid env fields fail here, not mid-run
-        for name, flag in (("state_heading", "--state-heading"), ("state_slack", "--state-slack")):
+        for name in ("state_heading", "state_slack", "state_near_target"):
+            flag = "--" + name.replace("_", "-")
             if getattr(env_cfg, name) and not VARIANTS[self.variant].knowledge_state:
                 raise ValueError(
                     f"TrainConfig: {name} ({flag}) adds to the knowledge state vector, which "

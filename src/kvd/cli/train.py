@@ -110,6 +110,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "closer through the lumen, mm / 100) to the knowledge state vector",
     )
     p.add_argument(
+        "--state-near-target",
+        action="store_true",
+        default=None,
+        help="add the tip -> target offset at a finer scale (mm / 10, clipped to +-2) to the "
+        "knowledge state vector: the last millimetres decide an episode",
+    )
+    p.add_argument(
         "--remaining",
         choices=("path", "geodesic"),
         help="what the path-navigation reward and the state count as the way left: path "
@@ -229,6 +236,7 @@ DEFAULTS: dict[str, Any] = {
     "binned_noise": False,
     "state_heading": False,
     "state_slack": False,
+    "state_near_target": False,
     "target_weights": None,
     "remaining": "path",
     "slack_margin": None,
@@ -249,6 +257,7 @@ _ENV_OPTIONS = (
     "binned_noise",
     "state_heading",
     "state_slack",
+    "state_near_target",
     "target_weights",
     "remaining",
     "slack_margin",
@@ -266,6 +275,7 @@ _ENV_KEYS = {
     "remaining": ("remaining",),
     "slack_margin": ("slack_margin_mm",),
     "state_slack": ("state_slack",),
+    "state_near_target": ("state_near_target",),
 }
 
 
@@ -291,6 +301,8 @@ def _config(args: argparse.Namespace) -> TrainConfig:
         if a["remaining"] != "geodesic":
             raise ValueError("--state-slack belongs to --remaining geodesic")
         env["state_slack"] = True
+    if a["state_near_target"]:
+        env["state_near_target"] = True
     if a["slack_margin"] is not None:
         if a["remaining"] != "geodesic":
             raise ValueError("--slack-margin belongs to --remaining geodesic")

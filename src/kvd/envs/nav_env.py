@@ -65,14 +65,20 @@ STATE_HEADING_FEATURES = ("tip_heading_x", "tip_heading_y")
 #: did not bring the tip closer through the lumen (accumulated translation minus geodesic
 #: progress since reset), mm / 100.
 STATE_SLACK_FEATURES = ("slack",)
+#: Entries appended (last) with ``NavEnvConfig.state_near_target``: the tip -> target offset at
+#: a finer scale than ``to_target``, mm / 10 clipped to +-2.
+STATE_NEAR_FEATURES = ("near_target_x", "near_target_y")
 
 
-def state_feature_names(state_heading: bool = False, state_slack: bool = False) -> tuple[str, ...]:
+def state_feature_names(
+    state_heading: bool = False, state_slack: bool = False, state_near_target: bool = False
+) -> tuple[str, ...]:
     """Names of the knowledge state vector's entries with these options (in order)."""
     return (
         *STATE_FEATURES,
         *(STATE_HEADING_FEATURES if state_heading else ()),
         *(STATE_SLACK_FEATURES if state_slack else ()),
+        *(STATE_NEAR_FEATURES if state_near_target else ()),
     )
 
 
@@ -185,6 +191,11 @@ class NavEnvConfig:
             a stall from one on its way: the accumulated translation says how much was fed,
             not how much an anatomy needs. A bench has both numbers (the robot's encoder and
             the tip on the vessel map). Off by default.
+        state_near_target: Append :data:`STATE_NEAR_FEATURES`, the tip -> target offset in
+            mm / 10 (clipped to +-2), to the state vector. Not in the paper. ``to_target`` is
+            scaled for the whole arch (mm / 100), so the last few millimetres, where an
+            episode is won (within ``success_distance_px``, ~4.5 mm) or lost, move it by
+            hundredths. Off by default.
         target_weights: With ``target="any"``, the probabilities of drawing LSA, LCA and BCA
             (normalized; ``None``: equal). The harder branches can be drawn more often.
         platform_cache_size: Sim platforms kept when phantoms are drawn per episode (an LRU
@@ -231,6 +242,7 @@ class NavEnvConfig:
     state_lookahead_mm: float = 10.0
     state_heading: bool = False
     state_slack: bool = False
+    state_near_target: bool = False
     target_weights: tuple[float, float, float] | None = None
     platform_cache_size: int = 4
     phantom_pool: str | None = None
@@ -762,7 +774,8 @@ class GuidewireNavEnv(gym.Env):
     @property
     def state_features(self) -> tuple[str, ...]:
         """Names of the state vector's entries under this config."""
-        return state_feature_names(self.config.state_heading, self.config.state_slack)
+        cfg = self.config
+        return state_feature_names(cfg.state_heading, cfg.state_slack, cfg.state_near_target)
 
     def _tip_heading(self, frame: np.ndarray) -> np.ndarray:
         """Where the tip points (:data:`STATE_HEADING_FEATURES`), zeros when not observed."""
@@ -808,6 +821,9 @@ class GuidewireNavEnv(gym.Env):
                 [self._steps / cfg.max_episode_steps],
                 self._heading if cfg.state_heading else [],
                 [info["slack_mm"] / 100.0] if cfg.state_slack else [],
+                np.clip((self._target - self._tip) * mm / 10.0, -2.0, 2.0)
+                if cfg.state_near_target
+                else [],
             ]
         )
         return np.clip(state, -STATE_BOUND, STATE_BOUND).astype(np.float32)

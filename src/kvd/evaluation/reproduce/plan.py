@@ -314,7 +314,10 @@ def describe_training(config: Any) -> str:
     v = VARIANTS[config.variant]
     n_state = len(
         state_feature_names(
-            bool(config.env.get("state_heading")), bool(config.env.get("state_slack"))
+            *(
+                bool(config.env.get(k))
+                for k in ("state_heading", "state_slack", "state_near_target")
+            )
         )
     )
     side = config.obs_size_px or v.obs_size_px
