@@ -5,7 +5,8 @@ default phantom (episode seeds 0..E-1, median moves), then ``sr_random_T``, ``me
 and ``failed_random_T`` over ``Phantom.random(FIRST .. FIRST+N-1)`` (one episode each), and
 ``sr_type_A_T`` per arch type A. ``--arch-types bovine`` takes the first N phantoms of those
 types from FIRST on instead. Run by hand: ``python -m benchmarks.scripted [--phantoms 20]
-[--first-seed 0] [--arch-types bovine] [--episodes 0] [--max-moves 50]``; keep seeds below 10000
+[--first-seed 0] [--arch-types bovine] [--episodes 0] [--max-moves 50] [--success-region section]``;
+keep seeds below 10000
 (10000-99999 are reserved for independent checks).
 """
 
@@ -36,6 +37,13 @@ def main() -> None:
         default=400,
         help="moves the controller may make per episode (default 400; the env's episodes have 50)",
     )
+    parser.add_argument(
+        "--success-region",
+        choices=("point", "section"),
+        default="point",
+        help="what counts as arrived: the target point (paper, default) or the target's "
+        "cross-section of the lumen (ScriptedConfig.success_region)",
+    )
     args = parser.parse_args()
     if args.max_moves < 1:
         raise SystemExit("--max-moves must be >= 1")
@@ -50,7 +58,7 @@ def main() -> None:
     from kvd.sim import CameraConfig, SimPlatform
     from kvd.sim.scripted import ScriptedConfig, drive_to_target
 
-    scripted = ScriptedConfig(max_steps=args.max_moves)
+    scripted = ScriptedConfig(max_steps=args.max_moves, success_region=args.success_region)
 
     def new_wire(plat, seed: int) -> None:
         """Draw the episode's wire (``--randomize-wire``): the env's randomization code."""

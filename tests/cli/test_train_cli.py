@@ -230,6 +230,12 @@ def test_remaining_geodesic_goes_into_the_env_config_and_the_command(tmp_path):
     assert near.env_config().state_near_target and "--state-near-target" in train_command(near)
     with pytest.raises(ValueError, match="does not observe"):
         _config(_args("--out", str(tmp_path), "--variant", "kvd", "--state-near-target"))
+    section = _config(
+        _args("--out", str(tmp_path), "--variant", "kvd", "--success-region", "section")
+    )
+    assert section.env_config().success_region == "section"
+    assert "--success-region section" in train_command(section)
+    assert "success_region" not in near.env and "--success-region" not in train_command(near)
 
 
 def test_demos_option_sets_the_episodes_and_the_command_says_it(tmp_path):

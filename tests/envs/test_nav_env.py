@@ -408,3 +408,51 @@ def test_state_near_target_appends_the_offset_to_the_target_at_a_finer_scale(sim
         obs, _, terminated, truncated, _ = env.step(np.array([0.8, 0.1], dtype=np.float32))
         if terminated or truncated:
             break
+
+
+def test_success_region_section_counts_a_tip_on_the_wall_at_the_target_depth():
+    from kvd.phantom import Phantom
+    from kvd.platform import MotionReport
+    from kvd.sim import CameraConfig, SimPlatform
+
+    with pytest.raises(ValueError, match="success_region"):
+        NavEnvConfig(success_region="disc")
+    cfg = NavEnvConfig()
+    platform = SimPlatform(
+        Phantom.default(),
+        camera=CameraConfig(width_px=cfg.render_width_px, height_px=cfg.render_height_px),
+        limits=cfg.limits,
+    )
+    env = GuidewireNavEnv(platform=platform, target="BCA", success_region="section")
+    _, info = env.reset(seed=2)
+    assert info["success_point"] is False and info["success_section"] is False
+    # the region contains the paper's disc: never farther from the section than the point
+    assert info["distance_to_section_px"] <= info["distance_to_target_px"]
+    delta = env.config.success_distance_px
+    axis, half = env._section
+    assert np.hypot(*axis) == pytest.approx(1.0)
+    # the BCA's lumen is wider than delta: the reason for the option
+    assert delta < half <= 1.5 * delta
+    normal = np.array([-axis[1], axis[0]])
+    target = env._target.copy()
+    to_frame = 1.0 / env._to_full
+
+    def at(offset_full_px):
+        env._tip = target + np.asarray(offset_full_px) * to_frame
+        return env._measure()
+
+    wall = at(normal * (half - 4.0))  # beside the centre line, inside the lumen
+    assert wall["distance_to_target_px"] > delta and wall["success_point"] is False
+    assert wall["distance_to_section_px"] == pytest.approx(0.0, abs=1e-6)
+    assert wall["success_section"] is True
+    short = at(-axis * 1.5 * delta)  # on the centre line, short of the target depth
+    assert short["distance_to_section_px"] == pytest.approx(1.5 * delta)
+    assert short["success_point"] is False and short["success_section"] is False
+    centre = at(axis * 0.5 * delta)
+    assert centre["success_point"] is True and centre["success_section"] is True
+    # the episode ends on the configured region
+    env._tip = target + normal * (half - 4.0) * to_frame
+    platform.move = lambda t, r: MotionReport(0.0, 0.0, 0.0, 0.0, 0.0, 0.0)  # nothing moves
+    env.knowledge.update = lambda frame: None  # no new detection: the tip stays where it is
+    _, _, terminated, _, info = env.step(np.zeros(2, dtype=np.float32))
+    assert terminated and info["is_success"] and info["success_point"] is False

@@ -15,6 +15,7 @@ from kvd.evaluation.generalization import (
     episode_ending,
     evaluate_on_phantoms,
     policy_paths,
+    reached,
     wilson_interval,
 )
 from tests.helpers import train_tiny_policy
@@ -128,8 +129,14 @@ def test_evaluation_report_and_failure_pictures(tiny_run, phantom_pool, tmp_path
         "retraction_mm_LCA",
         "failed_LSA",
         "failed_LSA_by",
+        "sr_point_LSA",
+        "sr_section_LCA",
     ):
         assert key in lines, key
+    for r in report.records:
+        # the env ends these episodes on the point; the section's region contains it
+        assert r.reached_point == r.success
+        assert r.reached_section is not None and (r.reached_section or not r.success)
     saved = json.loads((out / "report.json").read_text())
     assert len(saved["episodes"]) == 2 and "SR %" in (out / "report.md").read_text()
 
@@ -176,3 +183,54 @@ def test_episode_endings_say_how_a_failure_ended():
     }
     assert "failed_LCA_by: pushed_out=2 timed_out=1" in report.lines()
     assert "- LCA: 1 2 3 (pushed out 2, timed out 1)" in report.markdown()
+
+
+def test_reached_by_region_and_its_rates():
+    steps = [{"success_point": False, "success_section": False}]
+    steps.append({"success_point": False, "success_section": True})
+    assert reached(steps, "section") is True and reached(steps, "point") is False
+    # a trajectory recorded before the flags were measured says nothing
+    assert reached([{"distance_to_target_px": 90.0}], "section") is None
+    assert reached([], "point") is None
+    recs = [
+        EpisodeRecord(
+            1,
+            "I",
+            "BCA",
+            False,
+            50,
+            200.0,
+            150.0,
+            1.3,
+            5.0,
+            5.5,
+            "",
+            None,
+            "timed_out",
+            reached_point=False,
+            reached_section=True,
+        ),
+        EpisodeRecord(
+            2,
+            "I",
+            "BCA",
+            True,
+            12,
+            160.0,
+            150.0,
+            1.1,
+            0.0,
+            3.0,
+            "",
+            None,
+            "reached",
+            reached_point=True,
+            reached_section=True,
+        ),
+    ]
+    v = GeneralizationReport(recs).summary()["targets"]["BCA"]
+    assert v["sr"] == 0.5 and v["sr_point"] == 0.5 and v["sr_section"] == 1.0
+    lines = GeneralizationReport(recs).lines()
+    assert "sr_section_BCA: 1.000" in lines and "sr_point_BCA: 0.500" in lines
+    old = [EpisodeRecord(3, "I", "BCA", True, 9, 150.0, 150.0, 1.0, 0.0, 2.0)]
+    assert not any(line.startswith("sr_section") for line in GeneralizationReport(old).lines())

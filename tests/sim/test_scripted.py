@@ -131,3 +131,28 @@ def test_reaches_each_branch_on_most_random_phantoms(target):
         if drive_to_target(p, target).success:
             reached.append(seed)
     assert len(reached) >= 8, f"{target} reached on random phantoms {reached} only"
+
+
+def test_section_region_counts_a_tip_beside_the_centre_line_at_the_target_depth(plat):
+    from kvd.sim.scripted import _Driver
+
+    with pytest.raises(ValueError, match="success_region"):
+        ScriptedConfig(success_region="disc")
+    point = _Driver(plat, "BCA", ScriptedConfig())
+    section = _Driver(plat, "BCA", ScriptedConfig(success_region="section"))
+    tol, goal = section.tol, section.goal
+    v = plat.phantom.vessels["BCA"]
+    i = int(np.argmin(np.abs(section.locator.arclength["BCA"] - section.locator.target_s)))
+    radius = float(v.radius_mm[i])
+    assert radius > tol  # the BCA is wider than delta: the reason for the region
+    axis = v.centerline_mm[i + 1, :2] - v.centerline_mm[i - 1, :2]
+    axis /= np.linalg.norm(axis)
+    normal = np.array([-axis[1], axis[0], 0.0])
+    beside = goal + normal * (radius - 0.5)  # on the wall side, at the target depth
+    assert section.distance(beside) > tol
+    assert section.section_distance(beside) == pytest.approx(0.0, abs=0.3)
+    assert section.arrived(beside, section.distance(beside))
+    assert not point.arrived(beside, point.distance(beside))
+    short = goal - np.array([*axis, 0.0]) * 2.0 * tol  # on the centre line, short of it
+    assert not section.arrived(short, section.distance(short))
+    assert section.arrived(goal, 0.0) and point.arrived(goal, 0.0)

@@ -214,6 +214,8 @@ def train_command(config: Any) -> str:
         parts.append("--state-heading")
     if env.get("remaining", "path") != "path":
         parts.append(f"--remaining {env['remaining']}")
+    if env.get("success_region", "point") != "point":
+        parts.append(f"--success-region {env['success_region']}")
     if env.get("slack_margin_mm") is not None:
         parts.append(f"--slack-margin {env['slack_margin_mm']:g}")
     if env.get("state_slack"):

@@ -117,6 +117,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "knowledge state vector: the last millimetres decide an episode",
     )
     p.add_argument(
+        "--success-region",
+        choices=("point", "section"),
+        help="what the tip must come within delta of: point (paper, default: the target point "
+        "on the branch's centre line) or section (the target's cross-section of the lumen, so "
+        "a tip riding the wall of a branch wider than delta counts; docs/generalization.md)",
+    )
+    p.add_argument(
         "--remaining",
         choices=("path", "geodesic"),
         help="what the path-navigation reward and the state count as the way left: path "
@@ -239,6 +246,7 @@ DEFAULTS: dict[str, Any] = {
     "state_near_target": False,
     "target_weights": None,
     "remaining": "path",
+    "success_region": "point",
     "slack_margin": None,
     "normalize_features": False,
     "project_features": None,
@@ -260,6 +268,7 @@ _ENV_OPTIONS = (
     "state_near_target",
     "target_weights",
     "remaining",
+    "success_region",
     "slack_margin",
     "phantoms",
     "pool",
@@ -273,6 +282,7 @@ _ENV_KEYS = {
     "phantom_repeat": ("phantom_repeat",),
     "randomize": ("randomization",),
     "remaining": ("remaining",),
+    "success_region": ("success_region",),
     "slack_margin": ("slack_margin_mm",),
     "state_slack": ("state_slack",),
     "state_near_target": ("state_near_target",),
@@ -297,6 +307,8 @@ def _config(args: argparse.Namespace) -> TrainConfig:
         env["state_heading"] = True
     if a["remaining"] != "path":
         env["remaining"] = a["remaining"]
+    if a["success_region"] != "point":
+        env["success_region"] = a["success_region"]
     if a["state_slack"]:
         if a["remaining"] != "geodesic":
             raise ValueError("--state-slack belongs to --remaining geodesic")

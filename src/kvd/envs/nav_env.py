@@ -36,6 +36,12 @@ TARGETS = ("LSA", "LCA", "BCA")
 ANY_TARGET = ("any", "random")
 REWARD_MODELS = ("pnr", "euclidean")
 REMAINING_MEASURES = ("path", "geodesic")
+#: ``NavEnvConfig.success_region`` values.
+SUCCESS_REGIONS = ("point", "section")
+#: The cross-section of ``success_region='section'`` is at most this many delta wide on each
+#: side of the target (a target whose projection overlaps another vessel's would otherwise
+#: take that vessel's width).
+SECTION_HALF_WIDTH_MAX = 1.5
 TIP_SOURCES = ("oracle", "detector")
 #: Entries of the knowledge state vector (``NavEnvConfig.knowledge_state``), each scaled to
 #: roughly [-1, 1]: positions over the frame, displacements over S or 10 mm, ranges over
@@ -134,6 +140,18 @@ class NavEnvConfig:
         forward_range_mm: d_f of the movement range.
         backward_range_mm: d_b of the movement range.
         success_distance_px: delta, full-res px (paper: 40).
+        success_region: What the tip must come within delta of. ``'point'`` (the paper,
+            default): the target point, on the branch's centre line, in the image.
+            ``'section'`` (not in the paper): the target's cross-section of the lumen, the chord
+            through the target point across the branch (its direction from the BDA-star path's
+            last 2 delta, its half-length the lumen's projected radius there from the vessel
+            map's distance transform, at most ``SECTION_HALF_WIDTH_MAX`` delta), with the tip no
+            farther from the target through the lumen than delta plus that half-length (so a
+            vessel that only lies beside the target in the projection does not count). Why:
+            the BCA's lumen radius (5.2-6.1 mm in ``Phantom.random``) is larger than delta
+            (~4.5 mm), and a wire riding its wall passes the target depth more than delta from
+            the centre line. Both are measured every step (``info['success_point']``,
+            ``info['success_section']``); this field says which one ends the episode.
         success_reward: R_s (paper: 50).
         boundary_penalty: R_bp (value not given in the paper). ``None`` (default): the
             continuous reward of the current state times the steps left in the episode, i.e.
@@ -226,6 +244,7 @@ class NavEnvConfig:
     forward_range_mm: float = 400.0
     backward_range_mm: float = 20.0
     success_distance_px: float = 40.0
+    success_region: str = "point"
     success_reward: float = 50.0
     boundary_penalty: float | None = None
     w1: float = 0.005
@@ -265,6 +284,7 @@ class NavEnvConfig:
             "observation": OBSERVATION_MODELS,
             "reward": REWARD_MODELS,
             "remaining": REMAINING_MEASURES,
+            "success_region": SUCCESS_REGIONS,
             "tip_source": TIP_SOURCES,
             "mark_tip": ("current", "initial"),
         }
@@ -652,6 +672,7 @@ class GuidewireNavEnv(gym.Env):
         self._path_px = result.path.points_px.astype(np.float64)
         self._path_full = self._path_px * self._to_full
         self._tip = result.tip.tip_px
+        self._section = self._target_section(result.vessels)
         self._remaining_total = max(float(result.path.length_px) * self._to_full, 1e-9)
         if cfg.remaining == "geodesic":
             geodesic = result.vessels.geodesic_at(self._tip, self._target) * self._to_full
@@ -725,7 +746,7 @@ class GuidewireNavEnv(gym.Env):
         self._last_action = a
         self._obs = self._observe(frame)
         info = self._measure()
-        success = info["distance_to_target_px"] <= cfg.success_distance_px
+        success = bool(info[f"success_{cfg.success_region}"])
         shaping = dict(
             distance_to_path_px=info["distance_to_path_px"],
             remaining_px=info["remaining_px"],
@@ -840,6 +861,29 @@ class GuidewireNavEnv(gym.Env):
             img, tip * scale, self._target * scale, self._path.resampled_px * scale, cfg.marks
         )
 
+    def _target_section(self, vessels: Any) -> tuple[np.ndarray, float]:
+        """The target's cross-section (``success_region='section'``): the unit vector along
+        the branch at the target (frame px) and the chord's half-length (full-res px)."""
+        delta = self.config.success_distance_px
+        path = self._path_full
+        steps = np.linalg.norm(np.diff(path, axis=0), axis=1)
+        back = np.concatenate([np.cumsum(steps[::-1])[::-1], [0.0]])  # arclength to the end
+        j = int(np.flatnonzero(back >= 2.0 * delta)[-1]) if (back >= 2.0 * delta).any() else 0
+        axis = self._target * self._to_full - path[j]
+        norm = float(np.hypot(*axis))
+        axis = axis / norm if norm > 0 else np.array([1.0, 0.0])
+        _, radius = vessels.boundary_at(self._target)
+        half = min(float(radius) * self._to_full, SECTION_HALF_WIDTH_MAX * delta)
+        return axis, half
+
+    def _section_distance(self, tip_full: np.ndarray) -> float:
+        """Full-res px from the tip to the target's cross-section chord."""
+        axis, half = self._section
+        d = np.asarray(tip_full, dtype=np.float64) - self._target * self._to_full
+        along = float(d @ axis)
+        across = abs(float(d[0] * axis[1] - d[1] * axis[0]))
+        return float(np.hypot(along, max(0.0, across - half)))
+
     def _measure(self) -> dict[str, Any]:
         """Everything the metrics need about the current tip (distances in full-res px)."""
         cal = self.platform.calibration
@@ -857,6 +901,19 @@ class GuidewireNavEnv(gym.Env):
                 geodesic if math.isfinite(geodesic) else self._remaining_total
             )
         remaining = extra.get("geodesic_remaining_px", path_remaining)
+        delta = self.config.success_distance_px
+        d_section = self._section_distance(tip_full)
+        success_section = False
+        if d_section <= delta:
+            # Through the lumen too: a vessel beside the target in the projection is not it.
+            through = extra.get("geodesic_remaining_px")
+            if through is None:
+                vessels = self._world.knowledge.vessels
+                through = vessels.geodesic_at(self._tip, self._target) * self._to_full  # type: ignore[union-attr]
+            success_section = bool(through <= delta + self._section[1])
+        extra["distance_to_section_px"] = d_section
+        extra["success_point"] = bool(d_target <= delta)
+        extra["success_section"] = success_section
         if self.config.slack_margin_mm is not None or self.config.state_slack:
             full_px_per_mm = self._to_full / cal.mm_per_px
             progress_px = self._remaining_total - remaining

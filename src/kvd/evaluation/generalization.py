@@ -209,6 +209,14 @@ class EpisodeRecord:
             past the movement range's forward end: the wire fed on while the tip stayed, e.g.
             stuck in a wrong branch), ``pulled_out`` (a pull past its backward end) or
             ``timed_out`` (the step limit).
+        reached_point: The tip came within delta of the target point at some step (the
+            paper's criterion, ``NavEnvConfig.success_region='point'``); None for a trajectory
+            recorded before both were measured.
+        reached_section: The same for the target's cross-section of the lumen
+            (``success_region='section'``). Whichever one the policy's env ends episodes on is
+            ``success``; the other is what the same episode shows of it up to its end (exact
+            for ``reached_section`` of a ``'point'`` episode, which the section's region
+            contains, a lower bound for ``reached_point`` of a ``'section'`` one).
     """
 
     seed: int
@@ -224,6 +232,16 @@ class EpisodeRecord:
     trajectory: str = ""
     picture: str | None = None
     ending: str = ""
+    reached_point: bool | None = None
+    reached_section: bool | None = None
+
+
+def reached(steps: Sequence[dict[str, Any]], region: str) -> bool | None:
+    """Whether any step's info says ``success_REGION`` (None when none measured it)."""
+    flags = [s.get(f"success_{region}") for s in steps]
+    if not flags or any(f is None for f in flags):
+        return None
+    return bool(any(flags))
 
 
 #: :attr:`EpisodeRecord.ending` values.
@@ -284,6 +302,7 @@ class GeneralizationReport:
                 "movement_ratio": _mean(r.movement_ratio for r in recs),
                 "retraction_mm": _mean(r.retraction_mm for r in recs),
                 "steps": _mean(r.steps for r in recs),
+                **{f"sr_{region}": _reached_rate(recs, region) for region in ("point", "section")},
                 "failed_seeds": [r.seed for r in recs if not r.success],
                 "failure_endings": {
                     e: n
@@ -311,6 +330,10 @@ class GeneralizationReport:
         out = []
         for t, v in s["targets"].items():
             out.append(f"sr_{t}: {v['sr']:.3f}")
+        for region in ("point", "section"):
+            for t, v in s["targets"].items():
+                if math.isfinite(v[f"sr_{region}"]):
+                    out.append(f"sr_{region}_{t}: {v[f'sr_{region}']:.3f}")
         for t, v in s["targets"].items():
             out.append(f"sr_low_{t}: {v['wilson_low']:.3f}")
             out.append(f"sr_high_{t}: {v['wilson_high']:.3f}")
@@ -336,17 +359,23 @@ class GeneralizationReport:
             f"# {m.get('policy', '?')} on {m.get('phantoms', '?')}\n\n"
             f"{m.get('tip', '?')} tip, {m.get('segmenter', '?')} segmentation, one "
             f"deterministic episode per phantom and target (episode seed "
-            f"{m.get('episode_seed', '?')}).\n\n"
+            f"{m.get('episode_seed', '?')}). SR by the policy's own success region; point / "
+            "section: the share whose tip came within delta of the target point (the paper) / "
+            "of the target's cross-section of the lumen.\n\n"
         )
         rows = [
-            "| target | SR % | 95% CI (Wilson) | movement mm | BDA-star path mm | movement / path "
-            "| retraction mm | steps |",
-            "|---|---|---|---|---|---|---|---|",
+            "| target | SR % | 95% CI (Wilson) | point / section % | movement mm | BDA-star path mm "
+            "| movement / path | retraction mm | steps |",
+            "|---|---|---|---|---|---|---|---|---|",
         ]
         for t, v in s["targets"].items():
+            regions = " / ".join(
+                "-" if math.isnan(v[f"sr_{g}"]) else f"{100 * v[f'sr_{g}']:.1f}"
+                for g in ("point", "section")
+            )
             rows.append(
                 f"| {t} | {100 * v['sr']:.1f} ({v['successes']}/{v['n']}) | "
-                f"{100 * v['wilson_low']:.1f}-{100 * v['wilson_high']:.1f} | "
+                f"{100 * v['wilson_low']:.1f}-{100 * v['wilson_high']:.1f} | {regions} | "
                 f"{v['movement_mm']:.0f} | {v['path_length_mm']:.0f} | "
                 f"{v['movement_ratio']:.2f} | {v['retraction_mm']:.1f} | {v['steps']:.1f} |"
             )
@@ -388,6 +417,14 @@ class GeneralizationReport:
         md = out / "report.md"
         md.write_text(self.markdown(), encoding="utf-8")
         return j, md
+
+
+def _reached_rate(records: Sequence[EpisodeRecord], region: str) -> float:
+    """Share of ``records`` that reached the target by ``region`` (nan if any is unmeasured)."""
+    flags = [getattr(r, f"reached_{region}") for r in records]
+    if not flags or any(f is None for f in flags):
+        return math.nan
+    return float(np.mean(flags))
 
 
 def _mean(values: Iterable[float]) -> float:
@@ -541,6 +578,8 @@ def evaluate_on_phantoms(
                         final_distance_mm=float(last.get("distance_to_target_mm") or math.nan),
                         trajectory=f"trajectories/{name}.json",
                         ending=episode_ending(bool(m.success), last),
+                        reached_point=reached(traj.steps, "point"),
+                        reached_section=reached(traj.steps, "section"),
                     )
                     if not rec.success:
                         pic = plot_trajectories(

@@ -98,6 +98,11 @@ class ScriptedConfig:
         reference_width_px: Width of the frame ``delta_px`` refers to.
         in_plane: Measure the tip-to-target distance in the camera plane (x, y), as the
             paper does on the image; ``False`` measures it in 3D.
+        success_region: ``'point'`` (the paper): the tip within delta of the target point;
+            ``'section'``: within delta of the target's cross-section of the lumen, the tip in
+            the target branch (``NavEnvConfig.success_region``, here from the ground truth:
+            the chord's half-length is the branch's radius at the target, at most 1.5 delta).
+            The moves are chosen the same way; only when a run counts as arrived differs.
     """
 
     rotate: bool = True
@@ -125,8 +130,14 @@ class ScriptedConfig:
     delta_px: float = PAPER_DELTA_PX
     in_plane: bool = True
     reference_width_px: int = REFERENCE_WIDTH_PX
+    success_region: str = "point"
 
     def __post_init__(self) -> None:
+        if self.success_region not in ("point", "section"):
+            raise ValueError(
+                "ScriptedConfig.success_region must be 'point' or 'section', "
+                f"got {self.success_region!r}"
+            )
         for name in (
             "advance_mm",
             "slow_advance_mm",
@@ -261,7 +272,7 @@ def drive_to_target(
     frames: list[np.ndarray] = []
     dist = driver.distance(gt.tip_mm)
     for step in range(cfg.max_steps):
-        if dist <= tol:
+        if driver.arrived(gt.tip_mm, dist):
             break
         move = driver.decide(gt, dist)
         if move is None:
@@ -284,7 +295,7 @@ def drive_to_target(
             on_step(step, report, dist)
     return ScriptedResult(
         target=target,
-        success=dist <= tol,
+        success=driver.arrived(gt.tip_mm, dist),
         tolerance_mm=tol,
         final_distance_mm=dist,
         tip_mm=np.array(tips_mm),
@@ -374,13 +385,13 @@ class _Goal:
     """What a rehearsal tries to reach.
 
     Attributes:
-        judge: ``(where, distance_mm) -> True`` (reached), ``False`` (missed for good) or
+        judge: ``(where, distance_mm, tip_mm) -> True`` (reached), ``False`` (missed for good) or
             ``None`` (not yet).
         score: ``(tip_mm, distance_mm) -> float``, higher is better: ranks tries that do not
             reach the goal.
     """
 
-    judge: Callable[[Where, float], bool | None]
+    judge: Callable[[Where, float, np.ndarray], bool | None]
     score: Callable[[np.ndarray, float], float]
 
 
@@ -417,6 +428,35 @@ class _Driver:
         self.spins = 0  # rotate-only moves in a row
 
     # ------------------------------------------------------------------ measures
+    def arrived(self, tip_mm: np.ndarray, dist: float) -> bool:
+        """Whether the tip is at the target by ``ScriptedConfig.success_region``."""
+        if dist <= self.tol:
+            return True
+        if self.cfg.success_region != "section":
+            return False
+        if self.locator.where(np.asarray(tip_mm, dtype=np.float64)).vessel != self.locator.target:
+            return False
+        return self.section_distance(tip_mm) <= self.tol
+
+    def section_distance(self, tip_mm: np.ndarray) -> float:
+        """Tip to the target's cross-section of the lumen (a chord in the image plane, or a
+        disc in 3D), mm."""
+        target = self.locator.target
+        v = self.locator.vessels[target]
+        s = self.locator.arclength[target]
+        i = int(np.argmin(np.abs(s - self.locator.target_s)))
+        j = int(np.argmin(np.abs(s - (self.locator.target_s - 2.0 * self.tol))))
+        axis = v.centerline_mm[i] - v.centerline_mm[min(j, i - 1) if i > 0 else 0]
+        d = np.asarray(tip_mm, dtype=np.float64) - self.goal
+        if self.cfg.in_plane:
+            axis, d = axis[:2], d[:2]
+        norm = float(np.linalg.norm(axis))
+        axis = axis / norm if norm > 0 else np.eye(len(d))[0]
+        along = float(d @ axis)
+        across = float(np.linalg.norm(d - along * axis))
+        half = min(float(v.radius_mm[i]), 1.5 * self.tol)
+        return float(np.hypot(along, max(0.0, across - half)))
+
     def distance(self, tip_mm: np.ndarray) -> float:
         """Tip-to-target distance: in the image plane (as the paper measures it) or in 3D."""
         d = np.asarray(tip_mm, dtype=np.float64) - self.goal
@@ -601,7 +641,7 @@ class _Driver:
         """Getting the right way past ``ostium``; progress along the path scores a try that
         does not get there."""
 
-        def judge(where: Where, dist: float) -> bool | None:
+        def judge(where: Where, dist: float, tip_mm: np.ndarray) -> bool | None:
             past = self.locator.past(where, ostium)
             if past and where.vessel == ostium.branch:
                 # Into the path's branch: deep enough that the next push does not pop it out.
@@ -615,8 +655,8 @@ class _Driver:
         """The tip within the tolerance of the target; nearness scores a try that misses."""
         target = self.locator.target
 
-        def judge(where: Where, dist: float) -> bool | None:
-            if dist <= self.tol:
+        def judge(where: Where, dist: float, tip_mm: np.ndarray) -> bool | None:
+            if self.arrived(tip_mm, dist):
                 return True
             if where.vessel != target or where.status in ("wrong", "passed"):
                 return False
@@ -688,7 +728,7 @@ class _Driver:
             moves.append((t_mm, r_deg))
             tip = self.bench.ground_truth().tip_mm
             where, dist = self.locator.where(tip), self.distance(tip)
-            outcome = goal.judge(where, dist)
+            outcome = goal.judge(where, dist, tip)
             if outcome is False:
                 break
             score = goal.score(tip, dist)
