@@ -450,6 +450,14 @@ def test_success_region_section_counts_a_tip_on_the_wall_at_the_target_depth():
     assert short["success_point"] is False and short["success_section"] is False
     centre = at(axis * 0.5 * delta)
     assert centre["success_point"] is True and centre["success_section"] is True
+    # the region contains the point's disc, also where the chord is short (a map whose target
+    # pixel lies off the mask has no width there)
+    env._section = (axis, 0.0)
+    for r in (0.2, 0.6, 0.95):
+        for a in np.linspace(0.0, 2.0 * np.pi, 12, endpoint=False):
+            m = at(r * delta * np.array([np.cos(a), np.sin(a)]))
+            assert m["success_point"] and m["success_section"], (r, a)
+    env._section = (axis, half)
     # the episode ends on the configured region
     env._tip = target + normal * (half - 4.0) * to_frame
     platform.move = lambda t, r: MotionReport(0.0, 0.0, 0.0, 0.0, 0.0, 0.0)  # nothing moves

@@ -190,6 +190,11 @@ def _one_episode(env: Any, seed: int, scripted_config: Any) -> Demonstrations:
         if end["over"]:
             raise StopDriving
 
+    if scripted_config is None and nav.config.success_region != "point":
+        from kvd.sim.scripted import ScriptedConfig
+
+        # the teacher counts arrival as the env does
+        scripted_config = ScriptedConfig(success_region=nav.config.success_region)
     try:
         drive_to_target(RelayedWire(nav.platform, send), target, scripted_config, on_step=on_step)
     except StopDriving:
@@ -226,7 +231,8 @@ def collect_scripted(
             observation space (the state vector, or an encoder's features).
         episodes: How many episodes in all (``start``'s included).
         seed: Run seed; episode ``i`` resets with ``seed + DEMO_SEED_OFFSET + i``.
-        scripted_config: A :class:`kvd.sim.scripted.ScriptedConfig` (None: the default).
+        scripted_config: A :class:`kvd.sim.scripted.ScriptedConfig` (None: the default, with
+            the env's ``success_region``).
         start: Episodes already collected (an interrupted collection); they are kept.
         on_episode: Called with everything collected so far after each episode (saving).
         progress: tqdm bar.

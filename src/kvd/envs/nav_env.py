@@ -863,7 +863,7 @@ class GuidewireNavEnv(gym.Env):
 
     def _target_section(self, vessels: Any) -> tuple[np.ndarray, float]:
         """The target's cross-section (``success_region='section'``): the unit vector along
-        the branch at the target (frame px) and the chord's half-length (full-res px)."""
+        the branch at the target and the chord's half-length (full-res px)."""
         delta = self.config.success_distance_px
         path = self._path_full
         steps = np.linalg.norm(np.diff(path, axis=0), axis=1)
@@ -911,9 +911,12 @@ class GuidewireNavEnv(gym.Env):
                 vessels = self._world.knowledge.vessels
                 through = vessels.geodesic_at(self._tip, self._target) * self._to_full  # type: ignore[union-attr]
             success_section = bool(through <= delta + self._section[1])
+        success_point = bool(d_target <= delta)
         extra["distance_to_section_px"] = d_section
-        extra["success_point"] = bool(d_target <= delta)
-        extra["success_section"] = success_section
+        extra["success_point"] = success_point
+        # The region contains the point's disc by construction (the lumen guard's 8-connected
+        # geodesic may read a few px over the straight line, or inf on a map cut in pieces).
+        extra["success_section"] = success_point or success_section
         if self.config.slack_margin_mm is not None or self.config.state_slack:
             full_px_per_mm = self._to_full / cal.mm_per_px
             progress_px = self._remaining_total - remaining

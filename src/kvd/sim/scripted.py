@@ -101,8 +101,9 @@ class ScriptedConfig:
         success_region: ``'point'`` (the paper): the tip within delta of the target point;
             ``'section'``: within delta of the target's cross-section of the lumen, the tip in
             the target branch (``NavEnvConfig.success_region``, here from the ground truth:
-            the chord's half-length is the branch's radius at the target, at most 1.5 delta).
-            The moves are chosen the same way; only when a run counts as arrived differs.
+            the chord's half-length is the branch's radius at the target, at most 1.5 delta,
+            and "in the target branch" is the ground truth's, not a lumen geodesic). The
+            rehearsals accept a try that reaches the section, so the moves differ too.
     """
 
     rotate: bool = True
@@ -208,7 +209,8 @@ class ScriptedResult:
     Attributes:
         target: Branch name.
         success: Tip ended within ``tolerance_mm`` of the target (in the image plane unless
-            ``ScriptedConfig.in_plane`` is False).
+            ``ScriptedConfig.in_plane`` is False), or of its cross-section with
+            ``success_region='section'`` (then ``final_distance_mm`` may exceed the tolerance).
         tolerance_mm: delta converted to mm through the calibration.
         final_distance_mm: Tip-to-target distance at the end.
         tip_mm: (T+1, 3) tip positions, start included.
