@@ -41,6 +41,12 @@ def main() -> None:
     parser.add_argument("--tip", choices=("oracle", "detector"), default="oracle")
     parser.add_argument("--segmenter", choices=("oracle", "frunet"), default="oracle")
     parser.add_argument("--pool", type=Path, default=None, help="load the phantoms from a pool")
+    parser.add_argument(
+        "--success-region",
+        choices=("point", "section"),
+        default=None,
+        help="what ends an episode (default: the policy's own); point measures both exactly",
+    )
     parser.add_argument("--out", type=Path, default=Path("kvd_out/generalization"))
     args = parser.parse_args()
 
@@ -66,6 +72,7 @@ def main() -> None:
         segmenter=args.segmenter,
         episode_seed=args.episode_seed,
         pool_dir=args.pool,
+        success_region=args.success_region,
     )
     print(f"policy: {', '.join(dict.fromkeys(str(p) for p in paths.values()))}")
     print(

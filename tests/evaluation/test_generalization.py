@@ -139,6 +139,20 @@ def test_evaluation_report_and_failure_pictures(tiny_run, phantom_pool, tmp_path
         assert r.reached_section is not None and (r.reached_section or not r.success)
     saved = json.loads((out / "report.json").read_text())
     assert len(saved["episodes"]) == 2 and "SR %" in (out / "report.md").read_text()
+    # the same policy with the cross-section ending its episodes
+    section = evaluate_on_phantoms(
+        {"LSA": tiny_run},
+        [1],
+        tmp_path / "section",
+        pool_dir=phantom_pool.folder,
+        success_region="section",
+        progress=False,
+    )
+    (rec,) = section.records
+    assert rec.success == rec.reached_section and section.meta["success_region"] == "section"
+    assert rec.success == report.records[0].reached_section  # what the point run said of it
+    with pytest.raises(ValueError, match="success_region"):
+        evaluate_on_phantoms({"LSA": tiny_run}, [1], tmp_path / "x", success_region="disc")
 
 
 def test_report_summary_by_target_and_arch_type():

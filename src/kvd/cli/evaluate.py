@@ -72,6 +72,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--pool", default=None, help="with --phantoms random:...: load them from this pool"
     )
     p.add_argument(
+        "--success-region",
+        choices=("point", "section"),
+        default=None,
+        help="with --phantoms: what ends an episode, the tip within delta of the target point "
+        "or of its cross-section of the lumen (default: the policy's own; both are reported, "
+        "exactly with point)",
+    )
+    p.add_argument(
         "--arch-types",
         nargs="+",
         choices=("I", "II", "III", "bovine"),
@@ -320,6 +328,7 @@ def _eval_phantoms(args: argparse.Namespace, base: Path) -> int:
         segmenter=args.segmenter,
         episode_seed=args.first_seed,
         pool_dir=folder,
+        success_region=args.success_region,
         progress=not args.no_progress,
         log=lambda line: print(line, file=sys.stderr),
     )

@@ -441,6 +441,7 @@ def evaluate_on_phantoms(
     segmenter: str = "oracle",
     episode_seed: int = 0,
     pool_dir: str | Path | None = None,
+    success_region: str | None = None,
     progress: bool = True,
     log: Callable[[str], None] | None = None,
 ) -> GeneralizationReport:
@@ -460,6 +461,10 @@ def evaluate_on_phantoms(
         episode_seed: Reset seed of every episode (start rotation, jitter, sensor noise).
         pool_dir: Load the phantoms from this pool (built there when missing); None builds
             them in memory.
+        success_region: What ends an episode (``NavEnvConfig.success_region``): None (the
+            policy's own), ``'point'`` or ``'section'``. Both are reported either way;
+            ``'point'`` gives both exactly for any policy (the section contains the point, so
+            a ``'point'`` episode is the ``'section'`` one up to its first step there).
         progress: A tqdm bar over the phantoms.
         log: Called with a line per failed episode (None: quiet).
 
@@ -478,6 +483,10 @@ def evaluate_on_phantoms(
         raise ValueError(f"tip must be 'oracle' or 'detector', got {tip!r}")
     if segmenter not in ("oracle", "frunet"):
         raise ValueError(f"segmenter must be 'oracle' or 'frunet', got {segmenter!r}")
+    if success_region not in (None, "point", "section"):
+        raise ValueError(
+            f"success_region must be None, 'point' or 'section', got {success_region!r}"
+        )
     bad = [t for t in policy_files if t not in TARGETS]
     if not policy_files or bad:
         raise ValueError(f"targets must be some of {TARGETS}, got {list(policy_files)}")
@@ -508,6 +517,7 @@ def evaluate_on_phantoms(
             "tip": tip,
             "segmenter": segmenter,
             "episode_seed": episode_seed,
+            "success_region": success_region or "the policy's",
         }
     )
     # One env per (phantom, policy): targets switch by reset option, so an any-target policy
@@ -528,12 +538,14 @@ def evaluate_on_phantoms(
             tap = PlatformTap(
                 SimPlatform(phantom, camera=env_cfg.camera(w, h), limits=env_cfg.limits)
             )
+            region = {} if success_region is None else {"success_region": success_region}
             env = make_run_env(
                 policy,
                 tap,
                 target=targets[0],
                 tip_source=tip,
                 segmenter_weights=seg_weights,
+                **region,
             )
             try:
                 for target in targets:
