@@ -538,7 +538,9 @@ def evaluate_on_phantoms(
             tap = PlatformTap(
                 SimPlatform(phantom, camera=env_cfg.camera(w, h), limits=env_cfg.limits)
             )
-            region = {} if success_region is None else {"success_region": success_region}
+            region: dict[str, Any] = (
+                {} if success_region is None else {"success_region": success_region}
+            )
             env = make_run_env(
                 policy,
                 tap,
