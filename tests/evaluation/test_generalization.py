@@ -248,3 +248,24 @@ def test_reached_by_region_and_its_rates():
     assert "sr_section_BCA: 1.000" in lines and "sr_point_BCA: 0.500" in lines
     old = [EpisodeRecord(3, "I", "BCA", True, 9, 150.0, 150.0, 1.0, 0.0, 2.0)]
     assert not any(line.startswith("sr_section") for line in GeneralizationReport(old).lines())
+
+
+def test_evaluate_policy_ends_episodes_on_the_region_asked_for(tiny_run, tmp_path):
+    from kvd.envs.testing import FakePlatform
+    from kvd.evaluation.policy_eval import evaluate_policy
+
+    s = evaluate_policy(
+        tiny_run,
+        tmp_path / "test",
+        target="LSA",
+        episodes=1,
+        platform_factory=FakePlatform,
+        progress=False,
+        success_region="section",
+    )
+    assert s["meta"]["success_region"] == "section"
+    own = evaluate_policy(
+        tiny_run, tmp_path / "own", target="LSA", episodes=1, platform_factory=FakePlatform,
+        progress=False,
+    )  # fmt: skip
+    assert own["meta"]["success_region"] == "point"

@@ -75,9 +75,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--success-region",
         choices=("point", "section"),
         default=None,
-        help="with --phantoms: what ends an episode, the tip within delta of the target point "
-        "or of its cross-section of the lumen (default: the policy's own; both are reported, "
-        "exactly with point)",
+        help="what ends an episode: the tip within delta of the target point or of its "
+        "cross-section of the lumen (default: the policy's own; with --phantoms both are "
+        "reported, exactly with point)",
     )
     p.add_argument(
         "--arch-types",
@@ -287,6 +287,7 @@ def _eval(args: argparse.Namespace) -> int:
                 progress=not args.no_progress,
                 binned_noise=None if args.binned_noise is None else args.binned_noise == "on",
                 device=device,
+                success_region=args.success_region,
             )
             if len(targets) > 1:
                 print(f"## {target}")

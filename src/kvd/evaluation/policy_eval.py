@@ -49,6 +49,7 @@ def evaluate_policy(
     binned_noise: bool | None = None,
     device: str = "cpu",
     segmenter: str = "oracle",
+    success_region: str | None = None,
 ) -> dict[str, Any]:
     """Test a trained policy: ``episodes`` deterministic episodes with reset seeds
     ``first_seed .. first_seed + episodes - 1`` on the platform it trained on.
@@ -72,6 +73,8 @@ def evaluate_policy(
         device: Torch device of the policy, encoder and perception networks (resolved,
             :func:`kvd.device.resolve_device`).
         segmenter: ``"oracle"`` (the sim's lumen mask) or ``"frunet"`` (the shipped FR-UNet).
+        success_region: What ends an episode (``NavEnvConfig.success_region``); None: the
+            policy's own.
 
     Returns:
         The summary written to ``metrics.json``.
@@ -110,8 +113,15 @@ def evaluate_policy(
         from kvd.perception.segmentation.infer import DEFAULT_WEIGHTS
 
         seg_weights = str(DEFAULT_WEIGHTS)
+    region: dict[str, Any] = {} if success_region is None else {"success_region": success_region}
     env = make_run_env(
-        policy, tap, device=device, target=target, tip_source=tip, segmenter_weights=seg_weights
+        policy,
+        tap,
+        device=device,
+        target=target,
+        tip_source=tip,
+        segmenter_weights=seg_weights,
+        **region,
     )
     out = Path(out_dir)
     (out / "trajectories").mkdir(parents=True, exist_ok=True)
@@ -125,6 +135,7 @@ def evaluate_policy(
         "tip": tip,
         "segmenter": segmenter,
         "binned_noise": env_cfg.binned_noise,
+        "success_region": getattr(env.unwrapped, "config", env_cfg).success_region,
         "seeds": [first_seed, first_seed + episodes - 1],
     }
 
