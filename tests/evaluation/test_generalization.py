@@ -78,7 +78,14 @@ def test_policy_sets(tiny_run, tmp_path):
     assert main(["export-policy", str(generalist), "--out", str(folder / "nav_any.pt")]) == 0
     card = (folder / "nav_any.md").read_text()
     assert "every target" in card and "--target any" in card and "randomization**: off" in card
-    assert "Demonstrations**: none" in card
+    assert (
+        "Demonstrations**: none" in card
+        and "Success**: the tip within delta of the target point" in card
+    )
+    section = _with_config(tiny_run, tmp_path / "s", env={"success_region": "section"})
+    assert main(["export-policy", str(section), "--out", str(tmp_path / "section.pt")]) == 0
+    assert "--success-region section" in (tmp_path / "section.md").read_text()
+    assert "cross-section of the lumen" in (tmp_path / "section.md").read_text()
     assert policy_paths(folder, ["LSA", "BCA"]) == {
         t: folder / "nav_any.pt" for t in ("LSA", "BCA")
     }

@@ -285,6 +285,14 @@ def model_card(
         + (f", oracle noise {env['tip_noise_px']:g} full-res px" if env.get("tip_noise_px") else "")
         + (", binned sensor noise" if env.get("binned_noise") else ""),
         "- **Domain randomization**: " + ("off" if not rand else "; ".join(rand)),
+        "- **Success**: "
+        + (
+            "the tip within delta of the target's cross-section of the lumen "
+            "(`--success-region section`, not the paper's); it ends its episodes there, so "
+            "evaluate it with `--success-region point` to measure the paper's target point too"
+            if env.get("success_region", "point") == "section"
+            else "the tip within delta of the target point (the paper's)"
+        ),
         "- **Demonstrations**: "
         + (
             f"{config.demo_episodes} episodes of the ground-truth scripted controller, run "
