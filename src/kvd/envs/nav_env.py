@@ -148,8 +148,8 @@ class NavEnvConfig:
             map's distance transform, at most ``SECTION_HALF_WIDTH_MAX`` delta), with the tip no
             farther from the target through the lumen than delta plus that half-length (so a
             vessel that only lies beside the target in the projection does not count). Why:
-            the BCA's lumen radius (5.2-6.1 mm in ``Phantom.random``) is larger than delta
-            (~4.5 mm), and a wire riding its wall passes the target depth more than delta from
+            the BCA's lumen radius at the target (median 5.7 mm, 4.7-6.7 mm over 100
+            ``Phantom.random`` arches) is larger than delta (~4.5 mm), and a wire riding its wall passes the target depth more than delta from
             the centre line. Both are measured every step (``info['success_point']``,
             ``info['success_section']``); this field says which one ends the episode.
         success_reward: R_s (paper: 50).
