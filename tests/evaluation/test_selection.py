@@ -121,6 +121,8 @@ def test_the_table_does_not_round_a_difference_away():
     b = CheckpointScore(200, Path("b.zip"), 1.0, -5.0, 1.0, -52.0, 14.0)
     table = selection_table(b, [a, b])
     assert "| 100 | 100 | 99.5 |" in table and "| 200 (chosen) | 100 | 100 |" in table
+    assert "section" not in table  # arch-I validations measure the policy's own success only
+    assert a.to_dict()["val_sr_section"] is None
 
 
 def test_selection_on_unseen_phantoms_scores_every_target_and_is_reused(
@@ -137,7 +139,11 @@ def test_selection_on_unseen_phantoms_scores_every_target_and_is_reused(
     assert [c.steps for c in scores] == [10, 30]
     # One episode on phantom 1 per candidate: the rate is 0 or 1, the tie-break the movement.
     assert all(c.val_sr in (0.0, 1.0) and c.val_reward < 0 for c in scores)
+    # the run ends its episodes on the point: both regions are measured, the section contains it
+    assert all(c.val_sr_point == c.val_sr and c.val_sr_section >= c.val_sr for c in scores)
+    assert "validation point / section %" in selection_table(chosen, scores)
     record = json.loads((run / "validation" / "selection.json").read_text())
+    assert record["chosen"]["val_sr_section"] == chosen.val_sr_section
     assert record["phantom_seeds"] == [1] and record["target"] == "LCA"
     assert record["chosen"]["steps"] == chosen.steps == 30  # equal scores: the later step
     report = run / "validation" / "phantoms" / "sac_10_steps" / "report.json"

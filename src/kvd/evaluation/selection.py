@@ -10,6 +10,7 @@ the choice off that noise without looking at the test.
 from __future__ import annotations
 
 import json
+import math
 import shutil
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -34,6 +35,10 @@ class CheckpointScore:
         val_sr: Success rate over the validation episodes (0..1).
         val_reward: Mean episode reward over them.
         val_length: Mean episode length (steps) over them.
+        val_sr_point: On unseen phantoms, the share whose tip came within delta of the target
+            point (the paper's success); nan where not measured.
+        val_sr_section: The same for the target's cross-section of the lumen
+            (``NavEnvConfig.success_region``); nan where not measured.
     """
 
     steps: int
@@ -43,9 +48,15 @@ class CheckpointScore:
     val_sr: float
     val_reward: float
     val_length: float
+    val_sr_point: float = math.nan
+    val_sr_section: float = math.nan
 
     def to_dict(self) -> dict[str, Any]:
-        return {**asdict(self), "path": str(self.path)}
+        d = {**asdict(self), "path": str(self.path)}
+        for k in ("val_sr_point", "val_sr_section"):
+            if not math.isfinite(d[k]):
+                d[k] = None  # not measured (strict JSON has no NaN)
+        return d
 
 
 def _validate(zip_path: Path, out: Path, **eval_kw: Any) -> dict[str, Any]:
@@ -237,7 +248,11 @@ def _select_on_phantoms(
             -sum(ratios) / len(ratios),  # the tie-break: less movement over the path
             sum(v["steps"] * v["n"] for v in per_target.values()) / max(n, 1),
         )
-        scores.append(CheckpointScore(steps, zip_path, sr, reward, *validation))
+        regions = [
+            sum(float(v.get(f"sr_{g}", math.nan)) * v["n"] for v in per_target.values()) / max(n, 1)
+            for g in ("point", "section")
+        ]
+        scores.append(CheckpointScore(steps, zip_path, sr, reward, *validation, *regions))
     chosen = max(scores, key=lambda c: (c.val_sr, c.val_reward, c.steps))
     record = {
         "rule": "highest success over the validation phantoms and targets, then the lower "
@@ -264,14 +279,26 @@ def format_pct(fraction: float) -> str:
 
 def selection_table(chosen: CheckpointScore, scores: list[CheckpointScore]) -> str:
     """The candidates as a markdown table, the chosen one marked."""
+    regions = any(math.isfinite(c.val_sr_section) for c in scores)
     lines = [
-        "| checkpoint | eval SR % | validation SR % | validation reward | validation length |",
-        "|---|---|---|---|---|",
+        "| checkpoint | eval SR % | validation SR % | validation reward | validation length |"
+        + (" validation point / section % |" if regions else ""),
+        "|---|---|---|---|---|" + ("---|" if regions else ""),
     ]
     for c in sorted(scores, key=lambda c: c.steps):
         mark = " (chosen)" if c is chosen else ""
-        lines.append(
+        row = (
             f"| {c.steps}{mark} | {format_pct(c.eval_sr)} | {format_pct(c.val_sr)} | "
             f"{c.val_reward:.1f} | {c.val_length:.1f} |"
         )
+        if regions:
+            row += (
+                " "
+                + " / ".join(
+                    format_pct(x) if math.isfinite(x) else "-"
+                    for x in (c.val_sr_point, c.val_sr_section)
+                )
+                + " |"
+            )
+        lines.append(row)
     return "\n".join(lines) + "\n"
