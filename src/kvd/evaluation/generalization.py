@@ -22,6 +22,8 @@ import numpy as np
 from kvd.evaluation.rollout import to_jsonable
 
 TARGETS = ("LSA", "LCA", "BCA")
+#: ``NavEnvConfig.success_region`` values, each reported as ``sr_REGION_T``.
+REGIONS = ("point", "section")
 ARCH_TYPES = ("I", "II", "III", "bovine")
 #: z of a two-sided 95% interval.
 Z95 = 1.959963984540054
@@ -302,7 +304,7 @@ class GeneralizationReport:
                 "movement_ratio": _mean(r.movement_ratio for r in recs),
                 "retraction_mm": _mean(r.retraction_mm for r in recs),
                 "steps": _mean(r.steps for r in recs),
-                **{f"sr_{region}": _reached_rate(recs, region) for region in ("point", "section")},
+                **{f"sr_{region}": _reached_rate(recs, region) for region in REGIONS},
                 "failed_seeds": [r.seed for r in recs if not r.success],
                 "failure_endings": {
                     e: n
@@ -330,7 +332,7 @@ class GeneralizationReport:
         out = []
         for t, v in s["targets"].items():
             out.append(f"sr_{t}: {v['sr']:.3f}")
-        for region in ("point", "section"):
+        for region in REGIONS:
             for t, v in s["targets"].items():
                 if math.isfinite(v[f"sr_{region}"]):
                     out.append(f"sr_{region}_{t}: {v[f'sr_{region}']:.3f}")
@@ -370,8 +372,7 @@ class GeneralizationReport:
         ]
         for t, v in s["targets"].items():
             regions = " / ".join(
-                "-" if math.isnan(v[f"sr_{g}"]) else f"{100 * v[f'sr_{g}']:.1f}"
-                for g in ("point", "section")
+                "-" if math.isnan(v[f"sr_{g}"]) else f"{100 * v[f'sr_{g}']:.1f}" for g in REGIONS
             )
             rows.append(
                 f"| {t} | {100 * v['sr']:.1f} ({v['successes']}/{v['n']}) | "
@@ -483,10 +484,8 @@ def evaluate_on_phantoms(
         raise ValueError(f"tip must be 'oracle' or 'detector', got {tip!r}")
     if segmenter not in ("oracle", "frunet"):
         raise ValueError(f"segmenter must be 'oracle' or 'frunet', got {segmenter!r}")
-    if success_region not in (None, "point", "section"):
-        raise ValueError(
-            f"success_region must be None, 'point' or 'section', got {success_region!r}"
-        )
+    if success_region is not None and success_region not in REGIONS:
+        raise ValueError(f"success_region must be None or one of {REGIONS}, got {success_region!r}")
     bad = [t for t in policy_files if t not in TARGETS]
     if not policy_files or bad:
         raise ValueError(f"targets must be some of {TARGETS}, got {list(policy_files)}")

@@ -18,6 +18,7 @@ tool, not a policy.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -430,33 +431,41 @@ class _Driver:
         self.spins = 0  # rotate-only moves in a row
 
     # ------------------------------------------------------------------ measures
-    def arrived(self, tip_mm: np.ndarray, dist: float) -> bool:
-        """Whether the tip is at the target by ``ScriptedConfig.success_region``."""
+    def arrived(self, tip_mm: np.ndarray, dist: float, where: Where | None = None) -> bool:
+        """Whether the tip is at the target by ``ScriptedConfig.success_region`` (``where``:
+        the tip's, when the caller has it)."""
         if dist <= self.tol:
             return True
         if self.cfg.success_region != "section":
             return False
-        if self.locator.where(np.asarray(tip_mm, dtype=np.float64)).vessel != self.locator.target:
+        tip = np.asarray(tip_mm, dtype=np.float64)
+        if (where or self.locator.where(tip)).vessel != self.locator.target:
             return False
-        return self.section_distance(tip_mm) <= self.tol
+        return self.section_distance(tip) <= self.tol
 
-    def section_distance(self, tip_mm: np.ndarray) -> float:
-        """Tip to the target's cross-section of the lumen (a chord in the image plane, or a
-        disc in 3D), mm."""
+    @functools.cached_property
+    def _section(self) -> tuple[np.ndarray, float]:
+        """The target's cross-section: the unit axis of the branch there (in the image plane
+        unless ``in_plane`` is False) and the chord's half-length, mm."""
         target = self.locator.target
         v = self.locator.vessels[target]
         s = self.locator.arclength[target]
         i = int(np.argmin(np.abs(s - self.locator.target_s)))
         j = int(np.argmin(np.abs(s - (self.locator.target_s - 2.0 * self.tol))))
         axis = v.centerline_mm[i] - v.centerline_mm[min(j, i - 1) if i > 0 else 0]
-        d = np.asarray(tip_mm, dtype=np.float64) - self.goal
         if self.cfg.in_plane:
-            axis, d = axis[:2], d[:2]
+            axis = axis[:2]
         norm = float(np.linalg.norm(axis))
-        axis = axis / norm if norm > 0 else np.eye(len(d))[0]
+        axis = axis / norm if norm > 0 else np.eye(len(axis))[0]
+        return axis, min(float(v.radius_mm[i]), 1.5 * self.tol)
+
+    def section_distance(self, tip_mm: np.ndarray) -> float:
+        """Tip to the target's cross-section of the lumen (a chord in the image plane, or a
+        disc in 3D), mm."""
+        axis, half = self._section
+        d = (np.asarray(tip_mm, dtype=np.float64) - self.goal)[: len(axis)]
         along = float(d @ axis)
         across = float(np.linalg.norm(d - along * axis))
-        half = min(float(v.radius_mm[i]), 1.5 * self.tol)
         return float(np.hypot(along, max(0.0, across - half)))
 
     def distance(self, tip_mm: np.ndarray) -> float:
@@ -658,7 +667,7 @@ class _Driver:
         target = self.locator.target
 
         def judge(where: Where, dist: float, tip_mm: np.ndarray) -> bool | None:
-            if self.arrived(tip_mm, dist):
+            if self.arrived(tip_mm, dist, where):
                 return True
             if where.vessel != target or where.status in ("wrong", "passed"):
                 return False
