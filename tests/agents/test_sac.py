@@ -250,3 +250,68 @@ def gym_env():
     import gymnasium as gym
 
     return gym.make("Pendulum-v1")
+
+
+def test_init_from_starts_a_new_run_from_another_runs_weights(tmp_path):
+    import json
+    from types import SimpleNamespace
+
+    import torch
+    from stable_baselines3 import SAC
+
+    from kvd.evaluation.generalization import check_unseen
+
+    parent = tmp_path / "parent"
+    base = {**TINY, "variant": "state", "checkpoint_every": 100, "total_steps": 200}
+    train(TrainConfig(**base), parent, platform_factory=FakePlatform)
+    # As if the parent had trained on a phantom pool (the fake platform has one phantom).
+    cfg_file = parent / "config.json"
+    saved = json.loads(cfg_file.read_text())
+    saved["env"]["phantom_seeds"] = [0, 3]
+    cfg_file.write_text(json.dumps(saved))
+    start = parent / "checkpoints" / "sac_200_steps.zip"
+
+    # learning_starts past the run's end: no gradient step, so the weights stay the loaded ones.
+    child_cfg = TrainConfig(
+        **{**base, "total_steps": 60, "learning_starts": 100, "checkpoint_every": 0},
+        init_from=str(start),
+    )
+    assert child_cfg.init_phantom_seeds == ((0, 3),)
+    assert TrainConfig.from_json(child_cfg.to_json()) == child_cfg
+    res = train(child_cfg, tmp_path / "child", platform_factory=FakePlatform)
+    assert res.num_timesteps == 60  # a new run: its own step count
+    fresh = train(
+        TrainConfig(**{**base, "total_steps": 60, "learning_starts": 100, "checkpoint_every": 0}),
+        tmp_path / "fresh",
+        platform_factory=FakePlatform,
+    )
+    p, c, f = (SAC.load(x) for x in (start, res.final_model, fresh.final_model))
+    for name, value in p.policy.state_dict().items():
+        assert torch.equal(value, c.policy.state_dict()[name]), name
+    assert not all(
+        torch.equal(v, f.policy.state_dict()[k]) for k, v in p.policy.state_dict().items()
+    )
+    assert p.log_ent_coef.item() != 0.0  # trained, so its entropy coefficient is not 1
+    assert c.log_ent_coef.item() == pytest.approx(p.log_ent_coef.item())
+    assert c.replay_buffer is None or c.replay_buffer.size() <= 60
+
+    # The evaluation refuses the phantoms the starting weights were trained on.
+    loaded = TrainConfig.from_json((tmp_path / "child" / "config.json").read_text())
+    with pytest.raises(ValueError, match="started from"):
+        check_unseen({"child": SimpleNamespace(config=loaded)}, [2, 50])
+    check_unseen({"child": SimpleNamespace(config=loaded)}, [3, 50])
+
+    # Another variant's weights do not fit; a file that is no run's zip is refused up front.
+    with pytest.raises(ValueError, match="observation_space"):
+        train(
+            TrainConfig(**{**TINY, "variant": "kvd", "total_steps": 20}, init_from=str(start)),
+            tmp_path / "wrong",
+            platform_factory=FakePlatform,
+        )
+    with pytest.raises(ValueError, match="not an SB3 .zip"):
+        TrainConfig(**TINY, init_from=str(tmp_path / "nope.zip"))
+    lone = tmp_path / "lone" / "model.zip"
+    lone.parent.mkdir()
+    lone.write_bytes(start.read_bytes())
+    with pytest.raises(ValueError, match="no config.json"):
+        TrainConfig(**TINY, init_from=str(lone))

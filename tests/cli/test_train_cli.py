@@ -252,3 +252,36 @@ def test_demos_option_sets_the_episodes_and_the_command_says_it(tmp_path):
 def test_state_heading_needs_a_variant_that_sees_the_state(tmp_path):
     with pytest.raises(ValueError, match="does not observe"):
         _config(_args("--out", str(tmp_path), "--variant", "kvd", "--state-heading"))
+
+
+def test_init_from_option_resolves_the_path_records_the_lineage_and_the_card_says_it(
+    tmp_path, monkeypatch
+):
+    from kvd.agents.export import model_card, train_command
+
+    parent = tmp_path / "parent"
+    (parent / "checkpoints").mkdir(parents=True)
+    (parent / "checkpoints" / "sac_5_steps.zip").write_bytes(b"PK")
+    parent_cfg = TrainConfig(variant="state", env={"phantom_seeds": (0, 40)})
+    (parent / "config.json").write_text(parent_cfg.to_json())
+    monkeypatch.chdir(tmp_path)
+    cfg = _config(
+        _args(
+            "--out",
+            "child",
+            "--variant",
+            "state",
+            "--init-from",
+            "parent/checkpoints/sac_5_steps.zip",
+        )
+    )
+    zip_path = str((parent / "checkpoints" / "sac_5_steps.zip").resolve())
+    assert cfg.init_from == zip_path and cfg.init_phantom_seeds == ((0, 40),)
+    assert f"--init-from {zip_path}" in train_command(cfg)
+    card = model_card(cfg, tmp_path / "p.pt", num_timesteps=5, source="x", evaluation={})
+    assert "fine-tuned from it" in card and "seeds 0-39" in card
+    plain = _config(_args("--out", "other", "--variant", "state"))
+    assert plain.init_from is None and "--init-from" not in train_command(plain)
+    assert "fresh (trained from scratch)" in model_card(
+        plain, tmp_path / "p.pt", num_timesteps=5, source="x", evaluation={}
+    )

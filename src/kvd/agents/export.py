@@ -226,6 +226,8 @@ def train_command(config: Any) -> str:
         parts.append("--target-weights " + " ".join(f"{w:g}" for w in env["target_weights"]))
     if config.normalize_features:
         parts.append("--normalize-features")
+    if getattr(config, "init_from", None):
+        parts.append(f"--init-from {config.init_from}")
     return " ".join(parts)
 
 
@@ -300,6 +302,15 @@ def model_card(
             "(`--demos`, `kvd.agents.demos`)"
             if getattr(config, "demo_episodes", 0)
             else "none (SAC from its own experience only)"
+        ),
+        "- **Initial weights**: "
+        + (
+            f"`{config.init_from}` (`--init-from`: fine-tuned from it; with its training, "
+            "Phantom.random seeds "
+            + (", ".join(f"{lo}-{hi - 1}" for lo, hi in config.init_phantom_seeds) or "none")
+            + " are refused by `kvd eval --phantoms` too)"
+            if getattr(config, "init_from", None)
+            else "fresh (trained from scratch)"
         ),
         f"- **Exported from**: `{source}`",
     ]

@@ -137,6 +137,15 @@ class TrainConfig:
             them); seeds 10000-99999 are refused (reserved for independent checks).
             ``randomization`` is stored as a dict.
         progress: Show the tqdm bar.
+        init_from: An SB3 ``.zip`` of another ``kvd train`` run (a checkpoint, its final or
+            best model) whose weights start this run: actor, critics, target critics, their
+            optimizers and the entropy coefficient (:func:`init_weights`); the replay buffer
+            starts empty and the step count at 0. Fine-tuning under another env setting
+            (success region, reward, phantoms). None: fresh weights.
+        init_phantom_seeds: The ``Phantom.random`` seed ranges ``[low, high)`` the weights of
+            ``init_from`` were trained on (its run's and its own parents'), read from its
+            run's ``config.json`` when left None. ``kvd eval --phantoms`` refuses them as it
+            refuses this run's own (:func:`training_seed_ranges`).
     """
 
     target: str = "LSA"
@@ -163,6 +172,8 @@ class TrainConfig:
     demo_episodes: int = 0
     env: dict[str, Any] = dataclasses.field(default_factory=dict)
     progress: bool = True
+    init_from: str | None = None
+    init_phantom_seeds: tuple[tuple[int, int], ...] | None = None
 
     def __post_init__(self) -> None:
         if self.variant not in VARIANTS:
@@ -218,6 +229,7 @@ class TrainConfig:
         if "randomization" in self.env:  # one form (a dict), so saved and new configs compare
             env = {**self.env, "randomization": env_cfg.randomization.to_dict()}
             object.__setattr__(self, "env", env)
+        self._init_lineage()
         if env_cfg.phantom_seeds is not None:
             from kvd.phantom.pool import check_training_seeds
 
@@ -225,6 +237,20 @@ class TrainConfig:
                 check_training_seeds(*env_cfg.phantom_seeds)
             except ValueError as exc:
                 raise ValueError(f"TrainConfig.env['phantom_seeds']: {exc}") from None
+
+    def _init_lineage(self) -> None:
+        """Check ``init_from`` and fill ``init_phantom_seeds`` from its run's config."""
+        if self.init_from is None:
+            if self.init_phantom_seeds:
+                raise ValueError("TrainConfig.init_phantom_seeds belongs to init_from")
+            object.__setattr__(self, "init_phantom_seeds", None)
+            return
+        seeds = self.init_phantom_seeds
+        if seeds is None:
+            parent = run_config_of(self.init_from)
+            seeds = tuple(training_seed_ranges(parent))
+        ranges = tuple(sorted({(int(lo), int(hi)) for lo, hi in seeds}))
+        object.__setattr__(self, "init_phantom_seeds", ranges)
 
     def env_config(self) -> NavEnvConfig:
         """The env configuration this run trains on."""
@@ -257,7 +283,43 @@ class TrainConfig:
         ].items():  # JSON has no tuples; the config compares equal only with them
             if isinstance(v, list):
                 d["env"][k] = tuple(v)
+        if d.get("init_phantom_seeds") is not None:
+            d["init_phantom_seeds"] = tuple(tuple(r) for r in d["init_phantom_seeds"])
         return cls(**d)
+
+
+def run_config_of(model_zip: str | Path) -> dict[str, Any]:
+    """The ``config.json`` (as a dict) of the ``kvd train`` run an SB3 ``.zip`` belongs to:
+    next to it or one folder up (``checkpoints/``, ``eval/``).
+
+    Raises:
+        ValueError: No such ``.zip``, or no ``config.json`` where a run keeps it (without it
+            nothing says which phantoms the weights have seen).
+    """
+    p = Path(model_zip)
+    if p.suffix != ".zip" or not p.is_file():
+        raise ValueError(
+            f"init_from: {p} is not an SB3 .zip of a `kvd train` run (give RUN/checkpoints/"
+            "sac_N_steps.zip, RUN/final_model.zip or RUN/eval/best_model.zip)"
+        )
+    for cfg in (p.parent / "config.json", p.parent.parent / "config.json"):
+        if cfg.is_file():
+            return dict(json.loads(cfg.read_text(encoding="utf-8")))
+    raise ValueError(
+        f"init_from: no config.json next to {p} or one folder up: without its run's config "
+        "nothing says which phantoms these weights were trained on"
+    )
+
+
+def training_seed_ranges(config: Any) -> list[tuple[int, int]]:
+    """Every ``Phantom.random`` seed range ``[low, high)`` the weights of a run (a
+    ``TrainConfig`` or its JSON dict) have been trained on: the run's own phantoms and those
+    of the runs it was initialized from (``init_from``)."""
+    get = config.get if isinstance(config, dict) else functools.partial(getattr, config)
+    env = get("env", None) or {}
+    ranges = [] if env.get("phantom_seeds") is None else [tuple(env["phantom_seeds"])]
+    ranges += [tuple(r) for r in (get("init_phantom_seeds", None) or ())]
+    return sorted({(int(lo), int(hi)) for lo, hi in ranges})
 
 
 PlatformFactory = Callable[[], Any]
@@ -501,6 +563,40 @@ def make_model(config: TrainConfig, env: Any, out_dir: Path, device: str = "cpu"
         device=device,
         verbose=0,
     )
+
+
+def init_weights(model: Any, model_zip: str | Path, device: str = "cpu") -> None:
+    """Load the weights of another run's SB3 ``.zip`` into a fresh SAC ``model``: the policy
+    (actor, critics, target critics, a fitted feature projection), the optimizers' states and
+    the entropy coefficient. Not the replay buffer (its rewards and episode ends were those of
+    the other run's env) and not the step count.
+
+    Raises:
+        ValueError: The file's observation or action space, or its networks, differ from the
+            model's (another variant, state options or ``net_arch``).
+    """
+    from stable_baselines3.common.save_util import load_from_zip_file
+    from stable_baselines3.common.utils import get_device
+
+    data, params, variables = load_from_zip_file(model_zip, device=get_device(device))
+    for key in ("observation_space", "action_space"):
+        theirs, ours = (data or {}).get(key), getattr(model, key)
+        if theirs != ours:
+            raise ValueError(
+                f"init_from: {model_zip} was trained with the {key} {theirs}, this run has "
+                f"{ours}: give a checkpoint of the same variant and state options"
+            )
+    try:
+        model.set_parameters(params, exact_match=True, device=device)
+    except (RuntimeError, ValueError, KeyError) as exc:  # torch: size mismatch / missing keys
+        raise ValueError(
+            f"init_from: the networks in {model_zip} do not fit this run's ({exc})"
+        ) from None
+    # SAC saves its entropy coefficient as a tensor outside the state dicts; without it the
+    # coefficient would restart at 1 and the first updates would drown the loaded policy.
+    for name, value in (variables or {}).items():
+        with torch.no_grad():
+            getattr(model, name).copy_(value.to(getattr(model, name).device))
 
 
 _CKPT = re.compile(r"sac_(\d+)_steps\.zip$")
@@ -773,6 +869,8 @@ def train(
         env.seed(config.seed + model.num_timesteps)
     else:
         model = make_model(config, env, out, device)
+        if config.init_from is not None:
+            init_weights(model, config.init_from, device)
         if config.demo_episodes:
             _add_demonstrations(model, config, out, platform_factory, device)
     callbacks: list[Any] = list(extra_callbacks)

@@ -147,6 +147,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "default: 0, the paper's SAC)",
     )
     p.add_argument(
+        "--init-from",
+        metavar="CHECKPOINT",
+        help="start from the weights of another run's SB3 .zip (RUN/checkpoints/sac_N_steps.zip, "
+        "final_model.zip or eval/best_model.zip; the same variant and state options): fine-tune "
+        "it under this run's settings, e.g. another --success-region or reward. The replay "
+        "buffer starts empty; kvd eval also refuses the phantoms that run trained on",
+    )
+    p.add_argument(
         "--target-weights",
         type=float,
         nargs=3,
@@ -233,6 +241,7 @@ DEFAULTS: dict[str, Any] = {
     "eval_episodes": 5,
     "n_envs": 1,
     "demos": 0,
+    "init_from": None,
     "tip_source": "oracle",
     "tip_noise_px": 0.0,
     "phantom_seeds": None,
@@ -332,6 +341,8 @@ def _config(args: argparse.Namespace) -> TrainConfig:
         env["randomization"] = RandomizationConfig.groups(a["randomize"] or ["all"]).to_dict()
     if a["project_features"] is None:
         a["project_features"] = 0 if a["normalize_features"] else TrainConfig.feature_projection
+    if a["init_from"] is not None:  # the run's config must say the same from any folder
+        a["init_from"] = str(Path(a["init_from"]).resolve())
     fields = {_FIELD.get(k, k): v for k, v in a.items() if k not in _ENV_OPTIONS}
     return TrainConfig(**fields, env=env, progress=not args.no_progress)
 

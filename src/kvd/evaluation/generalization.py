@@ -125,21 +125,24 @@ def check_unseen(policies: Mapping[str, Any], seeds: Iterable[int]) -> None:
         seeds: The evaluation's ``Phantom.random`` seeds.
 
     Raises:
-        ValueError: Names the policy, its training seeds and the overlap.
+        ValueError: Names the policy, its training seeds (its own and those of the run
+            its weights were started from, ``init_from``) and the overlap.
     """
+    from kvd.agents.sac import training_seed_ranges
+
     wanted = sorted(set(int(s) for s in seeds))
     for name, policy in policies.items():
-        trained, _ = training_phantoms(policy.config)
-        if trained is None:
-            continue
-        lo, hi = trained
-        seen = [s for s in wanted if lo <= s < hi]
-        if seen:
-            raise ValueError(
-                f"policy {name} was trained on phantoms random:{lo}-{hi} (seeds {lo}-{hi - 1}); "
-                f"{len(seen)} of the evaluation's phantoms are among them (seeds {seen[0]}-"
-                f"{seen[-1]}): evaluate on seeds outside its training range"
-            )
+        own, _ = training_phantoms(policy.config)
+        for lo, hi in training_seed_ranges(policy.config):
+            seen = [s for s in wanted if lo <= s < hi]
+            if seen:
+                how = "" if (lo, hi) == own else " (by the run its weights were started from)"
+                raise ValueError(
+                    f"policy {name} was trained on phantoms random:{lo}-{hi} (seeds "
+                    f"{lo}-{hi - 1}){how}; {len(seen)} of the evaluation's phantoms are among "
+                    f"them (seeds {seen[0]}-{seen[-1]}): evaluate on seeds outside its "
+                    "training range"
+                )
 
 
 # ----------------------------------------------------------------------------- phantoms
