@@ -4,7 +4,15 @@ import csv
 
 import pytest
 
-from kvd.agents.sac import VARIANTS, ResumeError, TrainConfig, latest_checkpoint, train
+from kvd.agents.sac import (
+    VARIANTS,
+    InitError,
+    ResumeError,
+    TrainConfig,
+    init_weights,
+    latest_checkpoint,
+    train,
+)
 from kvd.envs.testing import FakePlatform
 from tests.helpers import TINY_TRAIN
 
@@ -253,6 +261,7 @@ def gym_env():
 
 
 def test_init_from_starts_a_new_run_from_another_runs_weights(tmp_path):
+    import functools
     import json
     from types import SimpleNamespace
 
@@ -293,7 +302,13 @@ def test_init_from_starts_a_new_run_from_another_runs_weights(tmp_path):
     )
     assert p.log_ent_coef.item() != 0.0  # trained, so its entropy coefficient is not 1
     assert c.log_ent_coef.item() == pytest.approx(p.log_ent_coef.item())
-    assert c.replay_buffer is None or c.replay_buffer.size() <= 60
+    for opt in ("actor.optimizer", "critic.optimizer", "ent_coef_optimizer"):
+        a, b = (m for m in (p, c))
+        sa = functools.reduce(getattr, opt.split("."), a).state_dict()["state"]
+        sb = functools.reduce(getattr, opt.split("."), b).state_dict()["state"]
+        assert sa.keys() == sb.keys() and all(
+            torch.equal(sa[i]["exp_avg"], sb[i]["exp_avg"]) for i in sa
+        ), opt
 
     # The evaluation refuses the phantoms the starting weights were trained on.
     loaded = TrainConfig.from_json((tmp_path / "child" / "config.json").read_text())
@@ -301,17 +316,47 @@ def test_init_from_starts_a_new_run_from_another_runs_weights(tmp_path):
         check_unseen({"child": SimpleNamespace(config=loaded)}, [2, 50])
     check_unseen({"child": SimpleNamespace(config=loaded)}, [3, 50])
 
-    # Another variant's weights do not fit; a file that is no run's zip is refused up front.
-    with pytest.raises(ValueError, match="observation_space"):
-        train(
-            TrainConfig(**{**TINY, "variant": "kvd", "total_steps": 20}, init_from=str(start)),
-            tmp_path / "wrong",
-            platform_factory=FakePlatform,
-        )
+    # Another variant's weights do not fit: the configs say so before anything is written,
+    # and the spaces would (a model of another observation).
+    with pytest.raises(InitError, match="variant 'state'"):
+        TrainConfig(**{**TINY, "variant": "kvd", "total_steps": 20}, init_from=str(start))
+    other = SAC("MlpPolicy", "Pendulum-v1", policy_kwargs={"net_arch": [8]}, device="cpu")
+    with pytest.raises(InitError, match="observation_space"):
+        init_weights(other, start)
     with pytest.raises(ValueError, match="not an SB3 .zip"):
         TrainConfig(**TINY, init_from=str(tmp_path / "nope.zip"))
+    with pytest.raises(InitError, match="would overwrite"):
+        train(TrainConfig(**base, init_from=str(start)), parent, platform_factory=FakePlatform)
     lone = tmp_path / "lone" / "model.zip"
     lone.parent.mkdir()
     lone.write_bytes(start.read_bytes())
     with pytest.raises(ValueError, match="no config.json"):
         TrainConfig(**TINY, init_from=str(lone))
+
+
+def test_init_from_refuses_weights_of_another_observation_and_carries_the_lineage(tmp_path):
+    # pc and kvd both observe 16 encoder features here: only the parent's config tells them apart.
+    def fake_run(name, **kw):
+        folder = tmp_path / name
+        (folder / "checkpoints").mkdir(parents=True)
+        (folder / "checkpoints" / "sac_5_steps.zip").write_bytes(b"PK")
+        (folder / "config.json").write_text(TrainConfig(**{**TINY, **kw}).to_json())
+        return str(folder / "checkpoints" / "sac_5_steps.zip")
+
+    pc = fake_run("pc", variant="pc")
+    with pytest.raises(InitError, match="variant 'pc' \\(this run: 'kvd'\\)"):
+        TrainConfig(**TINY, variant="kvd", init_from=pc)
+    heading = fake_run("heading", variant="state", env={"state_heading": True})
+    with pytest.raises(InitError, match="state_heading"):
+        TrainConfig(**TINY, variant="state", init_from=heading)
+    # A grandchild: the parent's own phantoms and those its weights started from.
+    parent = fake_run(
+        "parent",
+        variant="state",
+        env={"phantom_seeds": (0, 40)},
+        init_from=fake_run("grandparent", variant="state", env={"phantom_seeds": (100, 200)}),
+    )
+    child = TrainConfig(**TINY, variant="state", init_from=parent)
+    assert child.init_phantom_seeds == ((0, 40), (100, 200))
+    with pytest.raises(ValueError, match="init_phantom_seeds"):
+        TrainConfig(**TINY, variant="state", init_from=parent, init_phantom_seeds=((5, 5),))

@@ -285,3 +285,22 @@ def test_init_from_option_resolves_the_path_records_the_lineage_and_the_card_say
     assert "fresh (trained from scratch)" in model_card(
         plain, tmp_path / "p.pt", num_timesteps=5, source="x", evaluation={}
     )
+
+
+def test_resume_of_a_fine_tuning_run_does_not_need_its_starting_weights(tmp_path, monkeypatch):
+    parent = tmp_path / "parent"
+    (parent / "checkpoints").mkdir(parents=True)
+    start = parent / "checkpoints" / "sac_5_steps.zip"
+    start.write_bytes(b"PK")
+    (parent / "config.json").write_text(
+        TrainConfig(variant="state", env={"phantom_seeds": (0, 40)}).to_json()
+    )
+    argv = ("--out", str(tmp_path / "child"), "--variant", "state", "--init-from", str(start))
+    child = _config(_args(*argv))
+    (tmp_path / "child").mkdir()
+    (tmp_path / "child" / "config.json").write_text(child.to_json())
+    start.unlink()  # moved away since the run started
+    assert resume_config(_args(*argv, "--resume")) == child
+    assert resume_config(_args("--out", str(tmp_path / "child"), "--resume")) == child
+    with pytest.raises(ValueError, match="not an SB3 .zip"):  # a new start needs them
+        _config(_args(*argv))

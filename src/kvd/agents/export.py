@@ -10,6 +10,7 @@ ships for ``kvd demo`` and what ``kvd run --policy FILE.pt`` accepts.
 from __future__ import annotations
 
 import json
+import shlex
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -227,7 +228,7 @@ def train_command(config: Any) -> str:
     if config.normalize_features:
         parts.append("--normalize-features")
     if getattr(config, "init_from", None):
-        parts.append(f"--init-from {config.init_from}")
+        parts.append(f"--init-from {shlex.quote(config.init_from)}")
     return " ".join(parts)
 
 
@@ -305,10 +306,15 @@ def model_card(
         ),
         "- **Initial weights**: "
         + (
-            f"`{config.init_from}` (`--init-from`: fine-tuned from it; with its training, "
-            "Phantom.random seeds "
-            + (", ".join(f"{lo}-{hi - 1}" for lo, hi in config.init_phantom_seeds) or "none")
-            + " are refused by `kvd eval --phantoms` too)"
+            f"`{config.init_from}` (`--init-from`: fine-tuned from it; the steps above are "
+            "the fine-tuning's"
+            + (
+                "; its training's Phantom.random seeds "
+                + ", ".join(f"{lo}-{hi - 1}" for lo, hi in config.init_phantom_seeds)
+                + " are refused by `kvd eval --phantoms` too)"
+                if config.init_phantom_seeds
+                else ")"
+            )
             if getattr(config, "init_from", None)
             else "fresh (trained from scratch)"
         ),

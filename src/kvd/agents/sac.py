@@ -239,17 +239,27 @@ class TrainConfig:
                 raise ValueError(f"TrainConfig.env['phantom_seeds']: {exc}") from None
 
     def _init_lineage(self) -> None:
-        """Check ``init_from`` and fill ``init_phantom_seeds`` from its run's config."""
+        """Check ``init_from`` and, unless given, fill ``init_phantom_seeds`` from its run's
+        config (refusing weights that cannot fit this run: :func:`check_init_fits`)."""
         if self.init_from is None:
             if self.init_phantom_seeds:
                 raise ValueError("TrainConfig.init_phantom_seeds belongs to init_from")
             object.__setattr__(self, "init_phantom_seeds", None)
             return
+        object.__setattr__(self, "init_from", str(Path(self.init_from).resolve()))
         seeds = self.init_phantom_seeds
         if seeds is None:
             parent = run_config_of(self.init_from)
+            check_init_fits(self, parent, self.init_from)
             seeds = tuple(training_seed_ranges(parent))
-        ranges = tuple(sorted({(int(lo), int(hi)) for lo, hi in seeds}))
+        try:
+            ranges = tuple(sorted({(int(lo), int(hi)) for lo, hi in seeds}))
+        except (TypeError, ValueError):
+            ranges = ((0, 0),)
+        if any(lo >= hi for lo, hi in ranges):
+            raise ValueError(
+                f"TrainConfig.init_phantom_seeds must be (low, high) ranges, got {seeds!r}"
+            )
         object.__setattr__(self, "init_phantom_seeds", ranges)
 
     def env_config(self) -> NavEnvConfig:
@@ -288,27 +298,74 @@ class TrainConfig:
         return cls(**d)
 
 
-def run_config_of(model_zip: str | Path) -> dict[str, Any]:
-    """The ``config.json`` (as a dict) of the ``kvd train`` run an SB3 ``.zip`` belongs to:
-    next to it or one folder up (``checkpoints/``, ``eval/``).
+def run_config_of(model_zip: str | Path) -> TrainConfig:
+    """The ``TrainConfig`` of the ``kvd train`` run an SB3 ``.zip`` belongs to: its
+    ``config.json`` next to it or one folder up (``checkpoints/``, ``eval/``).
 
     Raises:
-        ValueError: No such ``.zip``, or no ``config.json`` where a run keeps it (without it
-            nothing says which phantoms the weights have seen).
+        InitError: No such ``.zip``, or no readable ``config.json`` where a run keeps it
+            (without it nothing says which phantoms the weights have seen).
     """
     p = Path(model_zip)
     if p.suffix != ".zip" or not p.is_file():
-        raise ValueError(
+        raise InitError(
             f"init_from: {p} is not an SB3 .zip of a `kvd train` run (give RUN/checkpoints/"
-            "sac_N_steps.zip, RUN/final_model.zip or RUN/eval/best_model.zip)"
+            "sac_N_steps.zip, RUN/final_model.zip or RUN/eval/best_model.zip; it is read when "
+            "a run starts, not when it resumes)"
         )
     for cfg in (p.parent / "config.json", p.parent.parent / "config.json"):
         if cfg.is_file():
-            return dict(json.loads(cfg.read_text(encoding="utf-8")))
-    raise ValueError(
+            try:
+                return TrainConfig.from_json(cfg.read_text(encoding="utf-8"))
+            except (ValueError, TypeError, KeyError) as exc:
+                raise InitError(
+                    f"init_from: {cfg} is not a `kvd train` config.json: {exc}"
+                ) from None
+    raise InitError(
         f"init_from: no config.json next to {p} or one folder up: without its run's config "
         "nothing says which phantoms these weights were trained on"
     )
+
+
+# What decides the networks' inputs and shapes: weights trained under other values do not fit
+# (or, for the pre-trained-CNN variants, whose observations are all encoder features of one
+# size, would load and mean something else).
+_INIT_MUST_MATCH = (
+    "variant",
+    "encoder",
+    "encoder_weights",
+    "obs_size_px",
+    "net_arch",
+    "normalize_features",
+    "feature_projection",
+)
+_INIT_ENV_MUST_MATCH = ("state_heading", "state_slack", "state_near_target", "binned_noise")
+
+
+def check_init_fits(config: TrainConfig, parent: TrainConfig, where: str | Path) -> None:
+    """Refuse starting ``config`` from weights of the run ``parent`` when its observation or
+    networks differ (variant, encoder, observation size, net sizes, feature map, state
+    entries).
+
+    Raises:
+        InitError: Names each setting that differs, with both values.
+    """
+    diff = [
+        f"{k} {getattr(parent, k)!r} (this run: {getattr(config, k)!r})"
+        for k in _INIT_MUST_MATCH
+        if getattr(parent, k) != getattr(config, k)
+    ]
+    diff += [
+        f"env {k} {parent.env.get(k, False)!r} (this run: {config.env.get(k, False)!r})"
+        for k in _INIT_ENV_MUST_MATCH
+        if bool(parent.env.get(k, False)) != bool(config.env.get(k, False))
+    ]
+    if diff:
+        raise InitError(
+            f"init_from: the weights in {where} were trained with "
+            + "; ".join(diff)
+            + ": they do not fit this run's networks"
+        )
 
 
 def training_seed_ranges(config: Any) -> list[tuple[int, int]]:
@@ -572,29 +629,34 @@ def init_weights(model: Any, model_zip: str | Path, device: str = "cpu") -> None
     the other run's env) and not the step count.
 
     Raises:
-        ValueError: The file's observation or action space, or its networks, differ from the
-            model's (another variant, state options or ``net_arch``).
+        InitError: The file's observation or action space, or its networks, differ from the
+            model's (another variant, state options or ``net_arch``), or it does not load.
     """
     from stable_baselines3.common.save_util import load_from_zip_file
     from stable_baselines3.common.utils import get_device
 
-    data, params, variables = load_from_zip_file(model_zip, device=get_device(device))
+    try:
+        data, params, variables = load_from_zip_file(model_zip, device=get_device(device))
+    except Exception as exc:  # SB3 / zipfile / torch raise a zoo of errors for broken files
+        raise InitError(f"init_from: {model_zip} does not load: {exc!r}") from None
     for key in ("observation_space", "action_space"):
         theirs, ours = (data or {}).get(key), getattr(model, key)
         if theirs != ours:
-            raise ValueError(
+            raise InitError(
                 f"init_from: {model_zip} was trained with the {key} {theirs}, this run has "
                 f"{ours}: give a checkpoint of the same variant and state options"
             )
     try:
         model.set_parameters(params, exact_match=True, device=device)
     except (RuntimeError, ValueError, KeyError) as exc:  # torch: size mismatch / missing keys
-        raise ValueError(
+        raise InitError(
             f"init_from: the networks in {model_zip} do not fit this run's ({exc})"
         ) from None
     # SAC saves its entropy coefficient as a tensor outside the state dicts; without it the
     # coefficient would restart at 1 and the first updates would drown the loaded policy.
     for name, value in (variables or {}).items():
+        if value is None:
+            continue
         with torch.no_grad():
             getattr(model, name).copy_(value.to(getattr(model, name).device))
 
@@ -710,6 +772,10 @@ def best_checkpoint(out_dir: str | Path) -> tuple[int, Path, float, float] | Non
     return max(rows, key=lambda t: (t[2], t[3], t[0]))
 
 
+class InitError(ValueError):
+    """``init_from`` cannot start the run: no such run's zip, or weights that do not fit."""
+
+
 class ResumeError(ValueError):
     """``train(resume=True)`` cannot continue the run: no checkpoint, or another config."""
 
@@ -819,12 +885,22 @@ def train(
         ResumeError: ``resume`` without a checkpoint in ``out_dir``, with a config that
             differs from the saved one (other than ``total_steps``), or with ``total_steps``
             below the newest checkpoint.
+        InitError: ``init_from`` weights that do not load or fit, or that lie in ``out_dir``.
     """
     import torch
 
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     torch.set_num_threads(1)
     out = Path(out_dir)
+    if (
+        config.init_from is not None
+        and not resume
+        and out.resolve() in Path(config.init_from).resolve().parents
+    ):
+        raise InitError(
+            f"init_from: {config.init_from} lies in the run folder {out}, which the new run "
+            "would overwrite: fine-tune into another --out"
+        )
     out.mkdir(parents=True, exist_ok=True)
     cfg_file = out / "config.json"
     ckpt, skipped = resume_checkpoint(out) if resume else (None, [])
@@ -870,7 +946,11 @@ def train(
     else:
         model = make_model(config, env, out, device)
         if config.init_from is not None:
-            init_weights(model, config.init_from, device)
+            try:
+                init_weights(model, config.init_from, device)
+            except InitError:
+                env.close()
+                raise
         if config.demo_episodes:
             _add_demonstrations(model, config, out, platform_factory, device)
     callbacks: list[Any] = list(extra_callbacks)

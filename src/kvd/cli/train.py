@@ -341,8 +341,6 @@ def _config(args: argparse.Namespace) -> TrainConfig:
         env["randomization"] = RandomizationConfig.groups(a["randomize"] or ["all"]).to_dict()
     if a["project_features"] is None:
         a["project_features"] = 0 if a["normalize_features"] else TrainConfig.feature_projection
-    if a["init_from"] is not None:  # the run's config must say the same from any folder
-        a["init_from"] = str(Path(a["init_from"]).resolve())
     fields = {_FIELD.get(k, k): v for k, v in a.items() if k not in _ENV_OPTIONS}
     return TrainConfig(**fields, env=env, progress=not args.no_progress)
 
@@ -400,14 +398,19 @@ def resume_config(args: argparse.Namespace) -> TrainConfig:
 
     from kvd.agents.sac import TrainConfig
 
-    full = _config(args)
     cfg_file = Path(args.out) / "config.json"
     if not cfg_file.exists():
-        return full  # train() says there is nothing to resume
+        return _config(args)  # train() says there is nothing to resume
     try:
         saved = TrainConfig.from_json(cfg_file.read_text())
     except (ValueError, TypeError, KeyError) as exc:  # not JSON, or not a TrainConfig's
         raise ValueError(f"--resume: cannot read the run's {cfg_file}: {exc!r}") from exc
+    init_from = getattr(args, "init_from", None)
+    if init_from is not None and str(Path(init_from).resolve()) == saved.init_from:
+        # The run's starting weights, given again: a resume does not read them (they may have
+        # moved since), it goes on from the run's own checkpoint.
+        args = argparse.Namespace(**{**vars(args), "init_from": None})
+    full = _config(args)
     given = _given(args)
     if "normalize_features" in given and "project_features" not in given:
         given["project_features"] = None  # the projection follows --normalize-features
@@ -423,6 +426,8 @@ def resume_config(args: argparse.Namespace) -> TrainConfig:
                 env.pop(key, None)  # back to the NavEnvConfig default
             else:
                 env[key] = False
+    if "init_from" in fields:  # other starting weights: their lineage, so train() refuses
+        fields["init_phantom_seeds"] = None
     try:
         return dataclasses.replace(saved, **fields, env=env, progress=full.progress)
     except ValueError as exc:
@@ -433,7 +438,7 @@ def resume_config(args: argparse.Namespace) -> TrainConfig:
 
 def _train(args: argparse.Namespace) -> int:
     from kvd.agents.encoders import ENCODERS, resolve_weights
-    from kvd.agents.sac import VARIANTS, ResumeError, train
+    from kvd.agents.sac import VARIANTS, InitError, ResumeError, train
 
     # The user's mistakes end in one line; anything raised once training runs keeps its
     # traceback. So the weights file and the device are checked here, before train() starts.
@@ -459,7 +464,8 @@ def _train(args: argparse.Namespace) -> int:
     _report_warnings()
     try:
         res = train(config, args.out, resume=args.resume, device=device)
-    except ResumeError as exc:  # nothing to resume, or options that differ from the run's
+    except (ResumeError, InitError) as exc:  # nothing to resume, options that differ from
+        # the run's, or --init-from weights that do not fit
         print(f"kvd train: {exc}", file=sys.stderr)
         return 2
     start = "" if res.resumed_from is None else f" (resumed from step {res.resumed_from})"
