@@ -1,6 +1,7 @@
 """SAC smoke runs per ablation variant (tiny, on the fake platform) and resume."""
 
 import csv
+import dataclasses
 
 import pytest
 
@@ -260,7 +261,7 @@ def gym_env():
     return gym.make("Pendulum-v1")
 
 
-def test_init_from_starts_a_new_run_from_another_runs_weights(tmp_path):
+def test_init_from_starts_a_new_run_from_another_runs_weights(tmp_path, capsys):
     import functools
     import json
     from types import SimpleNamespace
@@ -289,6 +290,10 @@ def test_init_from_starts_a_new_run_from_another_runs_weights(tmp_path):
     assert TrainConfig.from_json(child_cfg.to_json()) == child_cfg
     res = train(child_cfg, tmp_path / "child", platform_factory=FakePlatform)
     assert res.num_timesteps == 60  # a new run: its own step count
+    said = dataclasses.replace(child_cfg, total_steps=10, progress=True)
+    capsys.readouterr()
+    train(said, tmp_path / "said", platform_factory=FakePlatform)
+    assert f"starting weights: {start.resolve()} (trained on random:0-3)" in capsys.readouterr().out
     fresh = train(
         TrainConfig(**{**base, "total_steps": 60, "learning_starts": 100, "checkpoint_every": 0}),
         tmp_path / "fresh",

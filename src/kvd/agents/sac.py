@@ -951,6 +951,10 @@ def train(
             except InitError:
                 env.close()
                 raise
+            if config.progress:
+                ranges = config.init_phantom_seeds or ()
+                seeds = ", ".join(f"random:{lo}-{hi}" for lo, hi in ranges) or "no random phantoms"
+                print(f"starting weights: {config.init_from} (trained on {seeds})")
         if config.demo_episodes:
             _add_demonstrations(model, config, out, platform_factory, device)
     callbacks: list[Any] = list(extra_callbacks)
