@@ -228,6 +228,11 @@ def test_remaining_geodesic_goes_into_the_env_config_and_the_command(tmp_path):
         _config(_args("--out", str(tmp_path), "--state-slack"))
     near = _config(_args("--out", str(tmp_path), "--variant", "state", "--state-near-target"))
     assert near.env_config().state_near_target and "--state-near-target" in train_command(near)
+    ahead = _config(_args("--out", str(tmp_path), "--variant", "state", "--state-path-ahead"))
+    assert ahead.env_config().state_path_ahead and "--state-path-ahead" in train_command(ahead)
+    assert "state_path_ahead" not in near.env
+    with pytest.raises(ValueError, match="does not observe"):
+        _config(_args("--out", str(tmp_path), "--variant", "kvd", "--state-path-ahead"))
     with pytest.raises(ValueError, match="does not observe"):
         _config(_args("--out", str(tmp_path), "--variant", "kvd", "--state-near-target"))
     section = _config(

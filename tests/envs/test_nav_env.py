@@ -410,6 +410,40 @@ def test_state_near_target_appends_the_offset_to_the_target_at_a_finer_scale(sim
             break
 
 
+def test_state_path_ahead_appends_the_path_past_the_nearest_point(sim_platform):
+    from kvd.envs import STATE_AHEAD_FEATURES, state_feature_names
+    from kvd.envs.nav_env import PATH_AHEAD_MM
+
+    env = GuidewireNavEnv(
+        platform=sim_platform,
+        target="LCA",
+        knowledge_state=True,
+        state_near_target=True,
+        state_path_ahead=True,
+    )
+    names = state_feature_names(state_near_target=True, state_path_ahead=True)
+    assert env.state_features == names and names[-4:] == STATE_AHEAD_FEATURES
+    obs, info = env.reset(seed=5)
+    assert obs["state"].shape == (len(names),) and env.observation_space.contains(obs)
+    mm = sim_platform.calibration.mm_per_px
+    seen = []
+    for _ in range(12):
+        tip, path, j = env._tip, env._path_px, int(info["path_index"])
+        for i, far in enumerate(PATH_AHEAD_MM):
+            point = path[min(j + int(round(far / mm)), len(path) - 1)]
+            want = np.clip((point - tip) * mm / 40.0, -2.0, 2.0)
+            np.testing.assert_allclose(
+                obs["state"][-4 + 2 * i : -2 + 2 * i or None], want, atol=1e-5
+            )
+        seen.append(obs["state"][-4:].copy())
+        obs, _, terminated, truncated, info = env.step(np.array([0.8, 0.1], dtype=np.float32))
+        if terminated or truncated:
+            break
+    # the far point lies farther from the tip than the near one, until the path's end
+    assert np.linalg.norm(seen[0][2:]) > np.linalg.norm(seen[0][:2]) > 0.2
+    assert np.ptp(np.array(seen), axis=0).max() > 0.1  # it follows the tip along the path
+
+
 def test_success_region_section_counts_a_tip_on_the_wall_at_the_target_depth():
     from kvd.phantom import Phantom
     from kvd.platform import MotionReport

@@ -223,6 +223,8 @@ def train_command(config: Any) -> str:
         parts.append("--state-slack")
     if env.get("state_near_target"):
         parts.append("--state-near-target")
+    if env.get("state_path_ahead"):
+        parts.append("--state-path-ahead")
     if env.get("target_weights") is not None:
         parts.append("--target-weights " + " ".join(f"{w:g}" for w in env["target_weights"]))
     if config.normalize_features:
@@ -266,8 +268,9 @@ def model_card(
         ("state_heading", "the tip heading", "STATE_HEADING_FEATURES"),
         ("state_slack", "the slack", "STATE_SLACK_FEATURES"),
         ("state_near_target", "the near target offset", "STATE_NEAR_FEATURES"),
+        ("state_path_ahead", "the path ahead", "STATE_AHEAD_FEATURES"),
     )
-    n_state = len(state_feature_names(*(bool(env.get(key)) for key, _, _ in extra_state)))
+    n_state = len(state_feature_names(**{key: bool(env.get(key)) for key, _, _ in extra_state}))
     extras = "".join(
         f", {what} `kvd.envs.{name}`" for key, what, name in extra_state if env.get(key)
     )

@@ -24,7 +24,7 @@ from torch import nn
 from kvd.agents.encoders import DEFAULT_ENCODER, ENCODERS, EncoderWrapper, FrozenEncoder
 from kvd.agents.variants import EXTRA_VARIANT_NAMES, VARIANT_NAMES
 from kvd.atomic import atomic_write, remove_stale_temp_files, write_text
-from kvd.envs import TARGETS, GuidewireNavEnv, NavEnvConfig
+from kvd.envs import STATE_OPTIONS, TARGETS, GuidewireNavEnv, NavEnvConfig
 
 logger = logging.getLogger("kvd.agents")
 
@@ -219,7 +219,7 @@ class TrainConfig:
         if not (0 < self.learning_rate < 1 and 0 < self.gamma <= 1):
             raise ValueError("TrainConfig.learning_rate must be in (0, 1) and gamma in (0, 1]")
         env_cfg = NavEnvConfig(**self.env)  # unknown or invalid env fields fail here, not mid-run
-        for name in ("state_heading", "state_slack", "state_near_target"):
+        for name in STATE_OPTIONS:
             flag = "--" + name.replace("_", "-")
             if getattr(env_cfg, name) and not VARIANTS[self.variant].knowledge_state:
                 raise ValueError(
@@ -339,7 +339,7 @@ _INIT_MUST_MATCH = (
     "normalize_features",
     "feature_projection",
 )
-_INIT_ENV_MUST_MATCH = ("state_heading", "state_slack", "state_near_target", "binned_noise")
+_INIT_ENV_MUST_MATCH = (*STATE_OPTIONS, "binned_noise")
 
 
 def check_init_fits(config: TrainConfig, parent: TrainConfig, where: str | Path) -> None:

@@ -117,6 +117,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "knowledge state vector: the last millimetres decide an episode",
     )
     p.add_argument(
+        "--state-path-ahead",
+        action="store_true",
+        default=None,
+        help="add the tip -> BDA-star path 20 and 40 mm ahead (mm / 40) to the knowledge state "
+        "vector: the turn ahead, which the explicit observation draws",
+    )
+    p.add_argument(
         "--success-region",
         choices=("point", "section"),
         help="what the tip must come within delta of: point (paper, default: the target point "
@@ -253,6 +260,7 @@ DEFAULTS: dict[str, Any] = {
     "state_heading": False,
     "state_slack": False,
     "state_near_target": False,
+    "state_path_ahead": False,
     "target_weights": None,
     "remaining": "path",
     "success_region": "point",
@@ -275,6 +283,7 @@ _ENV_OPTIONS = (
     "state_heading",
     "state_slack",
     "state_near_target",
+    "state_path_ahead",
     "target_weights",
     "remaining",
     "success_region",
@@ -295,6 +304,7 @@ _ENV_KEYS = {
     "slack_margin": ("slack_margin_mm",),
     "state_slack": ("state_slack",),
     "state_near_target": ("state_near_target",),
+    "state_path_ahead": ("state_path_ahead",),
 }
 
 
@@ -324,6 +334,8 @@ def _config(args: argparse.Namespace) -> TrainConfig:
         env["state_slack"] = True
     if a["state_near_target"]:
         env["state_near_target"] = True
+    if a["state_path_ahead"]:
+        env["state_path_ahead"] = True
     if a["slack_margin"] is not None:
         if a["remaining"] != "geodesic":
             raise ValueError("--slack-margin belongs to --remaining geodesic")

@@ -12,9 +12,11 @@ Registered ids (all take ``NavEnvConfig`` fields as keyword overrides, and ``pla
 
 from kvd.envs.nav_env import (
     REWARD_MODELS,
+    STATE_AHEAD_FEATURES,
     STATE_FEATURES,
     STATE_HEADING_FEATURES,
     STATE_NEAR_FEATURES,
+    STATE_OPTIONS,
     STATE_SLACK_FEATURES,
     TARGETS,
     ActionError,
@@ -32,9 +34,11 @@ __all__ = [
     "ActionError",
     "OBSERVATION_MODELS",
     "REWARD_MODELS",
+    "STATE_AHEAD_FEATURES",
     "STATE_FEATURES",
     "STATE_HEADING_FEATURES",
     "STATE_NEAR_FEATURES",
+    "STATE_OPTIONS",
     "STATE_SLACK_FEATURES",
     "TARGETS",
     "ExplicitMarks",

@@ -74,10 +74,21 @@ STATE_SLACK_FEATURES = ("slack",)
 #: Entries appended (last) with ``NavEnvConfig.state_near_target``: the tip -> target offset at
 #: a finer scale than ``to_target``, mm / 10 clipped to +-2.
 STATE_NEAR_FEATURES = ("near_target_x", "near_target_y")
+#: How far past the path point nearest the tip ``NavEnvConfig.state_path_ahead`` looks (mm).
+PATH_AHEAD_MM = (20.0, 40.0)
+#: Entries appended (last) with ``NavEnvConfig.state_path_ahead``: the tip -> the BDA-star path
+#: points :data:`PATH_AHEAD_MM` further along the path than the one nearest the tip, mm / 40
+#: clipped to +-2 (the turn ahead: the explicit observation shows the whole path).
+STATE_AHEAD_FEATURES = ("ahead_20_x", "ahead_20_y", "ahead_40_x", "ahead_40_y")
+#: The ``NavEnvConfig`` flags that append entries to the state vector, in their order there.
+STATE_OPTIONS = ("state_heading", "state_slack", "state_near_target", "state_path_ahead")
 
 
 def state_feature_names(
-    state_heading: bool = False, state_slack: bool = False, state_near_target: bool = False
+    state_heading: bool = False,
+    state_slack: bool = False,
+    state_near_target: bool = False,
+    state_path_ahead: bool = False,
 ) -> tuple[str, ...]:
     """Names of the knowledge state vector's entries with these options (in order)."""
     return (
@@ -85,6 +96,7 @@ def state_feature_names(
         *(STATE_HEADING_FEATURES if state_heading else ()),
         *(STATE_SLACK_FEATURES if state_slack else ()),
         *(STATE_NEAR_FEATURES if state_near_target else ()),
+        *(STATE_AHEAD_FEATURES if state_path_ahead else ()),
     )
 
 
@@ -214,6 +226,11 @@ class NavEnvConfig:
             scaled for the whole arch (mm / 100), so the last few millimetres, where an
             episode is won (within ``success_distance_px``, ~4.5 mm) or lost, move it by
             hundredths. Off by default.
+        state_path_ahead: Append :data:`STATE_AHEAD_FEATURES`, the offsets from the tip to
+            the BDA-star path 20 and 40 mm past its point nearest the tip (mm / 40, clipped to
+            +-2), to the state vector. Not in the paper, whose explicit observation draws the
+            whole path: ``path_dir`` looks 10 mm ahead, so the turn into a branch's ostium
+            shows in the state only once the tip is at it. Off by default.
         target_weights: With ``target="any"``, the probabilities of drawing LSA, LCA and BCA
             (normalized; ``None``: equal). The harder branches can be drawn more often.
         platform_cache_size: Sim platforms kept when phantoms are drawn per episode (an LRU
@@ -262,6 +279,7 @@ class NavEnvConfig:
     state_heading: bool = False
     state_slack: bool = False
     state_near_target: bool = False
+    state_path_ahead: bool = False
     target_weights: tuple[float, float, float] | None = None
     platform_cache_size: int = 4
     phantom_pool: str | None = None
@@ -796,7 +814,7 @@ class GuidewireNavEnv(gym.Env):
     def state_features(self) -> tuple[str, ...]:
         """Names of the state vector's entries under this config."""
         cfg = self.config
-        return state_feature_names(cfg.state_heading, cfg.state_slack, cfg.state_near_target)
+        return state_feature_names(**{name: getattr(cfg, name) for name in STATE_OPTIONS})
 
     def _tip_heading(self, frame: np.ndarray) -> np.ndarray:
         """Where the tip points (:data:`STATE_HEADING_FEATURES`), zeros when not observed."""
@@ -826,6 +844,11 @@ class GuidewireNavEnv(gym.Env):
         direction = path[k] - path[j]
         norm = float(np.hypot(*direction))
         direction = direction / norm if norm > 0 else np.zeros(2)
+        ahead_mm = []
+        if cfg.state_path_ahead:
+            for far in PATH_AHEAD_MM:
+                point = path[min(j + max(int(round(far / mm)), 1), len(path) - 1)]
+                ahead_mm.append(np.clip((point - self._tip) * mm / 40.0, -2.0, 2.0))
         total = self._remaining_total
         limits = cfg.limits
         span = limits.forward_range_mm + limits.backward_range_mm
@@ -845,6 +868,7 @@ class GuidewireNavEnv(gym.Env):
                 np.clip((self._target - self._tip) * mm / 10.0, -2.0, 2.0)
                 if cfg.state_near_target
                 else [],
+                *ahead_mm,
             ]
         )
         return np.clip(state, -STATE_BOUND, STATE_BOUND).astype(np.float32)

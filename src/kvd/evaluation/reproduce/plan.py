@@ -309,17 +309,10 @@ def make_plan(config: ReproduceConfig, out: Path) -> list[RunSpec]:
 def describe_training(config: Any) -> str:
     """One line saying how a run was sized (policy, input, batch, update ratio, buffer)."""
     from kvd.agents.sac import VARIANTS
-    from kvd.envs import state_feature_names
+    from kvd.envs import STATE_OPTIONS, state_feature_names
 
     v = VARIANTS[config.variant]
-    n_state = len(
-        state_feature_names(
-            *(
-                bool(config.env.get(k))
-                for k in ("state_heading", "state_slack", "state_near_target")
-            )
-        )
-    )
+    n_state = len(state_feature_names(**{k: bool(config.env.get(k)) for k in STATE_OPTIONS}))
     side = config.obs_size_px or v.obs_size_px
     state = f" + {n_state}-entry knowledge state" if v.knowledge_state else ""
     if not v.image:
