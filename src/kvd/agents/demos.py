@@ -289,8 +289,12 @@ def load_or_collect(
     return demos
 
 
-def add_to_replay_buffer(buffer: Any, demos: Demonstrations) -> int:
+def add_to_replay_buffer(buffer: Any, demos: Demonstrations, timeout_terminal: bool = False) -> int:
     """Write the demonstrations into an SB3 ``ReplayBuffer`` (before learning starts).
+
+    An episode's last move that did not terminate it is a truncation: it is stored as not
+    done (SAC bootstraps past it), or as done with ``timeout_terminal``
+    (``TrainConfig.timeout_terminal``, for a buffer without timeout handling).
 
     With ``n_envs`` envs each buffer row holds ``n_envs`` transitions; the demonstrations fill
     rows in that order and a last partial row is dropped. Returns the transitions written.
@@ -314,6 +318,10 @@ def add_to_replay_buffer(buffer: Any, demos: Demonstrations) -> int:
             f"{len(demos)} demonstration transitions do not fit a replay buffer of "
             f"{buffer.buffer_size} x {n_envs}: collect fewer episodes or enlarge buffer_size"
         )
+    done = np.asarray(demos.terminated, dtype=bool).copy()
+    if timeout_terminal:
+        last = np.append(demos.episode[1:] != demos.episode[:-1], True)  # an episode's last move
+        done |= last
     for r in range(rows):
         sl = slice(r * n_envs, (r + 1) * n_envs)
         buffer.add(
@@ -321,7 +329,7 @@ def add_to_replay_buffer(buffer: Any, demos: Demonstrations) -> int:
             demos.next_observations[sl],
             demos.actions[sl],
             demos.rewards[sl],
-            demos.terminated[sl],
+            done[sl],
             [{} for _ in range(n_envs)],
         )
     return rows * n_envs

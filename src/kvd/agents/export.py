@@ -227,6 +227,8 @@ def train_command(config: Any) -> str:
         parts.append("--state-path-ahead")
     if env.get("target_weights") is not None:
         parts.append("--target-weights " + " ".join(f"{w:g}" for w in env["target_weights"]))
+    if getattr(config, "timeout_terminal", False):
+        parts.append("--timeout-terminal")
     if config.normalize_features:
         parts.append("--normalize-features")
     if getattr(config, "init_from", None):

@@ -111,6 +111,16 @@ class TrainConfig:
         learning_rate: Adam learning rate.
         net_arch: Hidden layers of actor and critics.
         gamma: Discount.
+        timeout_terminal: Treat the end of an episode at the step limit as terminal in SAC's
+            targets (no bootstrapping past it). Off by default (SB3's choice, and what the
+            shipped policies were trained with): a truncation then bootstraps from the last
+            state, so a missed episode's value extrapolates to the infinite-horizon
+            ``r / (1 - gamma)``, about 100 steps of the shaping reward, while leaving the
+            movement range ends the episode for ``R_bp``, the shaping of the steps left
+            (``NavEnvConfig.boundary_penalty``): a policy that expects to miss is paid to
+            push or pull out of the range. The state variants observe the time
+            (``time``), so with the step limit terminal their problem is a finite-horizon
+            one (Pardo et al. 2018, "Time limits in reinforcement learning").
         normalize_features: Standardize the policy's input entries (BatchNorm1d without
             affine, running statistics in test mode); pre-trained-CNN variants only. Off by
             default: measured on LSA, every image variant trained with it stayed at 0% SR
@@ -163,6 +173,7 @@ class TrainConfig:
     learning_rate: float = 3e-4
     net_arch: tuple[int, ...] = (256, 256)
     gamma: float = 0.99
+    timeout_terminal: bool = False
     normalize_features: bool = False
     feature_projection: int = 128
     checkpoint_every: int = 5000
@@ -612,6 +623,7 @@ def make_model(config: TrainConfig, env: Any, out_dir: Path, device: str = "cpu"
         learning_starts=config.learning_starts,
         batch_size=config.batch_size,
         gamma=config.gamma,
+        replay_buffer_kwargs={"handle_timeout_termination": not config.timeout_terminal},
         train_freq=config.train_freq,
         gradient_steps=config.gradient_steps,
         policy_kwargs=policy_kwargs(config),
@@ -1030,7 +1042,7 @@ def _add_demonstrations(
         config.seed,
         progress=config.progress,
     )
-    n = add_to_replay_buffer(model.replay_buffer, demos)
+    n = add_to_replay_buffer(model.replay_buffer, demos, timeout_terminal=config.timeout_terminal)
     if config.progress:
         print(f"replay buffer starts with {n} demonstration transitions ({demos.summary()})")
 

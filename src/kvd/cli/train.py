@@ -183,6 +183,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "projecting them",
     )
     p.add_argument(
+        "--timeout-terminal",
+        action="store_true",
+        default=None,
+        help="treat the step limit as the end of the episode in SAC's targets (no bootstrapping "
+        "past it; SB3's default bootstraps, which pays a policy that expects to miss for leaving "
+        "the movement range: docs/generalization.md)",
+    )
+    p.add_argument(
         "--project-features",
         type=int,
         metavar="K",
@@ -266,6 +274,7 @@ DEFAULTS: dict[str, Any] = {
     "success_region": "point",
     "slack_margin": None,
     "normalize_features": False,
+    "timeout_terminal": False,
     "project_features": None,
 }
 # Option -> the TrainConfig field it sets; the ones not here go into TrainConfig.env.
