@@ -144,3 +144,22 @@ def test_config_refuses_negative_demos_and_old_configs_load_without_them():
     d = json.loads(cfg.to_json())
     del d["demo_episodes"]
     assert TrainConfig.from_json(json.dumps(d)).demo_episodes == 0
+
+
+def test_timeout_terminal_marks_an_episodes_last_move_done(lsa_demos):
+    env = make_env(TrainConfig(**STATE_LSA))
+    space, actions = env.observation_space, env.action_space
+    env.close()
+    cut = lsa_demos.head(1)  # an episode cut before its last move: it ends in a truncation
+    keep = np.arange(len(cut)) < len(cut) - 1
+    truncated = dataclasses.replace(
+        cut,
+        **{f: getattr(cut, f)[keep] for f in demos_mod._FIELDS},
+    ).extend(lsa_demos.head(1))
+    ends = np.append(truncated.episode[1:] != truncated.episode[:-1], True)
+    assert ends.sum() == 2 and not truncated.terminated[ends][0]
+    for timeout_terminal in (False, True):
+        buf = ReplayBuffer(500, space, actions, n_envs=1, handle_timeout_termination=False)
+        n = add_to_replay_buffer(buf, truncated, timeout_terminal=timeout_terminal)
+        want = truncated.terminated | (ends if timeout_terminal else False)
+        np.testing.assert_array_equal(buf.dones[:n, 0], want)

@@ -365,3 +365,31 @@ def test_init_from_refuses_weights_of_another_observation_and_carries_the_lineag
     assert child.init_phantom_seeds == ((0, 40), (100, 200))
     with pytest.raises(ValueError, match="init_phantom_seeds"):
         TrainConfig(**TINY, variant="state", init_from=parent, init_phantom_seeds=((5, 5),))
+
+
+@pytest.mark.parametrize("timeout_terminal", [False, True])
+def test_timeout_terminal_ends_the_episode_at_the_step_limit_in_sacs_targets(
+    timeout_terminal, tmp_path
+):
+    import numpy as np
+    from stable_baselines3.common.save_util import load_from_pkl
+
+    from kvd.agents.export import train_command
+
+    cfg = TrainConfig(
+        variant="state",
+        timeout_terminal=timeout_terminal,
+        **{**TINY, "total_steps": 100, "checkpoint_every": 100, "env": {"max_episode_steps": 4}},
+    )
+    assert TrainConfig.from_json(cfg.to_json()) == cfg
+    assert ("--timeout-terminal" in train_command(cfg)) is timeout_terminal
+    train(cfg, tmp_path, platform_factory=FakePlatform)
+    buf = load_from_pkl(tmp_path / "checkpoints" / "sac_replay_buffer_100_steps.pkl")
+    ends = buf.dones[: buf.pos, 0] > 0  # every episode end, truncations included
+    truncated = buf.timeouts[: buf.pos, 0] > 0
+    counted = ends & ~truncated  # the ends SAC does not bootstrap past
+    assert ends.sum() >= 100 // 4 // 2  # 4-step episodes: many end at the limit
+    if timeout_terminal:
+        assert not truncated.any() and counted.sum() == ends.sum()
+    else:
+        assert truncated.any() and counted.sum() < ends.sum()

@@ -233,6 +233,9 @@ def test_remaining_geodesic_goes_into_the_env_config_and_the_command(tmp_path):
     assert "state_path_ahead" not in near.env
     with pytest.raises(ValueError, match="does not observe"):
         _config(_args("--out", str(tmp_path), "--variant", "kvd", "--state-path-ahead"))
+    terminal = _config(_args("--out", str(tmp_path), "--timeout-terminal"))
+    assert terminal.timeout_terminal and "--timeout-terminal" in train_command(terminal)
+    assert not near.timeout_terminal and "--timeout-terminal" not in train_command(near)
     with pytest.raises(ValueError, match="does not observe"):
         _config(_args("--out", str(tmp_path), "--variant", "kvd", "--state-near-target"))
     section = _config(
