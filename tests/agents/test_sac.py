@@ -371,7 +371,6 @@ def test_init_from_refuses_weights_of_another_observation_and_carries_the_lineag
 def test_timeout_terminal_ends_the_episode_at_the_step_limit_in_sacs_targets(
     timeout_terminal, tmp_path
 ):
-    import numpy as np
     from stable_baselines3.common.save_util import load_from_pkl
 
     from kvd.agents.export import train_command
