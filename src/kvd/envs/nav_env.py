@@ -71,8 +71,8 @@ STATE_HEADING_FEATURES = ("tip_heading_x", "tip_heading_y")
 #: did not bring the tip closer through the lumen (accumulated translation minus geodesic
 #: progress since reset), mm / 100.
 STATE_SLACK_FEATURES = ("slack",)
-#: Entries appended (last) with ``NavEnvConfig.state_near_target``: the tip -> target offset at
-#: a finer scale than ``to_target``, mm / 10 clipped to +-2.
+#: Entries appended (after the slack) with ``NavEnvConfig.state_near_target``: the tip ->
+#: target offset at a finer scale than ``to_target``, mm / 10 clipped to +-2.
 STATE_NEAR_FEATURES = ("near_target_x", "near_target_y")
 #: How far past the path point nearest the tip ``NavEnvConfig.state_path_ahead`` looks (mm).
 PATH_AHEAD_MM = (20.0, 40.0)
