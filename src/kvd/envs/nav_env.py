@@ -838,17 +838,18 @@ class GuidewireNavEnv(gym.Env):
         mm = cal.mm_per_px
         path = self._path_px
         j = int(info["path_index"])
-        ahead = max(int(round(cfg.state_lookahead_mm / mm)), 1)
-        # points_px are 8-connected pixel steps: index distance ~ px distance along the path.
-        k = min(j + ahead, len(path) - 1)
-        direction = path[k] - path[j]
+
+        def ahead(distance_mm: float) -> np.ndarray:
+            # points_px are 8-connected pixel steps: index distance ~ px distance along the path.
+            return path[min(j + max(int(round(distance_mm / mm)), 1), len(path) - 1)]
+
+        direction = ahead(cfg.state_lookahead_mm) - path[j]
         norm = float(np.hypot(*direction))
         direction = direction / norm if norm > 0 else np.zeros(2)
-        ahead_mm = []
-        if cfg.state_path_ahead:
-            for far in PATH_AHEAD_MM:
-                point = path[min(j + max(int(round(far / mm)), 1), len(path) - 1)]
-                ahead_mm.append(np.clip((point - self._tip) * mm / 40.0, -2.0, 2.0))
+        ahead_mm = [
+            np.clip((ahead(far) - self._tip) * mm / 40.0, -2.0, 2.0)
+            for far in (PATH_AHEAD_MM if cfg.state_path_ahead else ())
+        ]
         total = self._remaining_total
         limits = cfg.limits
         span = limits.forward_range_mm + limits.backward_range_mm
