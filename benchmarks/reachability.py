@@ -140,7 +140,7 @@ def main() -> None:
         un = [x for x in r if not x[3]]
         print(f"unreached_{target}: {' '.join(str(x[0]) for x in un) or '-'}")
         print(
-            f"closest_mm_{target}: {' '.join(f'{x[4]:.1f}' for x in un) or '-'} (tolerance {tol:.2f})"
+            f"closest_mm_{target}: {' '.join(f'{x[4]:.2f}' for x in un) or '-'} (tolerance {tol:.2f})"
         )
     print(f"wall_s: {time.perf_counter() - t0:.0f}")
 
