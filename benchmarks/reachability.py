@@ -38,18 +38,13 @@ SPIRALS_DEG = (15.0, -15.0, 30.0, -30.0, 45.0, -45.0)
 SPIRAL_MOVES = 12
 
 
-def _clip(platform, t_mm: float) -> float:
-    """A push/pull shortened to stay in the movement range (as the env and the controller do)."""
-    lim = platform.limits
-    acc = platform.accumulated_translation_mm
-    return min(max(acc + t_mm, -lim.backward_range_mm), lim.forward_range_mm) - acc
-
-
 def search(platform, goal, tol_mm: float) -> tuple[bool, float, int]:
     """Search from the platform's state for a tip within ``tol_mm`` of ``goal`` in the image
     plane. Returns (found, closest in-plane distance, moves of the try that found it, else
     of all tries); restores the state."""
     import numpy as np
+
+    from kvd.sim.scripted import clip_to_range
 
     def dist() -> float:
         return float(np.linalg.norm(platform.ground_truth().tip_mm[:2] - goal[:2]))
@@ -70,7 +65,7 @@ def search(platform, goal, tol_mm: float) -> tuple[bool, float, int]:
         for seq in tries:
             platform.set_state(saved)
             for k, (t_mm, r_deg) in enumerate(seq):
-                platform.move(_clip(platform, t_mm), r_deg)
+                platform.move(clip_to_range(platform, t_mm), r_deg)
                 tried += 1
                 d = dist()
                 closest = min(closest, d)

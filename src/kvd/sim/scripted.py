@@ -44,6 +44,7 @@ __all__ = [
     "REFERENCE_WIDTH_PX",
     "WALL_MARGIN_SAMPLES",
     "ScriptedConfig",
+    "clip_to_range",
     "RelayedWire",
     "ScriptedResult",
     "Send",
@@ -281,7 +282,7 @@ def drive_to_target(
         if move is None:
             break
         t_mm, r_deg = move
-        t_mm = _clip_to_range(platform, t_mm)
+        t_mm = clip_to_range(platform, t_mm)
         if abs(t_mm) < 1e-9 and r_deg == 0.0:
             break  # at the end of the movement range with nothing left to do
         report = platform.move(t_mm, r_deg)
@@ -733,7 +734,7 @@ class _Driver:
         peak, n_peak = -math.inf, 0
         for k in range(max_moves):
             r_deg = rotation_deg / n_turn if k < n_turn else 0.0
-            t_mm = _clip_to_range(self.bench, advance_mm)
+            t_mm = clip_to_range(self.bench, advance_mm)
             self.bench.move(t_mm, r_deg)
             self.rehearsed_moves += 1
             moves.append((t_mm, r_deg))
@@ -765,7 +766,7 @@ class _Driver:
             )
 
 
-def _clip_to_range(platform: Any, t_mm: float) -> float:
+def clip_to_range(platform: Any, t_mm: float) -> float:
     """Shorten a push/pull so the accumulated translation stays inside [-d_b, d_f]."""
     lim = platform.limits
     acc = platform.accumulated_translation_mm
