@@ -44,7 +44,7 @@ def search(platform, goal, tol_mm: float) -> tuple[bool, float, int]:
     of all tries); restores the state."""
     import numpy as np
 
-    from kvd.sim.scripted import clip_to_range
+    from kvd.experts.scripted import clip_to_range
 
     def dist() -> float:
         return float(np.linalg.norm(platform.ground_truth().tip_mm[:2] - goal[:2]))
@@ -92,8 +92,8 @@ def main() -> None:
     from kvd.evaluation.generalization import select_seeds
     from kvd.phantom import Phantom
     from kvd.sim import CameraConfig, SimPlatform
-    from kvd.sim._navigation import Locator
-    from kvd.sim.scripted import ScriptedConfig, drive_to_target, tolerance_mm
+    from kvd.phantom.navigation import Locator
+    from kvd.experts.scripted import ScriptedConfig, drive_to_target, tolerance_mm
 
     cfg = ScriptedConfig(success_region="section")
     camera = CameraConfig(width_px=612, height_px=512)

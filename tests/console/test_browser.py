@@ -91,7 +91,7 @@ def test_drive_into_a_branch_with_the_keyboard_then_stop(page, sim_session):
     import minari
 
     from kvd.console.scripted import StopDriving, drive
-    from kvd.sim.scripted import vessel_at
+    from kvd.phantom.navigation import vessel_at
 
     session = sim_session
     sim = session.inner

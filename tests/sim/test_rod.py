@@ -295,7 +295,7 @@ def test_branch_choice_follows_tip_rotation_on_the_default_phantom(default_phant
     (the LSA) unless the angled tip leads it along the arch: turned toward the ascending
     aorta (image left) it passes the LSA and LCA and enters the BCA.
     """
-    from kvd.sim.scripted import vessel_at
+    from kvd.phantom.navigation import vessel_at
 
     ends = {}
     for rot in range(0, 360, 20):

@@ -1,9 +1,9 @@
 """Scripted demonstrations in a training run's replay buffer (``kvd train --demos N``).
 
-The ground-truth scripted controller (:func:`kvd.sim.scripted.drive_to_target`) reaches
+The ground-truth scripted controller (:func:`kvd.experts.scripted.drive_to_target`) reaches
 targets the generalist misses: it pulls back out of a wrong branch and tries another
 rotation instead of feeding a stalled wire. Its moves are sent through the run's own env
-(:class:`kvd.sim.scripted.RelayedWire`), so each one is an ordinary transition of the env the
+(:class:`kvd.experts.scripted.RelayedWire`), so each one is an ordinary transition of the env the
 policy learns in (the same observation, action scaling, reward and episode end), and the
 transitions go into SAC's replay buffer before learning starts: the critic sees returns
 that recoveries earn from the first update on, and SAC then learns on its own. SB3 has no
@@ -151,7 +151,7 @@ def _one_episode(env: Any, seed: int, scripted_config: Any) -> Demonstrations:
     """One scripted episode through ``env``: its moves are the env's steps."""
     import gymnasium as gym
 
-    from kvd.sim.scripted import RelayedWire, StopDriving, drive_to_target
+    from kvd.experts.scripted import RelayedWire, StopDriving, drive_to_target
 
     nav = _nav_env(env)
     space = env.observation_space
@@ -191,7 +191,7 @@ def _one_episode(env: Any, seed: int, scripted_config: Any) -> Demonstrations:
             raise StopDriving
 
     if scripted_config is None and nav.config.success_region != "point":
-        from kvd.sim.scripted import ScriptedConfig
+        from kvd.experts.scripted import ScriptedConfig
 
         # the teacher counts arrival as the env does
         scripted_config = ScriptedConfig(success_region=nav.config.success_region)
@@ -231,7 +231,7 @@ def collect_scripted(
             observation space (the state vector, or an encoder's features).
         episodes: How many episodes in all (``start``'s included).
         seed: Run seed; episode ``i`` resets with ``seed + DEMO_SEED_OFFSET + i``.
-        scripted_config: A :class:`kvd.sim.scripted.ScriptedConfig` (None: the default, with
+        scripted_config: A :class:`kvd.experts.scripted.ScriptedConfig` (None: the default, with
             the env's ``success_region``).
         start: Episodes already collected (an interrupted collection); they are kept.
         on_episode: Called with everything collected so far after each episode (saving).

@@ -49,7 +49,7 @@ def _demo(args: argparse.Namespace) -> int:
     import numpy as np
 
     from kvd.sim import CameraConfig, SimPlatform
-    from kvd.sim.scripted import ScriptedConfig, drive_to_target
+    from kvd.experts.scripted import ScriptedConfig, drive_to_target
 
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)

@@ -1,6 +1,6 @@
 """A stand-in operator for console trials on the sim: the scripted controller, driving through the page.
 
-:func:`kvd.sim.scripted.drive_to_target` reads the simulator's ground truth (where a person
+:func:`kvd.experts.scripted.drive_to_target` reads the simulator's ground truth (where a person
 would look at the live view) and decides each move; here every move goes out through a
 ``send`` function instead of ``platform.move``: the control link's ``move`` command, or a
 sequence of key taps in a browser. So the moves take the path an operator's do (the
@@ -14,8 +14,8 @@ from collections.abc import Callable
 from typing import Any
 
 from kvd.platform import MotionReport
-from kvd.sim.scripted import RelayedWire as ConsoleWire
-from kvd.sim.scripted import Send, StopDriving
+from kvd.experts.scripted import RelayedWire as ConsoleWire
+from kvd.experts.scripted import Send, StopDriving
 
 __all__ = ["ConsoleWire", "Send", "StopDriving", "drive"]
 
@@ -36,12 +36,12 @@ def drive(
         send: Sends one move through the console (see :data:`Send`).
         on_step: ``(step, report, distance_mm)`` after each move; raise :class:`StopDriving`
             to end early.
-        config: A :class:`kvd.sim.scripted.ScriptedConfig`.
+        config: A :class:`kvd.experts.scripted.ScriptedConfig`.
 
     Returns:
         ``(ScriptedResult or None when stopped early, moves sent)``.
     """
-    from kvd.sim.scripted import drive_to_target
+    from kvd.experts.scripted import drive_to_target
 
     wire = ConsoleWire(sim, send)
     try:

@@ -27,15 +27,13 @@ from typing import Any
 import numpy as np
 
 from kvd.platform import Calibration, MotionReport
-from kvd.sim._navigation import (
+from kvd.experts.steering import Steering, rotate, unit
+from kvd.phantom.navigation import (
     WALL_MARGIN_SAMPLES,
     Locator,
     Ostium,
-    Steering,
     Where,
-    rotate,
     target_path_mm,
-    unit,
     vessel_at,
 )
 

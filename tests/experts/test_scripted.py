@@ -5,7 +5,7 @@ import pytest
 
 from kvd.sim import CameraConfig, SimPlatform, StartJitterConfig
 from kvd.sim.camera import fit_calibration
-from kvd.sim.scripted import (
+from kvd.experts.scripted import (
     ScriptedConfig,
     drive_to_target,
     target_path_mm,
@@ -134,7 +134,7 @@ def test_reaches_each_branch_on_most_random_phantoms(target):
 
 
 def test_section_region_counts_a_tip_beside_the_centre_line_at_the_target_depth(plat):
-    from kvd.sim.scripted import _Driver
+    from kvd.experts.scripted import _Driver
 
     with pytest.raises(ValueError, match="success_region"):
         ScriptedConfig(success_region="disc")
