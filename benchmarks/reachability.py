@@ -90,10 +90,10 @@ def main() -> None:
     from tqdm import tqdm
 
     from kvd.evaluation.generalization import select_seeds
-    from kvd.phantom import Phantom
-    from kvd.sim import CameraConfig, SimPlatform
-    from kvd.phantom.navigation import Locator
     from kvd.experts.scripted import ScriptedConfig, drive_to_target, tolerance_mm
+    from kvd.phantom import Phantom
+    from kvd.phantom.navigation import Locator
+    from kvd.sim import CameraConfig, SimPlatform
 
     cfg = ScriptedConfig(success_region="section")
     camera = CameraConfig(width_px=612, height_px=512)

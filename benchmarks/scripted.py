@@ -54,9 +54,9 @@ def main() -> None:
     from tqdm import tqdm
 
     from kvd.evaluation.generalization import select_seeds
+    from kvd.experts.scripted import ScriptedConfig, drive_to_target
     from kvd.phantom import Phantom
     from kvd.sim import CameraConfig, SimPlatform
-    from kvd.experts.scripted import ScriptedConfig, drive_to_target
 
     scripted = ScriptedConfig(max_steps=args.max_moves, success_region=args.success_region)
 

@@ -3,8 +3,6 @@
 import numpy as np
 import pytest
 
-from kvd.sim import CameraConfig, SimPlatform, StartJitterConfig
-from kvd.sim.camera import fit_calibration
 from kvd.experts.scripted import (
     ScriptedConfig,
     drive_to_target,
@@ -12,6 +10,8 @@ from kvd.experts.scripted import (
     tolerance_mm,
     vessel_at,
 )
+from kvd.sim import CameraConfig, SimPlatform, StartJitterConfig
+from kvd.sim.camera import fit_calibration
 
 SMALL = CameraConfig(width_px=612, height_px=512)
 TARGETS = ("LSA", "LCA", "BCA")

@@ -48,8 +48,8 @@ def _demo(args: argparse.Namespace) -> int:
     import cv2
     import numpy as np
 
-    from kvd.sim import CameraConfig, SimPlatform
     from kvd.experts.scripted import ScriptedConfig, drive_to_target
+    from kvd.sim import CameraConfig, SimPlatform
 
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)

@@ -13,9 +13,9 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Any
 
-from kvd.platform import MotionReport
 from kvd.experts.scripted import RelayedWire as ConsoleWire
 from kvd.experts.scripted import Send, StopDriving
+from kvd.platform import MotionReport
 
 __all__ = ["ConsoleWire", "Send", "StopDriving", "drive"]
 

@@ -26,7 +26,6 @@ from typing import Any
 
 import numpy as np
 
-from kvd.platform import Calibration, MotionReport
 from kvd.experts.steering import Steering, rotate, unit
 from kvd.phantom.navigation import (
     WALL_MARGIN_SAMPLES,
@@ -36,6 +35,7 @@ from kvd.phantom.navigation import (
     target_path_mm,
     vessel_at,
 )
+from kvd.platform import Calibration, MotionReport
 
 __all__ = [
     "PAPER_DELTA_PX",
