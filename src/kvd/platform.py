@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import abc
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -79,6 +80,9 @@ class MotionReport:
         stalled: True when the wire did not follow (buckled, blocked) during the move.
         tip_advance_mm: Net displacement of the tip along the wire's path, if known (sim).
         refused: True when safety refused the move (nothing moved).
+        interrupted: True when a STOP ended the move before it was done (or before it began):
+            the executed amounts say how much ran; a caller that loops over moves (a
+            retraction) ends there.
         message: Human-readable note (why refused/stalled), empty when all is well.
         extra: Platform-specific diagnostics (e.g. max penetration, segment stretch).
     """
@@ -94,6 +98,7 @@ class MotionReport:
     refused: bool = False
     message: str = ""
     extra: dict[str, float] = field(default_factory=dict)
+    interrupted: bool = False
 
     @property
     def motor_time_ms(self) -> float:
@@ -146,3 +151,56 @@ class Platform(abc.ABC):
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+class PlatformWrapper(Platform):
+    """A :class:`Platform` around another one that changes a part of it (like
+    ``gymnasium.Wrapper``): everything it does not override goes to :attr:`inner`.
+
+    ``reset``, ``capture``, ``move``, ``calibration``, ``accumulated_translation_mm``,
+    ``sheath_px`` and ``close`` are forwarded; so is any other attribute of the wrapped
+    platform (``phantom``, ``ground_truth``, ``config``, ``odometry_mm`` ...). A subclass
+    overrides what it changes and calls ``self.inner`` for the rest.
+
+    Args:
+        inner: The platform to wrap.
+    """
+
+    def __init__(self, inner: Platform) -> None:
+        self.inner = inner
+
+    def __getattr__(self, name: str) -> Any:
+        # Only reached for names this class and its subclass do not define.
+        if name == "inner":  # not set yet (unpickling, a failed __init__): no recursion
+            raise AttributeError(name)
+        return getattr(self.inner, name)
+
+    @property
+    def unwrapped(self) -> Platform:
+        """The innermost platform (the sim or the bench)."""
+        inner = self.inner
+        return inner.unwrapped if isinstance(inner, PlatformWrapper) else inner
+
+    @property
+    def calibration(self) -> Calibration:
+        return self.inner.calibration
+
+    @property
+    def accumulated_translation_mm(self) -> float:
+        return self.inner.accumulated_translation_mm
+
+    @property
+    def sheath_px(self) -> np.ndarray | None:
+        return self.inner.sheath_px
+
+    def reset(self, seed: int | None = None, *, rotation_deg: float = 0.0) -> None:
+        self.inner.reset(seed, rotation_deg=rotation_deg)
+
+    def capture(self) -> np.ndarray:
+        return self.inner.capture()
+
+    def move(self, translation_mm: float, rotation_deg: float) -> MotionReport:
+        return self.inner.move(translation_mm, rotation_deg)
+
+    def close(self) -> None:
+        self.inner.close()

@@ -4,16 +4,18 @@ controller, refused moves, STOP, the dead-man on a dropped or silent control lin
 from __future__ import annotations
 
 import json
+import time
 
 import pytest
 from starlette.websockets import WebSocketDisconnect
 
+from kvd.console import ConsoleError
 from tests.console.conftest import wait_for
 
 pytest.importorskip("fastapi")
 from fastapi.testclient import TestClient  # noqa: E402
 
-from kvd.console.app import CLOSE_DEADMAN, CLOSE_TAKEN, COOKIE, create_app  # noqa: E402
+from kvd.console.app import CLOSE_DEADMAN, CLOSE_TAKEN, create_app  # noqa: E402
 
 TOKEN = "test-token-123"
 
@@ -50,7 +52,8 @@ def test_every_request_needs_the_token(client):
     assert client.get("/static/console.js").status_code == 403
     page = client.get(f"/?token={TOKEN}")
     assert page.status_code == 200 and "STOP" in page.text
-    assert page.cookies.get(COOKIE) == TOKEN  # the page's own requests carry it as a cookie
+    # the page's own requests carry it as a cookie (the TestClient's server port is 80)
+    assert page.cookies.get("kvd_console_token_80") == TOKEN
     assert client.get("/static/console.js").status_code == 200
     fresh = TestClient(client.app)
     assert fresh.get("/api/state", headers={"Authorization": f"token {TOKEN}"}).status_code == 200
@@ -61,6 +64,18 @@ def test_every_request_needs_the_token(client):
         with pytest.raises(WebSocketDisconnect):
             with fresh.websocket_connect(f"{path}?token=wrong") as ws:
                 ws.receive_text()
+
+
+def test_the_cookie_is_the_ports_own_and_the_token_does_not_leak(client):
+    page = client.get(f"/?token={TOKEN}")
+    # Two consoles on one host (ports 8900, 8901) must not overwrite each other's cookie.
+    assert [c.name for c in page.cookies.jar] == ["kvd_console_token_80"]
+    for response in (page, client.get("/static/console.js"), client.get("/api/state")):
+        assert response.headers["Referrer-Policy"] == "no-referrer"
+        csp = response.headers["Content-Security-Policy"]
+        assert "connect-src 'self'" in csp and "ws:" not in csp  # no socket to other hosts
+    assert "history.replaceState" in client.get("/static/console.js").text
+    assert client.get("/api/state").status_code == 200  # by the cookie alone
 
 
 def test_a_foreign_origin_cannot_open_the_control_link(client):
@@ -182,3 +197,46 @@ def test_a_watcher_choosing_overlays_gets_a_new_frame(client):
         while "bytes" not in m or m["bytes"] is None:
             m = watcher.receive()
         assert m["bytes"][:2] == b"\xff\xd8" and first[:2] == b"\xff\xd8"
+
+
+def test_a_page_that_queues_commands_and_leaves_moves_nothing(session):
+    from kvd.console import ChunkConfig
+
+    # The wire 10 mm in, then a retraction paced like the robot (~0.6 s): the page's start
+    # and move wait behind it in the queue when the page goes.
+    session.start_trial("manual", "LSA").result(timeout=30)
+    session.move(10.0, 0.0).result(timeout=10)
+    session.stop()
+    wait_for(lambda: not session.state()["trial"]["active"] and not session.interrupt.is_set())
+    session.platform.config = ChunkConfig(chunk_mm=2.0, time_scale=1.0)
+    client = TestClient(create_app(session, TOKEN, deadman_s=5.0))
+    with client.websocket_connect(f"/ws/control?token={TOKEN}") as ws:
+        ws.receive_json()
+        ws.send_json({"type": "retract", "id": 1})
+        ws.send_json({"type": "start", "mode": "manual", "target": "LSA", "id": 2})
+        ws.send_json({"type": "move", "translation_mm": 3.0, "rotation_deg": 0.0, "id": 3})
+        wait_for(lambda: session.state()["busy"] == "retracting", what="the retraction")
+    wait_for(lambda: not session._commands and session.state()["busy"] is None)
+    time.sleep(0.3)  # a command still to run would start now
+    state = session.state()
+    assert state["trials_done"] == 1 and not state["trial"]["active"]  # no trial without a page
+    inserted = session.inner.accumulated_translation_mm
+    assert 0.0 < inserted < 10.0  # the retraction stopped with the link; nothing pushed
+    # With no page in control, the session refuses to start or move.
+    assert not state["controlled"]
+    with pytest.raises(ConsoleError, match="no page controls"):
+        session.start_trial("manual", "LSA")
+    with pytest.raises(ConsoleError, match="no page controls"):
+        session.move(1.0, 0.0)
+    assert session.inner.accumulated_translation_mm == inserted
+
+
+def test_commands_run_only_for_the_controlling_link(session):
+    client = TestClient(create_app(session, TOKEN, deadman_s=5.0))
+    with client.websocket_connect(f"/ws/control?token={TOKEN}") as ws:
+        ws.receive_json()
+        with pytest.raises(ConsoleError, match="does not come from the controlling page"):
+            session.start_trial("manual", "LSA")  # a caller without the link
+        _start_manual(ws)
+        ws.send_json({"type": "move", "translation_mm": 2.0, "rotation_deg": 0.0, "id": 2})
+        assert _result(ws, 2)["ok"]

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import time
 
 import numpy as np
 import pytest
@@ -171,3 +172,56 @@ def test_every_state_that_counts_a_key_move_names_its_press(make_session):
     for moves, press in seen:
         first_seen.setdefault(moves, press)
     assert [first_seen.get(start + k) for k in range(1, 6)] == [1, 2, 3, 4, 5]
+
+
+def _insert(s, total_mm: float) -> None:
+    """A manual trial that pushes the wire ``total_mm`` in, then ends (STOP)."""
+    s.start_trial("manual", "LSA").result(timeout=30)
+    for _ in range(round(total_mm / 5.0)):
+        assert not s.move(5.0, 0.0).result(timeout=10)["refused"]
+    s.stop()
+    _ended(s)
+    wait_for(lambda: s.state()["busy"] is None and not s.interrupt.is_set())
+
+
+def _idle(s) -> None:
+    wait_for(lambda: not s._commands and s.state()["busy"] is None, what="the worker idle")
+    time.sleep(0.2)  # anything still to run would start now
+    wait_for(lambda: not s._commands and s.state()["busy"] is None, what="the worker idle")
+
+
+def test_stop_ends_a_retraction(make_session):
+    s = make_session()
+    _insert(s, 20.0)
+    # Paced like the robot: each 2 mm chunk takes ~0.12 s, the whole retraction ~1.2 s.
+    s.platform.config = ChunkConfig(chunk_mm=2.0, time_scale=1.0)
+    fut = s.retract()
+    wait_for(lambda: s.inner.accumulated_translation_mm < 19.0, what="the retraction to start")
+    s.stop()
+    result = fut.result(timeout=10)
+    assert result["interrupted"] and "STOP" in result["message"]
+    _idle(s)
+    left = s.inner.accumulated_translation_mm
+    assert 14.0 <= left < 19.0  # the chunk in progress ended it; nothing ran after it
+    assert result["remaining_mm"] == pytest.approx(left)
+    # Nothing moves after a STOP until the operator acts: then the retraction may go on.
+    assert s.retract().result(timeout=20)["remaining_mm"] == pytest.approx(0.0, abs=1e-6)
+
+
+def test_stop_cancels_every_queued_command(make_session):
+    s = make_session()
+    _insert(s, 10.0)
+    s.platform.config = ChunkConfig(chunk_mm=2.0, time_scale=1.0)
+    retraction = s.retract()
+    start = s.start_trial("manual", "LCA")
+    move = s.move(3.0, 0.0)
+    wait_for(lambda: s.state()["busy"] == "retracting", what="the retraction to run")
+    s.stop("dead-man")
+    for fut in (start, move):
+        with pytest.raises(ConsoleError, match="cancelled by dead-man"):
+            fut.result(timeout=10)
+    assert retraction.result(timeout=10)["interrupted"]
+    _idle(s)
+    state = s.state()
+    assert state["trials_done"] == 1 and not state["trial"]["active"]
+    assert s.inner.accumulated_translation_mm > 0.0  # neither retracted to the end nor pushed

@@ -157,6 +157,37 @@ def test_retract_reports_a_platform_that_does_not_move():
     assert res.remaining_mm == 12.0
 
 
+def test_retract_ends_at_a_move_a_stop_interrupted():
+    # STOP at 11.25 mm in: the move in progress ends early, and no further move is sent.
+    class Stopped(FakePlatform):
+        def move(self, translation_mm, rotation_deg):
+            self.moves = getattr(self, "moves", 0) + 1
+            report = super().move(translation_mm / 2, rotation_deg)  # cut half-way
+            return dataclasses.replace(report, interrupted=True, message="stopped after 2 mm")
+
+    platform = Stopped()
+    platform._accumulated_mm = 11.25
+    res = retract(platform, 4.0)
+    assert platform.moves == 1 and res.moves == 1
+    assert res.interrupted and not res.complete and "STOP" in res.message
+    assert res.remaining_mm == pytest.approx(9.25)
+
+
+def test_a_platform_wrapper_forwards_everything_it_does_not_override():
+    from kvd.platform import PlatformWrapper
+
+    inner = FakePlatform()
+    wrapper = PlatformWrapper(inner)
+    wrapper.reset(seed=3)
+    report = wrapper.move(5.0, 10.0)
+    assert report.translation_mm == inner.accumulated_translation_mm == 5.0
+    assert wrapper.accumulated_translation_mm == 5.0 and wrapper.calibration == inner.calibration
+    assert wrapper.capture().shape == (128, 160) and wrapper.phantom is inner.phantom
+    assert PlatformTap(wrapper).unwrapped is inner  # through two layers
+    with pytest.raises(AttributeError):
+        _ = wrapper.no_such_attribute
+
+
 # ----------------------------------------------------------------------------- policy files
 
 

@@ -1,7 +1,9 @@
 """The console's web server: one static page, the live view and the control link (FastAPI).
 
 Routes (every one needs the session token, as Jupyter's do: ``?token=...`` in the URL the
-console prints, then a same-site cookie; ``Authorization: token ...`` also works):
+console prints, then a same-site cookie named after the console's port, so two consoles on
+one host keep their own; ``Authorization: token ...`` also works). The page removes the token
+from the address bar once loaded, and every response says ``Referrer-Policy: no-referrer``:
 
 - ``GET /``: the page (``static/index.html``; ``/static/`` has its script and style);
 - ``GET /api/state``: the session state as JSON (what the page shows);
@@ -12,7 +14,8 @@ console prints, then a same-site cookie; ``Authorization: token ...`` also works
   Commands: ``heartbeat``, ``jog``, ``start``, ``move``, ``takeover``, ``retract``, ``stop``,
   ``select_target``; those with an ``id`` get a ``result``. If the link drops or falls
   silent for ``deadman_s`` (the page sends a heartbeat every 0.5 s), the session stops the
-  robot and ends the trial (dead-man).
+  robot, ends the trial and cancels what the link had queued (dead-man); start and move are
+  refused while no page controls.
 
 The protocol is written out in ``docs/console.md``.
 """
@@ -41,7 +44,7 @@ try:  # at module level: FastAPI reads the endpoints' annotations from this modu
     from fastapi.staticfiles import StaticFiles
 except ImportError as _exc:
     raise ImportError(f"kvd console needs FastAPI and uvicorn: {CONSOLE_HINT}") from _exc
-COOKIE = "kvd_console_token"
+COOKIE = "kvd_console_token"  # + "_<port>": browsers share cookies between ports of a host
 #: Close codes of the control link.
 CLOSE_UNAUTHORIZED, CLOSE_TAKEN, CLOSE_DEADMAN = 4401, 4409, 4408
 
@@ -55,11 +58,21 @@ def _token_ok(expected: str, given: str | None) -> bool:
     return bool(given) and secrets.compare_digest(str(given).encode(), expected.encode())
 
 
-def _given_token(query: Any, headers: Any, cookies: Any) -> str | None:
+def cookie_name(port: int | None) -> str:
+    """The token cookie of the console on ``port`` (``kvd_console_token_8765``)."""
+    return f"{COOKIE}_{port}" if port else COOKIE
+
+
+def _port(scope: Any) -> int | None:
+    server = scope.get("server") or (None, None)
+    return server[1] if len(server) > 1 else None
+
+
+def _given_token(query: Any, headers: Any, cookies: Any, port: int | None) -> str | None:
     auth = headers.get("authorization", "")
     if auth.lower().startswith("token "):
         return auth[6:].strip()
-    return query.get("token") or cookies.get(COOKIE)
+    return query.get("token") or cookies.get(cookie_name(port))
 
 
 def _same_origin(headers: Any) -> bool:
@@ -109,19 +122,23 @@ def create_app(session: ConsoleSession, token: str, *, deadman_s: float = 2.0) -
 
     @app.middleware("http")
     async def require_token(request: Request, call_next: Any) -> Any:
-        given = _given_token(request.query_params, request.headers, request.cookies)
+        port = _port(request.scope)
+        given = _given_token(request.query_params, request.headers, request.cookies, port)
         if not _token_ok(token, given):
-            return PlainTextResponse(
+            response: Any = PlainTextResponse(
                 "kvd console: a valid token is required (open the URL the console printed)",
                 status_code=403,
             )
-        response = await call_next(request)
-        if request.query_params.get("token"):
-            response.set_cookie(COOKIE, token, httponly=True, samesite="strict")
+        else:
+            response = await call_next(request)
+            if request.query_params.get("token"):
+                response.set_cookie(cookie_name(port), token, httponly=True, samesite="strict")
         response.headers["Cache-Control"] = "no-store"
         response.headers["X-Frame-Options"] = "DENY"
+        response.headers["Referrer-Policy"] = "no-referrer"
+        # 'self' covers the page's own ws:// and wss:// (CSP level 3), nothing else.
         response.headers["Content-Security-Policy"] = (
-            "default-src 'self'; img-src 'self' blob: data:; connect-src 'self' ws: wss:"
+            "default-src 'self'; img-src 'self' blob: data:; connect-src 'self'"
         )
         return response
 
@@ -136,7 +153,7 @@ def create_app(session: ConsoleSession, token: str, *, deadman_s: float = 2.0) -
     app.mount("/static", StaticFiles(directory=str(static)), name="static")
 
     def ws_allowed(ws: WebSocket) -> bool:
-        given = _given_token(ws.query_params, ws.headers, ws.cookies)
+        given = _given_token(ws.query_params, ws.headers, ws.cookies, _port(ws.scope))
         return _token_ok(token, given) and _same_origin(ws.headers)
 
     @contextlib.contextmanager
@@ -180,7 +197,6 @@ def create_app(session: ConsoleSession, token: str, *, deadman_s: float = 2.0) -
                     sent = False
                     if session.version != sent_version:
                         st = session.state()
-                        st["controlled"] = control["ws"] is not None
                         sent_version = st["version"]
                         await ws.send_text(json.dumps(st))
                         sent = True
@@ -214,7 +230,7 @@ def create_app(session: ConsoleSession, token: str, *, deadman_s: float = 2.0) -
             )
             await ws.close(code=CLOSE_TAKEN, reason="another page controls")
             return
-        session._changed()  # watchers learn that someone controls
+        link = session.attach_control()  # watchers learn that someone controls
         await ws.send_text(json.dumps({"type": "control", "granted": True}))
         pending: set[asyncio.Task] = set()
         reason = "control connection lost"
@@ -227,7 +243,7 @@ def create_app(session: ConsoleSession, token: str, *, deadman_s: float = 2.0) -
                     await ws.close(code=CLOSE_DEADMAN, reason=reason)
                     break
                 msg = _parse(text)
-                task = await _command(session, ws, msg)
+                task = await _command(session, ws, msg, link)
                 if task is not None:
                     pending.add(task)
                     task.add_done_callback(pending.discard)
@@ -235,9 +251,9 @@ def create_app(session: ConsoleSession, token: str, *, deadman_s: float = 2.0) -
             pass
         finally:
             control["ws"] = None
-            session.stop(reason)
-            # Commands already queued finish (their replies go nowhere): a start or a move
-            # cut off by cancelling would leave the session not knowing what happened.
+            # STOP, and every command this link queued is cancelled: nothing it sent runs
+            # without it (a queued start would otherwise run the policy unattended).
+            session.detach_control(link, reason)
 
     return app
 
@@ -250,8 +266,9 @@ def _parse(text: str) -> dict[str, Any]:
     return msg if isinstance(msg, dict) else {"type": "invalid", "text": text[:80]}
 
 
-async def _command(session: ConsoleSession, ws: Any, msg: dict[str, Any]) -> Any:
-    """Carry out one control message; commands with a future answer when it resolves."""
+async def _command(session: ConsoleSession, ws: Any, msg: dict[str, Any], link: int) -> Any:
+    """Carry out one control message of control link ``link``; commands with a future answer
+    when it resolves."""
     kind = msg.get("type")
     ref = msg.get("id")
 
@@ -278,6 +295,7 @@ async def _command(session: ConsoleSession, ws: Any, msg: dict[str, Any]) -> Any
                 float(msg.get("rotate", 0.0)),
                 float(msg.get("speed", session.config.default_speed)),
                 int(msg.get("press", 0)),
+                link=link,
             )
             return None
         if kind == "select_target":
@@ -285,16 +303,18 @@ async def _command(session: ConsoleSession, ws: Any, msg: dict[str, Any]) -> Any
             return None
         if kind == "start":
             fut = session.start_trial(
-                str(msg.get("mode")), str(msg.get("target")), msg.get("policy")
+                str(msg.get("mode")), str(msg.get("target")), msg.get("policy"), link=link
             )
         elif kind == "move":
             fut = session.move(
-                float(msg.get("translation_mm", 0.0)), float(msg.get("rotation_deg", 0.0))
+                float(msg.get("translation_mm", 0.0)),
+                float(msg.get("rotation_deg", 0.0)),
+                link=link,
             )
         elif kind == "takeover":
-            fut = session.take_over()
+            fut = session.take_over(link=link)
         elif kind == "retract":
-            fut = session.retract()
+            fut = session.retract(link=link)
         else:
             raise ConsoleError(f"unknown command {kind!r}")
     except (ConsoleError, TypeError, ValueError) as exc:

@@ -13,19 +13,23 @@ another thread. Cut into chunks of ``chunk_mm`` / ``chunk_deg`` (rotation first,
 translation, as ``Platform.move`` does it), a STOP waits at most one chunk's motor time.
 On the sim, ``time_scale`` sleeps each chunk's motor time, so the simulated bench takes the
 robot's time and the console's wall times mean what they mean on the bench.
+
+A STOP ends every motion: the move in progress after its chunk, and everything after it
+until the session clears the interrupt (the operator's next command): a move then returns at
+once, ``interrupted``, so a retraction (``kvd.evaluation.retract``, which ends on an
+interrupted move) stops too. A reset retracts through the same chunks before it resets the
+wrapped platform, so the retraction before a trial stops as well.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
 
-import numpy as np
-
-from kvd.platform import Calibration, MotionReport, Platform
+from kvd.platform import MotionReport, Platform, PlatformWrapper
 from kvd.robot import ActionLimits
 
 
@@ -65,12 +69,20 @@ def _pieces(total: float, chunk: float) -> list[float]:
 
 
 def combine_reports(
-    translation_mm: float, rotation_deg: float, parts: list[MotionReport], note: str = ""
+    translation_mm: float,
+    rotation_deg: float,
+    parts: list[MotionReport],
+    note: str = "",
+    *,
+    interrupted: bool = False,
 ) -> MotionReport:
     """One :class:`MotionReport` of a move executed as ``parts`` (executed amounts, motor times
-    and tip advance summed; stalled if any part stalled; refused only if nothing ran)."""
+    and tip advance summed; stalled if any part stalled; refused only if nothing ran;
+    interrupted if a STOP ended it or any part)."""
     if not parts:
-        return MotionReport(translation_mm, rotation_deg, 0.0, 0.0, 0.0, 0.0, message=note)
+        return MotionReport(
+            translation_mm, rotation_deg, 0.0, 0.0, 0.0, 0.0, message=note, interrupted=interrupted
+        )
     refused = all(p.refused for p in parts)
     messages = [m for m in dict.fromkeys(p.message for p in parts) if m]
     if note:
@@ -93,11 +105,20 @@ def combine_reports(
         refused=refused,
         message="; ".join(messages),
         extra=extra,
+        interrupted=interrupted or any(p.interrupted for p in parts),
     )
 
 
-class StoppablePlatform(Platform):
+class MotionStopped(RuntimeError):
+    """A STOP came before a reset's retraction was done; nothing more moved."""
+
+
+class StoppablePlatform(PlatformWrapper):
     """A :class:`Platform` whose moves stop at the next chunk once ``interrupt`` is set.
+
+    While ``interrupt`` is set nothing moves at all: a move returns at once with
+    ``interrupted`` set and nothing executed, so a loop of moves (a retraction) ends at the
+    STOP instead of running on unpaced. The session clears it when the operator acts again.
 
     Args:
         inner: The session's platform (sim or bench).
@@ -117,41 +138,33 @@ class StoppablePlatform(Platform):
         interrupt: threading.Event | None = None,
         on_chunk: Callable[[], None] | None = None,
     ) -> None:
-        self.inner = inner
+        super().__init__(inner)
         self.limits = limits
         self.config = config or ChunkConfig()
         self.interrupt = interrupt or threading.Event()
         self.on_chunk = on_chunk
         self.rotation_deg = 0.0  # executed rotation since the last reset (readout)
-
-    def __getattr__(self, name: str) -> Any:
-        # phantom, ground_truth, odometry_mm ... of the wrapped platform (only names this
-        # class does not define reach here).
-        if name == "inner":
-            raise AttributeError(name)
-        return getattr(self.inner, name)
-
-    @property
-    def calibration(self) -> Calibration:
-        return self.inner.calibration
-
-    @property
-    def accumulated_translation_mm(self) -> float:
-        return self.inner.accumulated_translation_mm
-
-    @property
-    def sheath_px(self) -> np.ndarray | None:
-        return self.inner.sheath_px
+        self.last_report: MotionReport | None = None  # of the last move (the session reads it)
 
     def reset(self, seed: int | None = None, *, rotation_deg: float = 0.0) -> None:
+        """Retract what is inserted, chunk by chunk (a STOP ends it), then reset the wrapped
+        platform (which on the bench has nothing left to retract).
+
+        Raises:
+            MotionStopped: A STOP came before or during the retraction.
+        """
+        from kvd.evaluation.rollout import retract
+
+        if self.interrupt.is_set():
+            raise MotionStopped("STOP: the reset did not start")
+        if abs(self.inner.accumulated_translation_mm) > 1e-6:
+            r = retract(self, self.limits.max_translation_mm)
+            if r.interrupted:
+                raise MotionStopped(
+                    f"STOP during the retraction of the reset ({r.remaining_mm:+.1f} mm left)"
+                )
         self.inner.reset(seed, rotation_deg=rotation_deg)
         self.rotation_deg = rotation_deg
-
-    def capture(self) -> np.ndarray:
-        return self.inner.capture()
-
-    def close(self) -> None:
-        self.inner.close()
 
     def _wait(self, report: MotionReport) -> bool:
         """Pace one chunk; True when STOP came (during the wait or before)."""
@@ -164,9 +177,18 @@ class StoppablePlatform(Platform):
         """Rotate then translate, chunk by chunk, until done or interrupted.
 
         A move whose translation would leave the movement range goes to the wrapped platform
-        whole: its guard refuses it and nothing moves.
+        whole: its guard refuses it and nothing moves. While ``interrupt`` is set, nothing
+        moves and the report says ``interrupted``.
         """
-        t, r = float(translation_mm), float(rotation_deg)
+        report = self._move(float(translation_mm), float(rotation_deg))
+        self.last_report = report
+        return report
+
+    def _move(self, t: float, r: float) -> MotionReport:
+        if self.interrupt.is_set():
+            return MotionReport(
+                t, r, 0.0, 0.0, 0.0, 0.0, interrupted=True, message="not started: STOP"
+            )
         if not (math.isfinite(t) and math.isfinite(r)):
             return self.inner.move(t, r)  # the platform's own error for a bad command
         if not self.limits.in_range(self.inner.accumulated_translation_mm + t):
@@ -177,22 +199,23 @@ class StoppablePlatform(Platform):
         if not steps:
             return self.inner.move(0.0, 0.0)
         parts: list[MotionReport] = []
-        note = ""
+        note, stopped = "", False
         for i, (ct, cr) in enumerate(steps):
             report = self.inner.move(ct, cr)
             parts.append(report)
             self.rotation_deg += report.rotation_deg
             if report.refused:
                 break
-            stopped = self._wait(report)
-            if stopped and i < len(steps) - 1:
-                note = (
-                    f"stopped after {sum(p.translation_mm for p in parts):+.1f} of {t:+.1f} mm, "
-                    f"{sum(p.rotation_deg for p in parts):+.0f} of {r:+.0f} deg"
-                )
+            stopped = self._wait(report) or report.interrupted
+            if stopped:
+                if i < len(steps) - 1:
+                    note = (
+                        f"stopped after {sum(p.translation_mm for p in parts):+.1f} of "
+                        f"{t:+.1f} mm, {sum(p.rotation_deg for p in parts):+.0f} of {r:+.0f} deg"
+                    )
                 break
             if i < len(steps) - 1 and self.on_chunk is not None:
                 self.on_chunk()
         if len(parts) == 1 and not note:
-            return parts[0]
-        return combine_reports(t, r, parts, note)
+            return dataclasses.replace(parts[0], interrupted=True) if stopped else parts[0]
+        return combine_reports(t, r, parts, note, interrupted=stopped)

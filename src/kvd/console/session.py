@@ -12,19 +12,21 @@ the nav env (:class:`kvd.envs.GuidewireNavEnv`) over a :class:`StoppablePlatform
   between two steps, or inside one at the next chunk of the move.
 
 STOP (:meth:`ConsoleSession.stop`) may come from any thread: it cuts the move in progress
-at its next chunk, drops held input and ends the trial, which is saved (JSON, and one Minari
-episode). Any error while moving stops the motors and puts the session in a fault state that
-refuses further motion (restart the console after checking the bench), as ``kvd run`` stops
-on every error.
+at its next chunk, drops held input, fails every command still queued, and ends the trial,
+which is saved (JSON, and one Minari episode). A retraction in progress ends too, and nothing
+moves until the operator's next command. Served by the web app, the session takes commands
+only from the one control link (:meth:`ConsoleSession.attach_control`): each queued command
+carries the link that sent it and is dropped when that link is gone, and start, move and
+retract are refused while no page controls. Any error while moving stops the motors and puts
+the session in a fault state that refuses further motion (restart the console after checking
+the bench), as ``kvd run`` stops on every error.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import datetime as _dt
-import json
 import math
-import queue
 import threading
 import time
 from collections import deque
@@ -37,6 +39,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from kvd import atomic
 from kvd.console.config import ConsoleConfig, ConsoleError, PolicyChoice
 from kvd.console.motion import StoppablePlatform
 from kvd.console.trials import trial_path
@@ -121,6 +124,17 @@ class _Trial:
 EnvOverrides = Callable[[str, NavEnvConfig], dict[str, Any]]
 
 
+@dataclass(frozen=True)
+class _Command:
+    """A queued command: what, for whom, and the STOP count and control link it was sent under."""
+
+    name: str
+    args: tuple
+    future: Future
+    stops: int
+    link: int | None
+
+
 class ConsoleSession:
     """The console's state and its worker thread (see the module docstring).
 
@@ -182,7 +196,11 @@ class ConsoleSession:
         self._loaded: dict[str, Any] = {}
         self._lock = threading.RLock()
         self._wake = threading.Condition(self._lock)
-        self._commands: queue.SimpleQueue[tuple[str, tuple, Future]] = queue.SimpleQueue()
+        self._commands: deque[_Command] = deque()  # guarded by _lock
+        self._stops = 0  # STOPs so far: a command queued before the last one is not run
+        self.control_required = False  # set by the web app: commands need the control link
+        self._control_link: int | None = None
+        self._links = 0
         self._jog = _Jog(speed=self.config.default_speed)
         self._trial: _Trial | None = None
         self._trials_done = 0
@@ -209,12 +227,17 @@ class ConsoleSession:
         self._thread.start()
 
     # ================================================================== commands (any thread)
-    def start_trial(self, mode: str, target: str, policy: str | None = None) -> Future:
+    def start_trial(
+        self, mode: str, target: str, policy: str | None = None, *, link: int | None = None
+    ) -> Future:
         """Queue a new trial: ``mode`` manual or autonomous (with ``policy``), for ``target``.
+        ``link``: the control link that asks (:meth:`attach_control`; needed when
+        :attr:`control_required`).
 
         Raises:
-            ConsoleError: Unknown mode, target or policy, or a fault.
+            ConsoleError: Unknown mode, target or policy, a fault, or no control link.
         """
+        self._check_link(link)
         if mode not in ("manual", "autonomous"):
             raise ConsoleError(f"mode must be 'manual' or 'autonomous', got {mode!r}")
         if target not in TARGETS:
@@ -227,7 +250,8 @@ class ConsoleSession:
                     f"unknown policy {policy!r}: choose one of {sorted(self.policies)}"
                 )
         self._check_fault()
-        return self._queue("start", mode, target, policy if mode == "autonomous" else None)
+        policy = policy if mode == "autonomous" else None
+        return self._queue("start", mode, target, policy, link=link)
 
     def select_target(self, target: str) -> None:
         """Show ``target`` on the view before a trial starts."""
@@ -237,10 +261,13 @@ class ConsoleSession:
             self._selected_target = target
             self._changed()
 
-    def jog(self, push: float, rotate: float, speed: float, press: int) -> None:
+    def jog(
+        self, push: float, rotate: float, speed: float, press: int, *, link: int | None = None
+    ) -> None:
         """Held operator input: axes in [-1, 1] (+push: insert, +rotate: counter-clockwise),
         ``speed`` in (0, 1], ``press`` a number that changes with every new press. The page
         repeats it while the input is held; all zero releases it."""
+        self._check_link(link)
         values = (push, rotate, speed)
         if not all(isinstance(v, (int, float)) and math.isfinite(v) for v in values):
             raise ConsoleError(f"jog values must be finite numbers, got {values!r}")
@@ -259,32 +286,40 @@ class ConsoleSession:
             j.push, j.rotate, j.last_t = push, rotate, now
             self._wake.notify_all()
 
-    def move(self, translation_mm: float, rotation_deg: float) -> Future:
+    def move(
+        self, translation_mm: float, rotation_deg: float, *, link: int | None = None
+    ) -> Future:
         """One operator move (the page's API; the scripted controller uses it): executed as one
-        env step through the same guard as the increments. The future gives its report."""
+        env step through the same guard as the increments. The future gives its report
+        (``interrupted`` when a STOP cut it)."""
+        self._check_link(link)
         values = (translation_mm, rotation_deg)
         if not all(isinstance(v, (int, float)) and math.isfinite(v) for v in values):
             raise ConsoleError(f"move needs finite numbers, got {values!r}")
         self._check_fault()
-        return self._queue("move", float(translation_mm), float(rotation_deg))
+        return self._queue("move", float(translation_mm), float(rotation_deg), link=link)
 
-    def take_over(self) -> Future:
+    def take_over(self, *, link: int | None = None) -> Future:
         """The operator takes over the running autonomous trial (it goes on as manual)."""
+        self._check_link(link)
         with self._lock:
             t = self._trial
             if t is None or not t.active or t.mode != "autonomous":
                 raise ConsoleError("no autonomous trial is running")
             self.interrupt.set()  # the policy's move in progress ends at its next chunk
-        return self._queue("takeover")
+        return self._queue("takeover", link=link)
 
-    def retract(self) -> Future:
+    def retract(self, *, link: int | None = None) -> Future:
         """Pull the wire back to the start of the movement range (no trial may be running)."""
+        self._check_link(link)
         self._check_fault()
-        return self._queue("retract")
+        return self._queue("retract", link=link)
 
     def stop(self, reason: str = "STOP") -> None:
-        """Stop now: cut the move in progress, drop held input, end the running trial."""
+        """Stop now: cut the move in progress (a retraction included), drop held input, fail
+        every queued command, end the running trial; nothing moves until the next command."""
         with self._lock:
+            self._stops += 1
             self.interrupt.set()
             self._jog.push = self._jog.rotate = 0.0
             self._jog.pending = None
@@ -292,8 +327,37 @@ class ConsoleSession:
                 self._stop_reason = reason
             self._wake.notify_all()
             running = self._trial is not None and self._trial.active
-        if running or self._busy:
-            self._event("warning", f"{reason}: stopping")
+            queued = list(self._commands)
+            self._commands.clear()
+        dropped = sum(_fail(cmd.future, f"cancelled by {reason}") for cmd in queued)
+        if running or self._busy or dropped:
+            more = f"; {dropped} queued command(s) cancelled" if dropped else ""
+            self._event("warning", f"{reason}: stopping{more}")
+
+    def attach_control(self) -> int:
+        """A control link (the page that drives) connected: returns its number, which its
+        commands carry. From the first one on, commands without the current link are
+        refused (:attr:`control_required`)."""
+        with self._lock:
+            self._links += 1
+            self._control_link = self._links
+            self.control_required = True
+            self._changed()
+            return self._links
+
+    def detach_control(self, link: int, reason: str) -> None:
+        """The control link ``link`` is gone (closed, dropped, dead-man): STOP with ``reason``;
+        its queued commands are cancelled and nothing it sent runs any more."""
+        with self._lock:
+            if self._control_link == link:
+                self._control_link = None
+            self._changed()
+        self.stop(reason)
+
+    @property
+    def controlled(self) -> bool:
+        """Whether a control link is connected."""
+        return self._control_link is not None
 
     def close(self) -> None:
         """Stop, save the running trial, retract the wire and release the platform."""
@@ -399,18 +463,27 @@ class ConsoleSession:
                     "last_press": self._last_press,
                     "busy": self._busy,
                     "fault": self._fault,
+                    "controlled": self._control_link is not None,
                     "events": list(self._events)[-20:],
                     "frame_seq": self._view.seq,
                 }
             )
 
     # ================================================================== internals
-    def _queue(self, name: str, *args: Any) -> Future:
+    def _queue(self, name: str, *args: Any, link: int | None = None) -> Future:
         fut: Future = Future()
-        self._commands.put((name, args, fut))
         with self._lock:
+            self._commands.append(_Command(name, args, fut, self._stops, link))
             self._wake.notify_all()
         return fut
+
+    def _check_link(self, link: int | None) -> None:
+        if not self.control_required:
+            return  # no web app: the caller (a script, a test) is the operator
+        if self._control_link is None:
+            raise ConsoleError("no page controls the console: open the control link first")
+        if link != self._control_link:
+            raise ConsoleError("this command does not come from the controlling page")
 
     def _check_fault(self) -> None:
         if self._fault is not None:
@@ -443,9 +516,7 @@ class ConsoleSession:
                 n: {k: str(v) for k, v in p.paths.items()} for n, p in self.policies.items()
             },
         }
-        (self.out_dir / "session.json").write_text(
-            json.dumps(to_jsonable(data), indent=1), encoding="utf-8"
-        )
+        atomic.write_json(self.out_dir / "session.json", to_jsonable(data))
 
     # ------------------------------------------------------------------ the worker
     def _loop(self) -> None:
@@ -456,7 +527,7 @@ class ConsoleSession:
             except Exception as exc:  # a fault: stop everything, keep serving the page
                 self._set_fault(exc)
             with self._lock:
-                if self._commands.empty() and self._stop_reason is None:
+                if not self._commands and self._stop_reason is None:
                     self._wake.wait(timeout=self._idle_wait_s())
             if self._live_due():
                 try:
@@ -480,12 +551,10 @@ class ConsoleSession:
         if self._stop_reason is not None:
             self._handle_stop()
             return True
-        try:
-            name, args, fut = self._commands.get_nowait()
-        except queue.Empty:
-            pass
-        else:
-            self._run_command(name, args, fut)
+        with self._lock:
+            cmd = self._commands.popleft() if self._commands else None
+        if cmd is not None:
+            self._run_command(cmd)
             return True
         t = self._trial
         if t is not None and t.active and t.mode == "autonomous":
@@ -511,9 +580,18 @@ class ConsoleSession:
             return report is not None
         return False
 
-    def _run_command(self, name: str, args: tuple, fut: Future) -> None:
+    def _run_command(self, cmd: _Command) -> None:
+        name, args, fut = cmd.name, cmd.args, cmd.future
         if not fut.set_running_or_notify_cancel():
             return  # the page that asked has gone
+        why = None
+        if cmd.stops < self._stops:
+            why = "cancelled: a STOP came after it was sent"
+        elif cmd.link is not None and cmd.link != self._control_link:
+            why = "cancelled: the control link that sent it is gone"
+        if why is not None:
+            fut.set_exception(ConsoleError(why))
+            return
         try:
             if name == "start":
                 result: Any = self._start(*args)
@@ -594,7 +672,6 @@ class ConsoleSession:
         t = self._trial
         if t is not None and t.active:
             raise ConsoleError(f"trial {t.number} is running: STOP it first")
-        self.interrupt.clear()
         number = self._trials_done + 1
         seed = self.config.first_seed + number - 1
         t0 = time.perf_counter()
@@ -706,13 +783,14 @@ class ConsoleSession:
         if not cfg.limits.in_range(self.inner.accumulated_translation_mm + translation_mm):
             # Out of the movement range: the platform's own guard refuses it, nothing moves.
             report = self.platform.move(translation_mm, rotation_deg)
-            if not report.refused:
+            if not (report.refused or report.interrupted):
                 raise RuntimeError(
                     "the platform executed a move outside the console's movement range "
                     f"[-{cfg.backward_range_mm:g}, {cfg.forward_range_mm:g}] mm"
                 )
             result = {
-                "refused": True,
+                "refused": report.refused,
+                "interrupted": report.interrupted,
                 "message": report.message,
                 "translation_mm": report.translation_mm,
                 "rotation_deg": report.rotation_deg,
@@ -739,13 +817,16 @@ class ConsoleSession:
         policy_ms: float,
         press: int | None = None,
     ) -> dict:
+        self.platform.last_report = None
         t1 = time.perf_counter()
         obs, reward, terminated, truncated, info = t.env.step(action)
         t2 = time.perf_counter()
         record = record_step(
             t.traj, t.env, action, reward, terminated, truncated, info, policy_ms, t2 - t1
         )
+        moved = self.platform.last_report
         record["actor"] = actor
+        record["interrupted"] = bool(moved is not None and moved.interrupted)
         t.obs = obs
         rec = _recorder(t.env)
         if t.episode is not None:
@@ -764,6 +845,7 @@ class ConsoleSession:
             "commanded_rotation_deg": record["commanded_rotation_deg"],
             "stalled": record["stalled"],
             "refused": bool(record.get("out_of_range")),
+            "interrupted": record["interrupted"],
             "motor_time_ms": record["motor_time_ms"],
             "distance_to_target_mm": record["distance_to_target_mm"],
             "distance_to_target_px": record["distance_to_target_px"],
@@ -794,8 +876,8 @@ class ConsoleSession:
 
     def _handle_takeover(self) -> None:
         t = self._trial
+        self._clear_interrupt()
         with self._lock:
-            self.interrupt.clear()
             if t is None or not t.active or t.mode != "autonomous":
                 raise ConsoleError("no autonomous trial is running (it ended before the take-over)")
             t.mode = "takeover"
@@ -814,9 +896,15 @@ class ConsoleSession:
         t = self._trial
         if t is not None and t.active:
             self._end_trial(f"stopped: {reason}")
-        self.interrupt.clear()
+        self._clear_interrupt()
         with self._lock:
             self._changed()
+
+    def _clear_interrupt(self) -> None:
+        """Let motion run again (the operator acted after a STOP), unless a newer STOP waits."""
+        with self._lock:
+            if self._stop_reason is None:
+                self.interrupt.clear()
 
     def _end_trial(self, reason: str) -> None:
         t = self._trial
@@ -882,7 +970,6 @@ class ConsoleSession:
         t = self._trial
         if t is not None and t.active:
             raise ConsoleError(f"trial {t.number} is running: STOP it before retracting")
-        self.interrupt.clear()
         if self._odometry0 is not None and hasattr(self.inner, "resync_translation"):
             self.inner.resync_translation(self._odometry0)
         step = self.manual_env.max_translation_mm
@@ -969,6 +1056,14 @@ class ConsoleSession:
             )
             self._view_t = time.monotonic()
             self._changed()
+
+
+def _fail(fut: Future, text: str) -> int:
+    """Fail a queued command's future with ``text`` (1), or 0 when its page cancelled it."""
+    if not fut.set_running_or_notify_cancel():
+        return 0
+    fut.set_exception(ConsoleError(text))
+    return 1
 
 
 def _env_kwargs(cfg: NavEnvConfig) -> dict[str, Any]:

@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from kvd.platform import Calibration, MotionReport, Platform
+from kvd.platform import MotionReport, Platform, PlatformWrapper
 
 # ----------------------------------------------------------------------------- JSON helpers
 
@@ -43,29 +43,24 @@ def to_jsonable(value: Any) -> Any:
 # ----------------------------------------------------------------------------- platform tap
 
 
-class PlatformTap(Platform):
+class PlatformTap(PlatformWrapper):
     """A pass-through :class:`Platform` that keeps the last frame and times the platform calls.
 
     The env captures frames internally; recording or showing them must not capture twice (on
     the sim that would draw extra sensor noise and change the episode). The wall time spent
     in ``reset``/``move``/``capture`` is accumulated so the rest of a step (perception,
     planning, encoding) can be told apart from robot and camera time. Attributes of the
-    wrapped platform (``phantom``, ``ground_truth``, ``config`` ...) are forwarded.
+    wrapped platform (``phantom``, ``ground_truth``, ``config`` ...) are forwarded
+    (:class:`kvd.platform.PlatformWrapper`).
 
     Args:
         inner: The platform to wrap.
     """
 
     def __init__(self, inner: Platform) -> None:
-        self.inner = inner
+        super().__init__(inner)
         self.last_frame: np.ndarray | None = None
         self._elapsed_ms = 0.0
-
-    def __getattr__(self, name: str) -> Any:
-        # Only reached for names this class does not define: forward to the real platform.
-        if name == "inner":
-            raise AttributeError(name)
-        return getattr(self.inner, name)
 
     def pop_elapsed_ms(self) -> float:
         """Wall time spent in the wrapped platform since the last call, ms."""
@@ -79,18 +74,6 @@ class PlatformTap(Platform):
         finally:
             self._elapsed_ms += 1000.0 * (time.perf_counter() - t0)
 
-    @property
-    def calibration(self) -> Calibration:
-        return self.inner.calibration
-
-    @property
-    def accumulated_translation_mm(self) -> float:
-        return self.inner.accumulated_translation_mm
-
-    @property
-    def sheath_px(self) -> np.ndarray | None:
-        return self.inner.sheath_px
-
     def reset(self, seed: int | None = None, *, rotation_deg: float = 0.0) -> None:
         self._timed(self.inner.reset, seed, rotation_deg=rotation_deg)
 
@@ -101,9 +84,6 @@ class PlatformTap(Platform):
 
     def move(self, translation_mm: float, rotation_deg: float) -> MotionReport:
         return self._timed(self.inner.move, translation_mm, rotation_deg)
-
-    def close(self) -> None:
-        self.inner.close()
 
 
 def find_tap(env: Any) -> PlatformTap | None:
@@ -395,6 +375,7 @@ class Retraction:
         motor_time_ms: Motor time of those moves.
         remaining_mm: Accumulated translation left afterwards (0 when back at the start).
         message: Why it stopped early, empty when it completed.
+        interrupted: A STOP ended it (the last move's report said so).
     """
 
     moves: int
@@ -402,6 +383,7 @@ class Retraction:
     motor_time_ms: float
     remaining_mm: float
     message: str = ""
+    interrupted: bool = False
 
     @property
     def complete(self) -> bool:
@@ -412,12 +394,14 @@ def retract(platform: Platform, max_step_mm: float, *, max_moves: int = 1000) ->
     """Pull (or push) the wire back to the start of the movement range, in steps of at most
     ``max_step_mm``, with no rotation, through the platform's own safety checks.
 
-    Never raises for a platform refusal or a move that executes nothing: it stops and says so
-    in ``message`` (the caller decides what to tell the operator). Hardware errors propagate.
+    Never raises for a platform refusal, a move that executes nothing or a STOP (a move
+    whose report says ``interrupted``): it stops there and says so in ``message`` (the caller
+    decides what to tell the operator); nothing is sent after a STOP. Hardware errors
+    propagate.
     """
     if not (math.isfinite(max_step_mm) and max_step_mm > 0):
         raise ValueError(f"retract: max_step_mm must be > 0, got {max_step_mm!r}")
-    moves, total, motor_ms, message = 0, 0.0, 0.0, ""
+    moves, total, motor_ms, message, interrupted = 0, 0.0, 0.0, "", False
     while abs(platform.accumulated_translation_mm) > 1e-6 and moves < max_moves:
         remaining = platform.accumulated_translation_mm
         step = -math.copysign(min(max_step_mm, abs(remaining)), remaining)
@@ -425,12 +409,17 @@ def retract(platform: Platform, max_step_mm: float, *, max_moves: int = 1000) ->
         moves += 1
         total += report.translation_mm
         motor_ms += report.motor_time_ms
+        if report.interrupted:
+            interrupted = True
+            message = f"stopped by STOP ({report.message})" if report.message else "stopped by STOP"
+            break
         if report.refused or abs(report.translation_mm) < 1e-9:
             message = report.message or "the platform executed no translation"
             break
     if not message and moves >= max_moves and abs(platform.accumulated_translation_mm) > 1e-6:
         message = f"gave up after {max_moves} moves"
-    return Retraction(moves, total, motor_ms, float(platform.accumulated_translation_mm), message)
+    remaining_mm = float(platform.accumulated_translation_mm)
+    return Retraction(moves, total, motor_ms, remaining_mm, message, interrupted)
 
 
 # ----------------------------------------------------------------------------- policy loading

@@ -2,6 +2,13 @@
 "use strict";
 
 const TOKEN = new URLSearchParams(location.search).get("token") || "";
+// Out of the address bar (history, screen shares, screenshots): the page keeps it in memory,
+// and a reload carries the console's cookie.
+if (TOKEN && window.history && history.replaceState) {
+  const clean = new URL(location.href);
+  clean.searchParams.delete("token");
+  history.replaceState(null, "", clean.pathname + clean.search + clean.hash);
+}
 const HEARTBEAT_MS = 500;   // the server stops the robot when the control link goes silent
 const JOG_REPEAT_MS = 100;  // held input is re-sent this often (the server's hold timeout is longer)
 const DEADZONE = 0.15;      // gamepad sticks
