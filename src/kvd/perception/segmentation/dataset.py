@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -113,6 +114,35 @@ def sim_frames(
         out.append(sim_frame(int(s), frame_scale))
         clear_cache()  # each phantom is seen once: do not keep 5 MP backgrounds around
     return out
+
+
+def cached_working_frames(
+    cache: str | Path,
+    seeds: Sequence[int],
+    working_width_px: int,
+    frame_scale: float = 1.0,
+    progress: bool = False,
+    desc: str = "frames",
+) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """Working-resolution images and soft targets of the sim frames of ``seeds`` (see
+    :func:`to_working`), rendered once and then read from the ``.npz`` file ``cache``.
+
+    The cache is written atomically (:mod:`kvd.atomic`): it is trusted on the next start, so a
+    run killed while writing it must not leave a truncated file under its name.
+    """
+    from kvd.atomic import atomic_write
+
+    cache = Path(cache)
+    if cache.exists():
+        data = np.load(cache)
+        return list(data["images"]), list(data["targets"])
+    frames = sim_frames(seeds, frame_scale, progress=progress, desc=desc)
+    pairs = [to_working(f, m, working_width_px) for f, m in frames]
+    images = np.stack([img for img, _ in pairs]).astype(np.float32)
+    targets = np.stack([tgt for _, tgt in pairs if tgt is not None]).astype(np.float32)
+    with atomic_write(cache) as handle:
+        np.savez_compressed(handle, images=images, targets=targets, seeds=np.array(seeds))
+    return list(images), list(targets)
 
 
 # ---------------------------------------------------------------------------- synthetic

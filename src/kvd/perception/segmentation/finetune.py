@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import time
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -13,22 +12,18 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from kvd.atomic import torch_save
+from kvd.atomic import write_text
 from kvd.perception.segmentation.dataset import (
     REFERENCE_WIDTH_PX,
     PatchConfig,
     PatchSampler,
-    sim_frames,
+    cached_working_frames,
     to_working,
     training_seeds,
 )
 from kvd.perception.segmentation.frunet import FRUNet, FRUNetConfig, pad_to_multiple
-from kvd.perception.segmentation.train import (
-    _cosine,
-    bce_dice_loss,
-    save_weights,
-    train_iterations,
-)
+from kvd.perception.segmentation.loop import FitSchedule, bce_dice_loss, fit, train_iterations
+from kvd.perception.segmentation.weights import DEFAULT_WEIGHTS, load_weights, save_weights
 
 Pair = tuple[np.ndarray, np.ndarray]  # (frame uint8 (H, W), mask bool (H, W))
 
@@ -146,8 +141,6 @@ def _initial_model(config: SegFinetuneConfig) -> tuple[FRUNet, int, str]:
             config.working_width_px,
             "scratch",
         )
-    from kvd.perception.segmentation.infer import DEFAULT_WEIGHTS, load_weights
-
     path = DEFAULT_WEIGHTS if config.init == "shipped" else Path(config.init)
     model, info = load_weights(path)
     model = model.to(memory_format=torch.contiguous_format)
@@ -171,17 +164,14 @@ def image_loss(model: FRUNet, images: Sequence[np.ndarray], targets: Sequence[np
 def _sim_working(
     config: SegFinetuneConfig, width: int, out: Path, progress: bool
 ) -> tuple[list[np.ndarray], list[np.ndarray]]:
-    cache = out / f"sim_frames_{config.seed}_{config.sim_images}_{width}.npz"
-    if cache.exists():
-        data = np.load(cache)
-        return list(data["images"]), list(data["targets"])
-    seeds = training_seeds(config.seed, config.sim_images)
-    frames = sim_frames(seeds, 1.0, progress=progress, desc="render sim frames")
-    pairs = [to_working(f, m, width) for f, m in frames]
-    images = np.stack([p[0] for p in pairs]).astype(np.float32)
-    targets = np.stack([p[1] for p in pairs if p[1] is not None]).astype(np.float32)
-    np.savez_compressed(cache, images=images, targets=targets)
-    return list(images), list(targets)
+    return cached_working_frames(
+        out / f"sim_frames_{config.seed}_{config.sim_images}_{width}.npz",
+        training_seeds(config.seed, config.sim_images),
+        width,
+        1.0,
+        progress=progress,
+        desc="render sim frames",
+    )
 
 
 def finetune_segmenter(
@@ -227,70 +217,23 @@ def finetune_segmenter(
         sim = PatchSampler(sim_images, sim_targets, config.patch)
     sampler = MixedSampler(user, sim, config.mix_sim)
 
-    optimizer = torch.optim.Adam(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
-    total = config.epochs * config.iterations_per_epoch
-    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, _cosine(total))
-    fingerprint = data_fingerprint(train)
+    schedule = FitSchedule.of(config, learning_rate=config.lr, rng_salt=(7,))
     ckpt_path = out / "checkpoint.pt"
-    start_epoch, history, seconds = 0, [], 0.0
-    loss_before = image_loss(model, images, targets)
-    if ckpt_path.exists():
-        ckpt = torch.load(ckpt_path, map_location="cpu", weights_only=False)
-        if ckpt.get("config") != config.to_dict() or ckpt.get("data") != fingerprint:
-            raise ValueError(
-                f"{ckpt_path} belongs to a different run (settings or frames differ); "
-                "use another --out folder or delete it"
-            )
-        model.load_state_dict(ckpt["model"])
-        optimizer.load_state_dict(ckpt["optimizer"])
-        scheduler.load_state_dict(ckpt["scheduler"])
-        start_epoch, history, seconds = ckpt["epoch"], ckpt["history"], ckpt["seconds"]
-        loss_before = ckpt["loss_before"]
-    bar = None
-    if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(
-            total=total, initial=start_epoch * config.iterations_per_epoch, desc="fine-tune FR-UNet"
-        )
-    for epoch in range(start_epoch, config.epochs):
-        t0 = time.perf_counter()
-        rng = np.random.default_rng([config.seed, epoch, 7])
-        torch.manual_seed(config.seed * 100_003 + epoch)
-
-        def tick(loss: float, epoch: int = epoch) -> None:
-            if bar is not None:
-                bar.update(1)
-                bar.set_postfix(loss=f"{loss:.4f}", epoch=epoch + 1)
-
-        losses = train_iterations(
-            model,
-            optimizer,
-            sampler,  # type: ignore[arg-type]  # duck-typed: sample(rng, batch)
-            rng,
-            config.iterations_per_epoch,
-            config.batch_size,
-            scheduler=scheduler,
-            on_step=tick,
-        )
-        seconds += time.perf_counter() - t0
-        history.append(float(np.mean(losses)))
-        torch_save(
-            {
-                "config": config.to_dict(),
-                "data": fingerprint,
-                "model": model.state_dict(),
-                "optimizer": optimizer.state_dict(),
-                "scheduler": scheduler.state_dict(),
-                "epoch": epoch + 1,
-                "history": history,
-                "seconds": seconds,
-                "loss_before": loss_before,
-            },
-            ckpt_path,
-        )
-    if bar is not None:
-        bar.close()
+    run = {"config": config.to_dict(), "data": data_fingerprint(train)}
+    result = fit(
+        model,
+        sampler,
+        schedule,
+        ckpt_path,
+        run,
+        extra={"loss_before": image_loss(model, images, targets)},
+        steps=train_iterations,  # looked up here, so that a test can stand in for it
+        differs="settings or frames differ",
+        desc="fine-tune FR-UNet",
+        progress=progress,
+    )
+    history, seconds, total = result.history, result.seconds, schedule.total
+    loss_before = result.extra["loss_before"]
     loss_after = image_loss(model, images, targets)
     meta = {
         "init": source,
@@ -323,7 +266,7 @@ def finetune_segmenter(
         summary.update(metrics)
         meta["eval"] = metrics
         save_weights(model, weights, width, meta)
-    (out / "eval.json").write_text(json.dumps(summary, indent=2) + "\n")
+    write_text(out / "eval.json", json.dumps(summary, indent=2) + "\n")
     _card(out / "frunet.md", weights, config, summary, width, data_note, metrics)
     return summary
 

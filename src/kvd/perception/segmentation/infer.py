@@ -11,47 +11,17 @@ import numpy as np
 import torch
 
 from kvd.perception.segmentation.dataset import eval_seeds, sim_frame, to_working
-from kvd.perception.segmentation.frunet import FRUNet, FRUNetConfig, pad_to_multiple
+from kvd.perception.segmentation.frunet import pad_to_multiple
 from kvd.perception.segmentation.postprocess import (
     cl_dice,
     dice,
     dual_threshold_iteration,
     largest_component,
 )
-from kvd.perception.segmentation.train import WEIGHTS_FORMAT
+from kvd.perception.segmentation.weights import DEFAULT_WEIGHTS, load_weights
 
-DEFAULT_WEIGHTS = Path(__file__).resolve().parents[2] / "assets" / "models" / "frunet.pt"
-
-
-def load_weights(path: str | Path, device: str = "cpu") -> tuple[FRUNet, dict]:
-    """Rebuild the network stored in a weights file (see ``train.save_weights``).
-
-    Returns:
-        ``(model in eval mode, payload without the state dict)``.
-
-    Raises:
-        FileNotFoundError: The file does not exist (says how to make one).
-        ValueError: The file is not a kvd FR-UNet weights file.
-    """
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(
-            f"FR-UNet weights not found at {path}; train them with "
-            f"`kvd perception train-seg --out DIR` and pass DIR/frunet.pt"
-        )
-    from kvd.atomic import check_zip
-
-    check_zip(path, "FR-UNet weights file")  # torch.load does not check the zip's CRCs
-    payload = torch.load(path, map_location="cpu", weights_only=True)
-    if not isinstance(payload, dict) or payload.get("format") != WEIGHTS_FORMAT:
-        raise ValueError(f"{path} is not a kvd FR-UNet weights file")
-    model = FRUNet(FRUNetConfig(**payload["model"]))
-    state = {k: v.float() if v.is_floating_point() else v for k, v in payload["state_dict"].items()}
-    model.load_state_dict(state)
-    # channels_last: ~20% faster convolutions on this CPU (measured, base 16 at 616x512).
-    model.to(device).to(memory_format=torch.channels_last).eval()
-    info = {k: v for k, v in payload.items() if k != "state_dict"}
-    return model, info
+# Re-exported: their home is ``weights`` (the weights file, which training writes).
+__all__ = ["DEFAULT_WEIGHTS", "VesselSegmenter", "evaluate_segmentation", "load_weights"]
 
 
 class VesselSegmenter:

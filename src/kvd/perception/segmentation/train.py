@@ -3,30 +3,43 @@
 from __future__ import annotations
 
 import json
-import math
-import time
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
 import torch
-from torch import nn
 
-from kvd.atomic import atomic_write, torch_save, write_text
+from kvd.atomic import write_text
 from kvd.perception.segmentation.dataset import (
     REFERENCE_WIDTH_PX,
     PatchConfig,
     PatchSampler,
+    cached_working_frames,
     eval_seeds,
-    sim_frames,
-    to_working,
     training_seeds,
 )
 from kvd.perception.segmentation.frunet import FRUNet, FRUNetConfig
+from kvd.perception.segmentation.loop import (
+    FitSchedule,
+    bce_dice_loss,
+    cosine_factor,
+    fit,
+    train_iterations,
+)
+from kvd.perception.segmentation.weights import WEIGHTS_FORMAT, WEIGHTS_VERSION, save_weights
 
-WEIGHTS_FORMAT = "kvd-frunet"
-WEIGHTS_VERSION = 1
+# Re-exported: their home is ``loop`` (the training loop) and ``weights`` (the weights file).
+__all__ = [
+    "WEIGHTS_FORMAT",
+    "WEIGHTS_VERSION",
+    "SegTrainConfig",
+    "bce_dice_loss",
+    "cosine_factor",
+    "save_weights",
+    "train_iterations",
+    "train_segmenter",
+]
 
 
 @dataclass(frozen=True)
@@ -101,94 +114,18 @@ class SegTrainConfig:
         return asdict(self)
 
 
-def bce_dice_loss(logits: torch.Tensor, target: torch.Tensor, eps: float = 1.0) -> torch.Tensor:
-    """Binary cross-entropy plus soft Dice loss (1 - Dice) over the whole batch.
-
-    Works on any device (the public FR-UNet loss hard-codes ``.cuda()``).
-    """
-    bce = nn.functional.binary_cross_entropy_with_logits(logits, target)
-    p = torch.sigmoid(logits)
-    inter = (p * target).sum()
-    soft_dice = (2 * inter + eps) / (p.sum() + target.sum() + eps)
-    return bce + (1 - soft_dice)
-
-
-def train_iterations(
-    model: nn.Module,
-    optimizer: torch.optim.Optimizer,
-    sampler: PatchSampler,
-    rng: np.random.Generator,
-    n: int,
-    batch_size: int,
-    scheduler: torch.optim.lr_scheduler.LRScheduler | None = None,
-    on_step: Callable[[float], None] | None = None,
-) -> list[float]:
-    """Run ``n`` Adam steps on random patch batches (on the model's device); returns the loss
-    of each step."""
-    model.train()
-    device = next(model.parameters()).device
-    losses = []
-    for _ in range(n):
-        xs, ys = sampler.sample(rng, batch_size)
-        x, y = torch.from_numpy(xs).to(device), torch.from_numpy(ys).to(device)
-        loss = bce_dice_loss(model(x), y)
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        optimizer.step()
-        if scheduler is not None:
-            scheduler.step()
-        losses.append(float(loss.detach()))
-        if on_step is not None:
-            on_step(losses[-1])
-    return losses
-
-
-def save_weights(
-    model: FRUNet, path: str | Path, working_width_px: int, meta: dict | None = None
-) -> Path:
-    """Write the shipped-weights file: fp16 state dict + network config + working width."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    state = {  # on the CPU: the file loads on any machine, whatever device trained it
-        k: (v.detach().cpu().half() if v.is_floating_point() else v.detach().cpu())
-        for k, v in model.state_dict().items()
-    }
-    payload = {
-        "format": WEIGHTS_FORMAT,
-        "version": WEIGHTS_VERSION,
-        "model": model.config.to_dict(),
-        "working_width_px": int(working_width_px),
-        "state_dict": state,
-        "meta": meta or {},
-    }
-    torch_save(payload, path)
-    return path
-
-
-def _cosine(total: int) -> Callable[[int], float]:
-    def factor(step: int) -> float:
-        t = min(step, total) / max(total, 1)
-        return 0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * t))
-
-    return factor
-
-
 def _training_data(
     config: SegTrainConfig, out_dir: Path, progress: bool
 ) -> tuple[list[np.ndarray], list[np.ndarray]]:
     """Working-resolution training images and soft targets, cached in ``out_dir``."""
-    cache = out_dir / "train_frames.npz"
-    if cache.exists():
-        data = np.load(cache)
-        return list(data["images"]), list(data["targets"])
-    seeds = training_seeds(config.seed, config.images)
-    frames = sim_frames(seeds, config.frame_scale, progress=progress, desc="render train frames")
-    pairs = [to_working(f, m, config.working_width_px) for f, m in frames]
-    images = np.stack([img for img, _ in pairs]).astype(np.float32)
-    targets = np.stack([tgt for _, tgt in pairs if tgt is not None]).astype(np.float32)
-    with atomic_write(cache) as handle:  # a killed run must not leave a truncated cache
-        np.savez_compressed(handle, images=images, targets=targets, seeds=np.array(seeds))
-    return list(images), list(targets)
+    return cached_working_frames(
+        out_dir / "train_frames.npz",
+        training_seeds(config.seed, config.images),
+        config.working_width_px,
+        config.frame_scale,
+        progress=progress,
+        desc="render train frames",
+    )
 
 
 def train_segmenter(
@@ -223,69 +160,19 @@ def train_segmenter(
 
     torch.manual_seed(config.seed)
     model = FRUNet(config.model_config).to(device)
-    optimizer = torch.optim.Adam(
-        model.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay
-    )
-    total = config.epochs * config.iterations_per_epoch
-    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, _cosine(total))
+    schedule = FitSchedule.of(config)
     ckpt_path = out / "checkpoint.pt"
-    start_epoch, history, seconds = 0, [], 0.0
-    if ckpt_path.exists():
-        ckpt = torch.load(ckpt_path, map_location="cpu", weights_only=False)
-        if ckpt["config"] != config.to_dict():
-            raise ValueError(
-                f"{ckpt_path} belongs to a different run (config differs); "
-                "use another --out folder or delete it"
-            )
-        model.load_state_dict(ckpt["model"])
-        optimizer.load_state_dict(ckpt["optimizer"])
-        scheduler.load_state_dict(ckpt["scheduler"])
-        start_epoch, history, seconds = ckpt["epoch"], ckpt["history"], ckpt["seconds"]
-
-    bar = None
-    if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(
-            total=total, initial=start_epoch * config.iterations_per_epoch, desc="train FR-UNet"
-        )
-    for epoch in range(start_epoch, config.epochs):
-        t0 = time.perf_counter()
-        # Per-epoch seeds make a resumed run draw the same patches as an uninterrupted one.
-        rng = np.random.default_rng([config.seed, epoch])
-        torch.manual_seed(config.seed * 100_003 + epoch)
-
-        def tick(loss: float, epoch: int = epoch) -> None:
-            if bar is not None:
-                bar.update(1)
-                bar.set_postfix(loss=f"{loss:.4f}", epoch=epoch + 1)
-
-        losses = train_iterations(
-            model,
-            optimizer,
-            sampler,
-            rng,
-            config.iterations_per_epoch,
-            config.batch_size,
-            scheduler=scheduler,
-            on_step=tick,
-        )
-        seconds += time.perf_counter() - t0
-        history.append(float(np.mean(losses)))
-        torch_save(
-            {
-                "config": config.to_dict(),
-                "model": model.state_dict(),
-                "optimizer": optimizer.state_dict(),
-                "scheduler": scheduler.state_dict(),
-                "epoch": epoch + 1,
-                "history": history,
-                "seconds": seconds,
-            },
-            ckpt_path,
-        )
-    if bar is not None:
-        bar.close()
+    # train_iterations is looked up here, so that a test can stand in for it.
+    result = fit(
+        model,
+        sampler,
+        schedule,
+        ckpt_path,
+        {"config": config.to_dict()},
+        steps=train_iterations,
+        progress=progress,
+    )
+    history, seconds, total = result.history, result.seconds, schedule.total
 
     meta = {
         "seed": config.seed,
