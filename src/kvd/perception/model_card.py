@@ -73,6 +73,6 @@ def write_model_card(
         lines += ["| metric | value |", "|---|---|"]
         lines += [f"| {k} | {v:.4g} |" for k, v in metrics.items()]
         lines.append("")
-    path = Path(path)
-    path.write_text("\n".join(lines), encoding="utf-8")
-    return path
+    from kvd.atomic import write_text
+
+    return write_text(path, "\n".join(lines))

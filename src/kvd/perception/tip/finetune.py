@@ -4,7 +4,6 @@ weights, held-out split, optional sim frames mixed in, resume, model card, evalu
 from __future__ import annotations
 
 import json
-import shutil
 import time
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, replace
@@ -14,6 +13,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
+from kvd.atomic import commit_temp_file, write_bytes, write_json, write_text
 from kvd.perception.tip.dataset import (
     CLASS_NAMES,
     CropConfig,
@@ -292,7 +292,7 @@ def finetune_tip_detector(
             print(f"{out} already holds this finished run: nothing to do")
             return json.loads((out / "eval.json").read_text())
         resume = last.is_file()
-    info_path.write_text(json.dumps({"run": run_info}, indent=1))
+    write_json(info_path, {"run": run_info}, indent=1)
     t0 = time.perf_counter()
     init = init_weights_path(config.init)
     if resume:
@@ -317,14 +317,14 @@ def finetune_tip_detector(
         weights = train_tip_model(
             data_yaml, out, tc, init_weights=init, resume=resume, keep="last", validate=bool(val)
         )
-        weights.replace(round1)
+        commit_temp_file(weights, round1)  # fsync, then rename: round1.pt is trusted on resume
     weights, n_hard = round1, 0
     if config.mining_epochs > 0:
         last2 = out / "run2" / "weights" / "last.pt"
         if not last2.is_file():
             n_hard = mine_hard_negatives(round1, train, out / "dataset", config)
             print(f"hard negatives: {n_hard} false detections on the training frames")
-            (out / "hard_negatives.json").write_text(json.dumps({"false_detections": n_hard}))
+            write_json(out / "hard_negatives.json", {"false_detections": n_hard}, indent=None)
         else:
             n_hard = json.loads((out / "hard_negatives.json").read_text())["false_detections"]
         if n_hard:
@@ -343,7 +343,7 @@ def finetune_tip_detector(
             )
     final = out / "tip_yolov8n.pt"
     if weights != final:
-        shutil.copyfile(weights, final)
+        write_bytes(final, weights.read_bytes())
     weights = final
     seconds = time.perf_counter() - t0
     summary: dict = {
@@ -359,7 +359,7 @@ def finetune_tip_detector(
         det = YoloTipDetector(weights)
         metrics = evaluate_tip_detector(det, [[s] for s in val], use_tracker=False, total=len(val))
         summary.update(metrics)
-    (out / "eval.json").write_text(json.dumps(summary, indent=2) + "\n")
+    write_text(out / "eval.json", json.dumps(summary, indent=2) + "\n")
     _card(out / "tip_yolov8n.md", weights, config, summary, data_note, metrics)
     return summary
 

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import shutil
 import time
 from collections.abc import Iterable
 from dataclasses import dataclass
@@ -11,6 +10,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from kvd.atomic import write_bytes
 from kvd.perception.tip.base import SHEATH_RADIUS_MM, TipDetector
 from kvd.perception.tip.dataset import FrameSample
 from kvd.perception.tip.tracker import TipTracker
@@ -136,7 +136,7 @@ def _copy_best(out: Path, keep: str = "best", run_name: str = "run") -> Path:
     run = out / run_name / "weights"
     best = run / "best.pt" if keep == "best" and (run / "best.pt").exists() else run / "last.pt"
     final = out / "tip_yolov8n.pt"
-    shutil.copyfile(best, final)
+    write_bytes(final, best.read_bytes())  # atomic: a killed copy leaves no half file
     return final
 
 
