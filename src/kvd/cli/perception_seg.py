@@ -3,46 +3,40 @@
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
-from kvd.cli.perception_labels import add_mask_args, load_checked
+from kvd.cli import perception_common as shared
+from kvd.cli.options import add_device_option
+from kvd.cli.perception_labels import add_mask_args
+
+TRAIN_SEG_HELP = """\
+train FR-UNet on sim frames, or fine-tune it on your labelled frames (--images DIR --masks
+...); resumes from --out
+"""
+TRAIN_SEG_DESCRIPTION = """\
+Without --images DIR: train FR-UNet on simulated frames (random phantoms, randomized
+appearance, wire at random insertions), then score it on 20 frames of unseen phantoms. With
+--images DIR --masks SRC: fine-tune (--from shipped, the default) or train (--from scratch)
+on your labelled frames, holding out --val-fraction of them for Dice / clDice; --mix-sim F
+draws that share of the patches from sim frames. Writes frunet.pt (use it as --seg-weights),
+frunet.md (model card) and eval.json. A killed run continues from its last checkpoint when
+restarted with the same --out.
+"""  # argparse joins the lines
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add the segmentation subcommands to the ``kvd perception`` group."""
-    from kvd.cli.options import add_device_option
-
-    p = subparsers.add_parser(
-        "train-seg",
-        help="train FR-UNet on sim frames, or fine-tune it on your labelled frames "
-        "(--images DIR --masks ...); resumes from --out",
-        description="Without --images DIR: train FR-UNet on simulated frames (random phantoms, "
-        "randomized appearance, wire at random insertions), then score it on 20 frames of unseen "
-        "phantoms. With --images DIR --masks SRC: fine-tune (--from shipped, the default) or "
-        "train (--from scratch) on your labelled frames, holding out --val-fraction of them for "
-        "Dice / clDice; --mix-sim F draws that share of the patches from sim frames. Writes "
-        "frunet.pt (use it as --seg-weights), frunet.md (model card) and eval.json. A killed run "
-        "continues from its last checkpoint when restarted with the same --out.",
+    p = shared.add_train_parser(
+        subparsers, "train-seg", Path("runs/seg"), TRAIN_SEG_HELP, TRAIN_SEG_DESCRIPTION
     )
-    p.add_argument("--out", type=Path, default=Path("runs/seg"), help="output folder")
     p.add_argument(
         "--images",
         default="10",
         help="a folder of your frames (fine-tuning), or the number of sim training frames",
     )
     add_mask_args(p, required=False)
-    p.add_argument(
-        "--from",
-        dest="init",
-        default="shipped",
-        help="labelled frames: start from 'shipped' weights, 'scratch', or a weights file",
-    )
-    p.add_argument("--val-fraction", type=float, default=0.2, help="labelled frames held out")
-    p.add_argument(
-        "--mix-sim", type=float, default=0.0, help="labelled: share of patches from sim frames"
-    )
-    p.add_argument("--skip-invalid", action="store_true", help="use only the valid label files")
+    shared.add_labelled_run_args(p, "share of patches from sim frames")
+    shared.add_skip_invalid(p)
     p.add_argument("--epochs", type=int, default=None, help="default: 12 (sim), 10 (labelled)")
     p.add_argument("--iterations", type=int, default=40, help="steps per epoch")
     p.add_argument("--seed", type=int, default=0)
@@ -65,7 +59,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     e.add_argument("--weights", type=Path, default=None, help="weights file (default: shipped)")
     e.add_argument("--images", type=Path, default=None, help="a folder of labelled frames")
     add_mask_args(e, required=False)
-    e.add_argument("--skip-invalid", action="store_true", help="use only the valid label files")
+    shared.add_skip_invalid(e)
     e.add_argument("--frames", type=int, default=20, help="sim frames (without --images)")
     e.add_argument("--frame-scale", type=float, default=1.0)
     e.add_argument("--json", type=Path, default=None, help="also write the figures here")
@@ -95,18 +89,12 @@ def _set_torch_threads() -> None:
 def _labelled_pairs(args: argparse.Namespace, images: Path) -> list:
     from kvd.perception.labels import read_mono
 
-    if args.masks is None:
-        raise SystemExit("kvd perception: --images DIR needs --masks (the vessel labels)")
-    report = load_checked("mask", images, args.masks, args.mask_format, args.skip_invalid)
+    report = shared.load_labels("mask", args, images)
     return [(read_mono(it.image_path), it.mask) for it in report.items]
 
 
-def _train(args: argparse.Namespace) -> int:
-    from kvd.cli.options import device_or_exit
-
-    device = device_or_exit(args, "perception train-seg")
-    if device is None:
-        return 2
+@shared.with_device("train-seg")
+def _train(args: argparse.Namespace, device: str) -> int:
     _set_torch_threads()
     images = Path(args.images)
     if images.is_dir() or not str(args.images).isdigit():
@@ -130,72 +118,58 @@ def _train(args: argparse.Namespace) -> int:
         frame_scale=args.frame_scale,
     )
     summary = train_segmenter(config, args.out, device=device)
-    for key in ("seg_dice", "seg_cldice", "seg_dice_min", "seg_ms", "final_epoch_loss"):
-        if key in summary:
-            print(f"{key}: {summary[key]:.4f}")
-    print(f"wrote {summary['weights']}, {summary['checkpoint']} and {args.out / 'eval.json'}")
+    shared.print_figures(
+        summary, ("seg_dice", "seg_cldice", "seg_dice_min", "seg_ms", "final_epoch_loss")
+    )
+    shared.print_written(summary, summary["checkpoint"], args.out)
     return 0
 
 
 def _finetune(args: argparse.Namespace, images: Path) -> int:
-    from kvd.perception.labels import split_indices
     from kvd.perception.segmentation.dataset import PatchConfig
     from kvd.perception.segmentation.finetune import SegFinetuneConfig, finetune_segmenter
 
-    try:
-        config = SegFinetuneConfig(
-            init=args.init,
-            epochs=args.epochs or 10,
+    config = shared.or_exit(
+        "train-seg",
+        lambda: SegFinetuneConfig(
+            **shared.labelled_fields(args, epochs=10),
             iterations_per_epoch=args.iterations,
             batch_size=args.batch_size,
             patch=PatchConfig(patch_px=args.patch),
             learning_rate=args.lr,
             base_channels=args.base_channels,
             working_width_px=args.working_width,
-            val_fraction=args.val_fraction,
-            mix_sim=args.mix_sim,
-            seed=args.seed,
-        )
-    except ValueError as exc:
-        raise SystemExit(f"kvd perception train-seg: {exc}") from exc
+        ),
+    )
     if config.init not in ("shipped", "scratch") and not Path(config.init).is_file():
         raise SystemExit(f"kvd perception train-seg: --from {config.init}: no such weights file")
-    pairs = _labelled_pairs(args, images)
-    train_idx, val_idx = split_indices(len(pairs), config.val_fraction, config.seed)
-    print(f"{len(train_idx)} frames for training, {len(val_idx)} held out")
-    try:
-        summary = finetune_segmenter(
-            config,
-            [pairs[i] for i in train_idx],
-            args.out,
-            val=[pairs[i] for i in val_idx],
-            data_note=f"Frames: `{images}`, labels: `{args.masks}`.",
-        )
-    except ValueError as exc:
-        raise SystemExit(f"kvd perception train-seg: {exc}") from exc
-    for key in ("train_loss_before", "train_loss_after", "seg_dice", "seg_cldice", "seg_dice_min"):
-        if key in summary:
-            print(f"{key}: {summary[key]:.4f}")
-    print(f"wrote {summary['weights']}, {args.out / 'frunet.md'} and {args.out / 'eval.json'}")
+    note = f"Frames: `{images}`, labels: `{args.masks}`."
+    summary = shared.run_labelled(
+        "train-seg",
+        config,
+        _labelled_pairs(args, images),
+        lambda train, val: finetune_segmenter(config, train, args.out, val=val, data_note=note),
+    )
+    shared.print_figures(
+        summary, ("train_loss_before", "train_loss_after", "seg_dice", "seg_cldice", "seg_dice_min")
+    )
+    shared.print_written(summary, args.out / "frunet.md", args.out)
     return 0
 
 
-def _eval(args: argparse.Namespace) -> int:
-    from kvd.cli.options import device_or_exit
-
-    device = device_or_exit(args, "perception eval-seg")
-    if device is None:
-        return 2
+@shared.with_device("eval-seg")
+def _eval(args: argparse.Namespace, device: str) -> int:
     _set_torch_threads()
     from kvd.perception.segmentation.dataset import eval_seeds
     from kvd.perception.segmentation.infer import VesselSegmenter, evaluate_segmentation
 
-    try:
-        seg = VesselSegmenter(
+    seg = shared.or_exit(
+        "eval-seg",
+        lambda: VesselSegmenter(
             args.weights, device=device, keep_largest_component=not args.all_components
-        )
-    except (FileNotFoundError, ValueError) as exc:
-        raise SystemExit(f"kvd perception eval-seg: {exc}") from exc
+        ),
+        (FileNotFoundError, ValueError),
+    )
     if args.images is not None:
         metrics = evaluate_segmentation(
             seg, frames=_labelled_pairs(args, args.images), progress=True
@@ -205,13 +179,8 @@ def _eval(args: argparse.Namespace) -> int:
             seg, seeds=eval_seeds(args.frames), frame_scale=args.frame_scale, progress=True
         )
     print(f"weights: {seg.weights_path}")
-    for key, value in metrics.items():
-        print(f"{key}: {value:.4f}")
-    if args.json is not None:
-        from kvd.atomic import write_text
-
-        write_text(args.json, json.dumps(metrics, indent=2) + "\n")
-        print(f"wrote {args.json}")
+    shared.print_figures(metrics)
+    shared.write_figures(args.json, metrics)
     return 0
 
 

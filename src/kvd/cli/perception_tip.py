@@ -6,7 +6,9 @@ import argparse
 import math
 from pathlib import Path
 
-from kvd.cli.perception_labels import add_tip_args, load_checked
+from kvd.cli import perception_common as shared
+from kvd.cli.options import add_device_option
+from kvd.cli.perception_labels import add_tip_args
 
 # Phantom seeds of the detector's own data: training 8000 + 1000 * seed (below the range
 # 10000-99999 kept for independent checks), evaluation in the perception evaluation's set
@@ -15,39 +17,30 @@ TRAIN_PHANTOM_SEED0 = 8_000
 EVAL_PHANTOM_SEED0 = 9_100_000
 
 
+TRAIN_TIP_HELP = """\
+record sim frames on random phantoms and train the YOLOv8 tip model, or fine-tune it on your
+labelled frames (--images DIR --labels ...)
+"""
+TRAIN_TIP_DESCRIPTION = """\
+Without --images: record sim frames on random phantoms and train YOLOv8n from scratch. With
+--images DIR --labels SRC: fine-tune the shipped detector (--from shipped, the default; or
+scratch, or a weights file) on crops of your labelled frames, holding out --val-fraction of
+them for the px error and miss rate; --mix-sim F makes that share of the training frames
+simulated. Writes tip_yolov8n.pt (use it as --tip-weights), tip_yolov8n.md (model card) and
+eval.json; a killed run resumes from --out. Offline (ultralytics, AGPL-3.0).
+"""  # argparse joins the lines
+
+
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add ``train-tip`` and ``eval-tip`` to the ``perception`` group."""
-    from kvd.cli.options import add_device_option
-
-    p = subparsers.add_parser(
-        "train-tip",
-        help="record sim frames on random phantoms and train the YOLOv8 tip model, or "
-        "fine-tune it on your labelled frames (--images DIR --labels ...)",
-        description="Without --images: record sim frames on random phantoms and train YOLOv8n "
-        "from scratch. With --images DIR --labels SRC: fine-tune the shipped detector (--from "
-        "shipped, the default; or scratch, or a weights file) on crops of your labelled frames, "
-        "holding out --val-fraction of them for the px error and miss rate; --mix-sim F makes "
-        "that share of the training frames simulated. Writes tip_yolov8n.pt (use it as "
-        "--tip-weights), tip_yolov8n.md (model card) and eval.json; a killed run resumes from "
-        "--out. Offline (ultralytics, AGPL-3.0).",
+    p = shared.add_train_parser(
+        subparsers, "train-tip", Path("runs/tip"), TRAIN_TIP_HELP, TRAIN_TIP_DESCRIPTION
     )
-    p.add_argument("--out", type=Path, default=Path("runs/tip"), help="output folder")
     p.add_argument("--images", type=Path, default=None, help="a folder of your labelled frames")
     add_tip_args(p, required=False)
-    p.add_argument(
-        "--from",
-        dest="init",
-        default="shipped",
-        help="labelled frames: start from 'shipped' weights, 'scratch', or a weights file",
-    )
-    p.add_argument("--val-fraction", type=float, default=0.2, help="labelled frames held out")
-    p.add_argument(
-        "--mix-sim", type=float, default=0.0, help="labelled: share of training frames from sim"
-    )
-    p.add_argument(
-        "--mm-per-px", type=float, default=None, help="frame scale (default: DIR/manifest.json)"
-    )
-    p.add_argument("--skip-invalid", action="store_true", help="use only the valid label files")
+    shared.add_labelled_run_args(p, "share of training frames from sim")
+    _add_mm_per_px(p)
+    shared.add_skip_invalid(p)
     p.add_argument(
         "--mining-epochs",
         type=int,
@@ -76,10 +69,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     e.add_argument("--weights", type=Path, default=None, help="weights (default: shipped)")
     e.add_argument("--images", type=Path, default=None, help="a folder of labelled frames")
     add_tip_args(e, required=False)
-    e.add_argument(
-        "--mm-per-px", type=float, default=None, help="frame scale (default: DIR/manifest.json)"
-    )
-    e.add_argument("--skip-invalid", action="store_true", help="use only the valid label files")
+    _add_mm_per_px(e)
+    shared.add_skip_invalid(e)
     e.add_argument("--phantoms", type=int, default=10, help="held-out phantoms")
     e.add_argument("--episodes", type=int, default=2, help="episodes per phantom")
     e.add_argument("--moves", type=int, default=10, help="moves per episode")
@@ -95,13 +86,17 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     e.set_defaults(func=_eval)
 
 
+def _add_mm_per_px(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--mm-per-px", type=float, default=None, help="frame scale (default: DIR/manifest.json)"
+    )
+
+
 def _labelled_samples(args: argparse.Namespace, images: Path) -> list:
     from kvd.perception.labels import folder_mm_per_px
     from kvd.perception.tip.finetune import labelled_samples
 
-    if args.labels is None:
-        raise SystemExit("kvd perception: --images DIR needs --labels (the tip labels)")
-    report = load_checked("tip", images, args.labels, args.label_format, args.skip_invalid)
+    report = shared.load_labels("tip", args, images)
     try:
         mm = folder_mm_per_px(images, args.mm_per_px)
     except ValueError as exc:
@@ -115,49 +110,35 @@ def _labelled_samples(args: argparse.Namespace, images: Path) -> list:
 
 
 def _finetune(args: argparse.Namespace) -> int:
-    from kvd.perception.labels import split_indices
     from kvd.perception.tip.finetune import TipFinetuneConfig, finetune_tip_detector
 
-    try:
-        config = TipFinetuneConfig(
-            init=args.init,
-            epochs=args.epochs or 15,
+    config = shared.or_exit(
+        "train-tip",
+        lambda: TipFinetuneConfig(
+            **shared.labelled_fields(args, epochs=15),
             mining_epochs=args.mining_epochs,
             imgsz=args.imgsz,
             batch=args.batch,
-            val_fraction=args.val_fraction,
-            mix_sim=args.mix_sim,
             time_h=args.hours,
-            seed=args.seed,
-        )
-    except ValueError as exc:
-        raise SystemExit(f"kvd perception train-tip: {exc}") from exc
-    samples = _labelled_samples(args, args.images)
-    train_idx, val_idx = split_indices(len(samples), config.val_fraction, config.seed)
-    print(f"{len(train_idx)} frames for training, {len(val_idx)} held out")
-    try:
-        summary = finetune_tip_detector(
-            config,
-            [samples[i] for i in train_idx],
-            args.out,
-            val=[samples[i] for i in val_idx],
-            data_note=f"Frames: `{args.images}`, labels: `{args.labels}`.",
-        )
-    except (FileNotFoundError, ValueError) as exc:
-        raise SystemExit(f"kvd perception train-tip: {exc}") from exc
-    for key in ("tip_median_px", "tip_p95_px", "tip_miss_rate", "train_seconds"):
-        if key in summary:
-            print(f"{key}: {summary[key]:.4g}")
-    print(f"wrote {summary['weights']}, {args.out / 'tip_yolov8n.md'} and {args.out / 'eval.json'}")
+        ),
+    )
+    note = f"Frames: `{args.images}`, labels: `{args.labels}`."
+    summary = shared.run_labelled(
+        "train-tip",
+        config,
+        _labelled_samples(args, args.images),
+        lambda train, val: finetune_tip_detector(config, train, args.out, val=val, data_note=note),
+        (FileNotFoundError, ValueError),
+    )
+    shared.print_figures(
+        summary, ("tip_median_px", "tip_p95_px", "tip_miss_rate", "train_seconds"), ".4g"
+    )
+    shared.print_written(summary, args.out / "tip_yolov8n.md", args.out)
     return 0
 
 
-def _train(args: argparse.Namespace) -> int:
-    from kvd.cli.options import device_or_exit
-
-    device = device_or_exit(args, "perception train-tip")
-    if device is None:
-        return 2
+@shared.with_device("train-tip")
+def _train(args: argparse.Namespace, device: str) -> int:
     if args.images is not None:
         return _finetune(args)
     from kvd.perception.tip.dataset import (
@@ -205,20 +186,17 @@ def _train(args: argparse.Namespace) -> int:
     return 0
 
 
-def _eval(args: argparse.Namespace) -> int:
-    from kvd.cli.options import device_or_exit
-
-    device = device_or_exit(args, "perception eval-tip")
-    if device is None:
-        return 2
+@shared.with_device("eval-tip")
+def _eval(args: argparse.Namespace, device: str) -> int:
     from kvd.perception.tip.dataset import SimDriveConfig, sim_episodes
     from kvd.perception.tip.train import evaluate_tip_detector
     from kvd.perception.tip.yolo import YoloTipConfig, YoloTipDetector
 
-    try:
-        det = YoloTipDetector(args.weights, YoloTipConfig(refine=args.refine, device=device))
-    except (FileNotFoundError, ValueError) as exc:
-        raise SystemExit(f"kvd perception eval-tip: {exc}") from exc
+    det = shared.or_exit(
+        "eval-tip",
+        lambda: YoloTipDetector(args.weights, YoloTipConfig(refine=args.refine, device=device)),
+        (FileNotFoundError, ValueError),
+    )
     if args.images is not None:
         frames = _labelled_samples(args, args.images)
         # independent labelled frames: each one searched on its own (no tracker across them)
@@ -240,12 +218,6 @@ def _eval(args: argparse.Namespace) -> int:
 
 
 def _print_eval(res: dict, args: argparse.Namespace) -> int:
-    for k, v in res.items():
-        print(f"{k}: {v:.4g}")
-    if args.json is not None:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        from kvd.atomic import write_json
-
-        write_json(args.json, res, indent=1)
-        print(f"wrote {args.json}")
+    shared.print_figures(res, fmt=".4g")
+    shared.write_figures(args.json, res)
     return 0
