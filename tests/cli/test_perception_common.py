@@ -6,13 +6,11 @@ from __future__ import annotations
 import argparse
 import json
 
-import cv2
-import numpy as np
 import pytest
 
 from kvd.cli import perception_common as shared
 from kvd.cli.main import build_parser, main
-from kvd.perception.labels import write_png_mask
+from tests.cli.test_perception_cli import labelled  # noqa: F401  (the labelled-folder fixture)
 
 
 def _sub(argv: list[str]) -> argparse.Namespace:
@@ -104,19 +102,11 @@ def test_figures_are_printed_and_written_as_json(tmp_path, capsys):
     assert capsys.readouterr().out == ""
 
 
-def test_train_seg_then_eval_seg_on_a_labelled_folder(tmp_path, capsys):
+def test_train_seg_then_eval_seg_on_a_labelled_folder(labelled, tmp_path, capsys):  # noqa: F811
     pytest.importorskip("torch")
-    from kvd.perception.segmentation import synthetic_frame
-
-    rng = np.random.default_rng(0)
-    images = tmp_path / "images"
-    images.mkdir()
-    for i in range(3):
-        img, mask = synthetic_frame(rng, 96, 128)
-        cv2.imwrite(str(images / f"f{i}.png"), img)
-        write_png_mask(mask, tmp_path / "masks" / f"f{i}.png")
+    images = labelled / "images"
     out = tmp_path / "seg"
-    labelled = ["--images", str(images), "--masks", str(tmp_path / "masks")]
+    labelled = ["--images", str(images), "--masks", str(labelled / "masks")]
     tiny = ["--from", "scratch", "--epochs", "1", "--iterations", "2", "--patch", "32"]
     tiny += ["--base-channels", "4", "--working-width", "64", "--val-fraction", "0.34"]
     assert main(["perception", "train-seg", *labelled, *tiny, "--out", str(out)]) == 0

@@ -123,7 +123,9 @@ def run_labelled(
     return or_exit(command, lambda: finetune(train, val), errors)
 
 
-def print_figures(figures: Mapping[str, Any], keys: Iterable[str] | None = None, fmt: str = ".4f"):
+def print_figures(
+    figures: Mapping[str, Any], keys: Iterable[str] | None = None, fmt: str = ".4f"
+) -> None:
     """Print ``key: value`` for ``keys`` present in ``figures`` (all of them when None)."""
     for key in figures if keys is None else keys:
         if key in figures:
