@@ -15,7 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TypeVar
 
-from kvd.hardware.errors import SafetyLimitError
+from kvd.hardware.errors import ReplyMismatchError, SafetyLimitError
 from kvd.platform import MotionReport
 from kvd.robot import ActionLimits
 
@@ -23,6 +23,36 @@ logger = logging.getLogger("kvd.hardware")
 
 # Float round-off on actions scaled from [-1, 1] must not trip the per-step limit.
 _STEP_TOLERANCE = 1e-9
+#: Devices report mm and deg with 3 decimals: amounts this close count as equal.
+REPORTED_RESOLUTION = 5e-3
+#: How much (fraction of the command) an executed amount may exceed it (encoder overshoot).
+EXECUTED_TOLERANCE = 0.05
+
+
+def check_executed(what: str, commanded: float, executed: float) -> None:
+    """Refuse a reply whose executed amount its command cannot have made.
+
+    A motor run for a command moves at most that far, in its direction: an executed amount of
+    the other sign, or beyond ``commanded`` by more than :data:`EXECUTED_TOLERANCE` (plus the
+    3-decimal rounding), answers another command (a stale retry cache of an earlier session,
+    a misrouted or forged reply).
+
+    Raises:
+        ReplyMismatchError: Names the command, both amounts and why.
+    """
+    slack = REPORTED_RESOLUTION + EXECUTED_TOLERANCE * abs(commanded)
+    if not math.isfinite(executed):
+        why = "is not finite"
+    elif abs(executed) > REPORTED_RESOLUTION and executed * commanded <= 0:
+        why = "has the other sign" if commanded else "moved on a zero command"
+    elif abs(executed) > abs(commanded) + slack:
+        why = "exceeds the command"
+    else:
+        return
+    raise ReplyMismatchError(
+        f"{what}: the device reports {executed:+.3f} executed for {commanded:+.3f} commanded, "
+        f"which {why}: the reply answers another command; not booked, motors stopped"
+    )
 
 
 class SafetyGuard:
@@ -169,11 +199,20 @@ _Driver = TypeVar("_Driver", bound="MotionDriver")
 class MotionDriver(abc.ABC):
     """A device that moves the wire: the serial robot or the master-slave console.
 
-    Implementations check every command with a :class:`SafetyGuard` before sending it, stop the
-    motors on any error, and report what was executed.
+    Implementations check every command with a :class:`SafetyGuard` before sending it, check
+    every executed amount the device reports against its command (:func:`check_executed`),
+    stop the motors on any error, and report what was executed.
+
+    Args:
+        limits: Per-step limits S, R and movement range [-d_b, d_f] (default: the paper's).
+        log: Where to log commands and replies (default: the ``kvd.hardware`` logger only).
     """
 
-    guard: SafetyGuard
+    device_name = "device"
+
+    def __init__(self, limits: ActionLimits | None = None, log: CommandLog | None = None) -> None:
+        self.guard = SafetyGuard(limits or ActionLimits())
+        self.log = log or CommandLog()
 
     @abc.abstractmethod
     def connect(self) -> None:
@@ -213,6 +252,42 @@ class MotionDriver(abc.ABC):
     def zero(self) -> None:
         """Make the current position the start of the movement range."""
         self.guard.zero()
+
+    def _start_at_device_odometry(self) -> bool:
+        """After connecting: start the host's range where the device's odometry says the wire
+        is, never silently at zero.
+
+        A device whose odometry is not zero has moved the wire since it was zeroed (a run that
+        crashed at +50 mm): zeroing it would shift the device's own range [-d_b, d_f] by that
+        much. The host keeps the odometry instead, so the next reset retracts to the true
+        start; the operator zeroes it only after checking the wire (``zero_odometry``).
+
+        Returns:
+            Whether the odometry reads zero (to the reported 3 decimals).
+        """
+        position_mm = self.status().position_mm
+        self.guard.zero()
+        if abs(position_mm) <= REPORTED_RESOLUTION:
+            return True
+        self.guard.accumulated_translation_mm = position_mm
+        text = (
+            f"the {self.device_name}'s odometry reads {position_mm:+.3f} mm, not 0: kept as the "
+            "inserted length (a reset retracts it); zero it only after checking that the wire "
+            "is at the start"
+        )
+        logger.warning(text)
+        self.log.record(self.device_name, "event", text)
+        return False
+
+    def _book_from_odometry(self) -> None:
+        """Set the accumulated translation to the device's odometry (after a motion cut short,
+        or a reply that was not booked); best effort."""
+        try:
+            position_mm = self.status().position_mm
+        except Exception as exc:  # the link may be what failed: keep the host's count
+            logger.warning("could not read the odometry after an interrupted move: %s", exc)
+            return
+        self.guard.commit(position_mm - self.guard.accumulated_translation_mm, 0.0)
 
     def __enter__(self: _Driver) -> _Driver:
         self.connect()

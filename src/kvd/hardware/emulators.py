@@ -12,7 +12,7 @@ import select
 import threading
 import time
 import tty
-from collections import deque
+from collections import OrderedDict, deque
 from dataclasses import dataclass
 from typing import Any
 
@@ -37,6 +37,7 @@ __all__ = [
 
 @dataclass
 class _Motion:
+    key: tuple[object, ...]  # the command frame's (command, seq, fields): its cache key
     seq: int
     command: str
     amount: float
@@ -119,7 +120,9 @@ class RobotEmulator(FaultInjection):
         self._push_rpm = self.motor.push_rpm
         self._rotate_rpm = self.motor.rotate_rpm
         self._motion: _Motion | None = None
-        self._cache: dict[int, bytes] = {}
+        # Replies of MOVE / ROT frames, keyed by the whole frame (command, seq, fields), so
+        # only a byte-identical resend is answered from it; PING and ZERO clear it.
+        self._cache: OrderedDict[tuple[object, ...], bytes] = OrderedDict()
         self._reader = proto.FrameReader(protocol)
         self._master = self._slave = -1
         self.port = ""
@@ -169,7 +172,7 @@ class RobotEmulator(FaultInjection):
             self.fault_code = code
             if self._motion is not None:
                 motion = self._finish_motion(time.monotonic())
-                self._reply(self._frame("ERR", motion.seq, code, "motor fault"), motion.seq)
+                self._reply(self._frame("ERR", motion.seq, code, "motor fault"), motion.key)
 
     def commands(self, name: str) -> list[proto.Frame]:
         """Received frames of one command name (for tests)."""
@@ -288,13 +291,17 @@ class RobotEmulator(FaultInjection):
 
     def _done(self, motion: _Motion, code: int) -> None:
         frame = self._frame("DONE", motion.seq, float(motion.motor_ms), float(motion.amount), code)
-        self._reply(frame, motion.seq)
+        self._reply(frame, motion.key)
 
     def _handle(self, frame: proto.Frame) -> None:
         cmd, seq = frame.command, frame.seq
-        if cmd in ("MOVE", "ROT") and seq in self._cache:
-            self._reply(self._cache[seq])  # a host retry: repeat, do not move again
+        key = _cache_key(frame)
+        if cmd in ("MOVE", "ROT") and key in self._cache:
+            self._reply(self._cache[key])  # a host retry: repeat, do not move again
             return
+        if cmd in ("PING", "ZERO"):
+            # A new host session (PING) or a new range (ZERO): no reply of before answers it.
+            self._cache.clear()
         if cmd == "PING":
             self._reply(self._frame("PONG", seq, self.name, self.protocol[3:]))
         elif cmd == "STAT":
@@ -327,8 +334,11 @@ class RobotEmulator(FaultInjection):
                 self._push_rpm, self._rotate_rpm = push, rot
                 self._reply(self._frame("ACK", seq))
         elif cmd == "ZERO":
-            self.position_mm = self.rotation_deg = 0.0
-            self._reply(self._frame("ACK", seq))
+            if self._motion is not None:  # zeroing mid-motion would shift the range
+                self._reply(self._frame("ERR", seq, proto.CODE_BUSY, "motor running"))
+            else:
+                self.position_mm = self.rotation_deg = 0.0
+                self._reply(self._frame("ACK", seq))
         elif cmd == "CLR":
             self.state, self.fault_code = "I", proto.CODE_OK
             self._reply(self._frame("ACK", seq))
@@ -336,7 +346,7 @@ class RobotEmulator(FaultInjection):
             self._reply(self._frame("ERR", seq, proto.CODE_UNKNOWN_COMMAND, f"unknown {cmd}"))
 
     def _start_motion(self, frame: proto.Frame) -> None:
-        seq = frame.seq
+        seq, key = frame.seq, _cache_key(frame)
         try:
             amount, motor_ms = frame.float_field(0), frame.float_field(1)
             valid = math.isfinite(amount) and 0 <= motor_ms <= 600_000
@@ -344,32 +354,33 @@ class RobotEmulator(FaultInjection):
             amount = motor_ms = 0.0
             valid = False
         if self.state == "F":
-            self._reply(self._frame("ERR", seq, proto.CODE_FAULT_STATE, "fault latched"), seq)
+            self._reply(self._frame("ERR", seq, proto.CODE_FAULT_STATE, "fault latched"), key)
         elif self._motion is not None:
-            self._reply(self._frame("ERR", seq, proto.CODE_BUSY, "motor running"), seq)
+            self._reply(self._frame("ERR", seq, proto.CODE_BUSY, "motor running"), key)
         elif not valid:
-            self._reply(self._frame("ERR", seq, proto.CODE_BAD_ARGUMENT, "bad amount or ms"), seq)
+            self._reply(self._frame("ERR", seq, proto.CODE_BAD_ARGUMENT, "bad amount or ms"), key)
         elif (why := self._limit_violation(frame.command, amount, motor_ms)) is not None:
             self.refused_limits += 1
             logger.warning("robot emulator refused %s seq %d: %s", frame.command, seq, why)
-            self._reply(self._frame("ERR", seq, proto.CODE_LIMIT, why), seq)
+            self._reply(self._frame("ERR", seq, proto.CODE_LIMIT, why), key)
         else:
             self.executed += 1
             now = time.monotonic()
             motion = _Motion(
-                seq, frame.command, amount, motor_ms, now, motor_ms / 1000.0 * self.time_scale
+                key, seq, frame.command, amount, motor_ms, now, motor_ms / 1000.0 * self.time_scale
             )
             self._reply(
-                self._frame("ACK", seq), seq
+                self._frame("ACK", seq), key
             )  # sent before the motor runs, so mute_during_motion lets it pass
             self._motion = motion
             self._tick(now)
 
-    def _reply(self, frame: bytes, cache_seq: int | None = None) -> None:
-        if cache_seq is not None:
-            self._cache[cache_seq] = frame
-            if len(self._cache) > 64:
-                self._cache.pop(next(iter(self._cache)))
+    def _reply(self, frame: bytes, cache_key: tuple[object, ...] | None = None) -> None:
+        if cache_key is not None:
+            self._cache[cache_key] = frame
+            self._cache.move_to_end(cache_key)
+            while len(self._cache) > 64:
+                self._cache.popitem(last=False)
         if self.mute or (self.mute_during_motion and self._motion is not None):
             return
         if self.drop_next > 0:
@@ -391,3 +402,8 @@ class RobotEmulator(FaultInjection):
                 os.write(self._master, frame)
         except OSError:
             pass  # the host closed the port; nothing to tell it
+
+
+def _cache_key(frame: proto.Frame) -> tuple[object, ...]:
+    """What a resend of ``frame`` repeats exactly: command, seq and every field."""
+    return (frame.command, frame.seq, *frame.fields)

@@ -49,6 +49,18 @@ class RobotFaultError(HardwareError):
         self.code = code
 
 
+class ReplyMismatchError(HardwareError):
+    """A device reported an executed amount its command cannot have made: the other sign, or
+    more than commanded (beyond the rounding of its 3 decimals and a small tolerance). Such a
+    reply answers another command (a firmware's stale retry cache, a forged or misrouted
+    reply): it is not booked, the motors have been stopped and the host reads the device's
+    odometry instead."""
+
+
+class LinkLostError(HardwareError):
+    """The link dropped and a reconnect did not bring the reply either; motors stopped."""
+
+
 class SafetyLimitError(HardwareError, ValueError):
     """A command was refused before anything moved.
 

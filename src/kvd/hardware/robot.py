@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import secrets
 import time
 from collections import deque
 from collections.abc import Callable
@@ -14,7 +15,7 @@ from kvd.hardware.base import (
     CommandLog,
     DriverStatus,
     MotionDriver,
-    SafetyGuard,
+    check_executed,
     defer_sigint,
     logger,
 )
@@ -117,25 +118,23 @@ class SerialRobot(MotionDriver):
 
     Every command waits for its ACK (resent ``retries`` times when garbled or lost); while a motor
     runs the host polls STAT every ``poll_interval_ms`` and stops the motors when no reply comes
-    for ``watchdog_ms``. Any exception, Ctrl-C included, sends STOP before it propagates.
+    for ``watchdog_ms``. Any exception, Ctrl-C included, sends STOP before it propagates. Each
+    connection starts its seqs at a random number, so a firmware that still holds replies of an
+    earlier session cannot answer this one's commands from them.
 
     Args:
         config: Port, baud, motor parameters and timeouts.
-        limits: Per-step limits and movement range.
-        log: Where to log commands and replies.
+        limits: As :class:`MotionDriver`.
+        log: As :class:`MotionDriver`.
     """
 
     device_name = "robot"
 
     def __init__(
-        self,
-        config: RobotConfig,
-        limits: ActionLimits | None = None,
-        log: CommandLog | None = None,
+        self, config: RobotConfig, limits: ActionLimits | None = None, log: CommandLog | None = None
     ) -> None:
+        super().__init__(limits, log)
         self.config = config
-        self.guard = SafetyGuard(limits or ActionLimits())
-        self.log = log or CommandLog()
         self._serial: Any = None  # serial.Serial once connected (pyserial is optional)
         self._reader = proto.FrameReader(config.protocol)
         self.frames_sent = 0
@@ -145,7 +144,9 @@ class SerialRobot(MotionDriver):
 
     # -- link --------------------------------------------------------------------------------
     def connect(self) -> None:
-        """Open the port, PING the firmware, set the motor speeds and zero the odometry.
+        """Open the port, PING the firmware, set the motor speeds, and zero the odometry if it
+        reads zero; a non-zero odometry (the wire is in) is kept as the inserted length (see
+        :meth:`zero_odometry`).
 
         Raises:
             PortNotFoundError: The port does not exist or cannot be opened.
@@ -164,13 +165,23 @@ class SerialRobot(MotionDriver):
         self._serial.reset_input_buffer()
         self._reader.clear()
         self._pending.clear()
+        self._seq = secrets.randbelow(proto.MAX_SEQ)  # a fresh session: seqs from a random one
         self.log.record(self.device_name, "event", f"open {self.config.port}")
         pong = self._request("PING", (), {"PONG"})
         self.firmware = pong.fields[0] if pong.fields else ""
         motor = self.config.motor
         self._request("SPEED", (motor.push_rpm, motor.rotate_rpm), {"ACK"})
+        if self._start_at_device_odometry():
+            self._request("ZERO", (), {"ACK"})  # also the rotation and its round-off
+
+    def zero_odometry(self) -> None:
+        """The operator's confirmation that the wire is at the start: ZERO the firmware's
+        odometry (and so its range [-d_b, d_f]) and the host's. The firmware refuses it while a
+        motor runs (:class:`RobotFaultError`, code 3)."""
+        self._require_link()
         self._request("ZERO", (), {"ACK"})
         self.guard.zero()
+        self.log.record(self.device_name, "event", "odometry zeroed by the operator")
 
     def disconnect(self) -> None:
         """Stop the motors (best effort) and close the port."""
@@ -229,15 +240,6 @@ class SerialRobot(MotionDriver):
             stalled=bool(notes),
             message="; ".join(notes),
         )
-
-    def _book_from_odometry(self) -> None:
-        """Set the accumulated translation to the robot's odometry (zeroed with it); best effort."""
-        try:
-            position_mm = self.status().position_mm
-        except Exception as exc:  # the link may be what failed: keep the host's count
-            logger.warning("could not read the odometry after an interrupted move: %s", exc)
-            return
-        self.guard.commit(position_mm - self.guard.accumulated_translation_mm, 0.0)
 
     def stop(self) -> bool:
         """Send STOP and wait briefly for its ACK; never raises."""
@@ -414,15 +416,22 @@ class SerialRobot(MotionDriver):
         )
 
     def _run_motor(self, command: str, amount: float, motor_ms: float) -> tuple[float, float, int]:
-        """Run one motor for ``motor_ms``; returns (elapsed_ms, executed amount, stop code)."""
+        """Run one motor for ``motor_ms``; returns (elapsed_ms, executed amount, stop code).
+
+        Raises:
+            ReplyMismatchError: The DONE reports an amount this command cannot have made.
+        """
         seq = self._next_seq()
         try:
             reply = self._request(
                 command, (float(amount), float(motor_ms)), {"ACK", "DONE"}, seq, stop_on_error=False
             )
             if reply.command == "DONE":  # a resend after a lost ACK can be answered by DONE
-                return reply.float_field(0), reply.float_field(1), reply.int_field(2)
-            return self._await_done(seq, command, amount, motor_ms)
+                done = reply.float_field(0), reply.float_field(1), reply.int_field(2)
+            else:
+                done = self._await_done(seq, command, amount, motor_ms)
+            check_executed(f"{command} seq {seq}", amount, done[1])
+            return done
         except BaseException:
             self.stop()
             raise
