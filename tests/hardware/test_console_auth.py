@@ -8,7 +8,6 @@ import socket
 import pytest
 
 from kvd.hardware import auth
-from kvd.hardware import protocol as proto
 from kvd.hardware.console import ConsoleClient, ConsoleConfig, encode_console_line
 from kvd.hardware.console_emulator import ConsoleEmulator
 from kvd.hardware.errors import AuthenticationError, KeyFileError, PortNotFoundError
@@ -106,58 +105,56 @@ def test_the_client_refuses_a_console_that_does_not_hold_the_key(tmp_path, conso
             ConsoleClient(_config(impostor, console_key)).connect()
 
 
+def _closed_without_reply(raw: RawClient) -> bool:
+    """The console closed the connection and sent nothing after the refused line."""
+    return raw.file.readline() == b""
+
+
 def test_forged_replayed_and_reordered_lines_are_refused_and_nothing_moves(console_emulator, key):
-    console_emulator.max_failures = 4
+    # Forged: the MAC made with another key. Refused, not executed, connection closed with no
+    # reply (a signed refusal naming the claimed seq could answer the real client's request).
     raw = RawClient(console_emulator.port, key)
     assert raw.welcome.startswith("KVDC2 WELCOME")
     raw.send(raw.channel.seal("HELLO attacker"))
     assert raw.reply()[0] == "OK"
-
-    # Forged: the MAC made with another key (or none at all: a KVDC1 line).
     other = auth.SecureChannel(os.urandom(32), raw.channel.session_id, "C")
     other.sent_seq = raw.channel.sent_seq
     raw.send(other.seal("MOVE 1 10.000 0.000"))
-    assert raw.reply()[:3] == ("ERR", "2", str(proto.CODE_UNAUTHENTICATED))
-    assert console_emulator.executions == 0
+    assert _closed_without_reply(raw) and console_emulator.executions == 0
+    raw.close()
 
     # A real MOVE runs once; its replay is refused.
+    raw = RawClient(console_emulator.port, key)
     move = raw.channel.seal("MOVE 1 3.000 0.000")
     raw.send(move)
     assert raw.reply()[0] == "OK" and console_emulator.executions == 1
     raw.send(move)
-    assert raw.reply()[:3] == ("ERR", "2", str(proto.CODE_REPLAYED))
-    assert console_emulator.executions == 1
-
-    # Reordered: seq 4 arrives before seq 3 and is refused; in order, both are taken.
-    third, fourth = raw.channel.seal("STATUS"), raw.channel.seal("MOVE 2 3.000 0.000")
-    raw.send(fourth)
-    assert raw.reply()[:3] == ("ERR", "4", str(proto.CODE_REPLAYED))
-    assert console_emulator.executions == 1
-    raw.send(third + fourth)
-    assert raw.reply()[0] == "OK" and raw.reply()[0] == "OK"
-    assert console_emulator.executions == 2
-    assert [r for r, _ in console_emulator.refused] == ["forged", "replayed", "out-of-order"]
-
-    # The fourth failure (max_failures) closes the connection; the next one waits.
-    raw.send(b"KVDC2 5 MOVE 3 20.000 0.000 " + b"0" * 64 + b"\n")
-    assert raw.reply()[:3] == ("ERR", "5", str(proto.CODE_UNAUTHENTICATED))
-    assert raw.file.readline() == b""  # closed
-    assert console_emulator.closed_for_failures == 1 and console_emulator.backoff_s > 0
-    assert console_emulator.executions == 2
-    assert console_emulator.wire.inserted_mm == pytest.approx(6.0)
+    assert _closed_without_reply(raw) and console_emulator.executions == 1
     raw.close()
+
+    # Reordered: seq 2 arrives before seq 1: refused, closed; nothing of it ran.
+    raw = RawClient(console_emulator.port, key)
+    first, second = raw.channel.seal("STATUS"), raw.channel.seal("MOVE 2 3.000 0.000")
+    raw.send(second + first)
+    assert _closed_without_reply(raw) and console_emulator.executions == 1
+    raw.close()
+    assert [r for r, _ in console_emulator.refused] == ["forged", "replayed", "out-of-order"]
+    assert console_emulator.closed_for_failures == 3
+    assert console_emulator.wire.inserted_mm == pytest.approx(3.0)
 
 
 def test_an_unauthenticated_or_garbled_line_is_refused(console_emulator, key):
     raw = RawClient(console_emulator.port, key)
     raw.send(encode_console_line("MOVE", 1, 10.0, 0.0))  # KVDC1 at a KVDC2 console
-    assert raw.reply()[2] == str(proto.CODE_UNAUTHENTICATED)
+    assert _closed_without_reply(raw)
+    raw.close()
+    raw = RawClient(console_emulator.port, key)
     line = raw.channel.seal("MOVE 1 5.000 0.000")
     raw.send(line.replace(b"5.000", b"9.000"))  # payload changed in transit
-    assert raw.reply()[2] == str(proto.CODE_UNAUTHENTICATED)
+    assert _closed_without_reply(raw)
+    raw.close()
     assert console_emulator.executions == 0
     assert [r for r, _ in console_emulator.refused] == ["malformed", "forged"]
-    raw.close()
 
 
 class ForgingConsole(ConsoleEmulator):

@@ -93,9 +93,7 @@ def test_fuzz_reply_payloads_parse_or_fail_cleanly(payload):
 @pytest.fixture(scope="module")
 def console(tmp_path_factory):
     key_file = auth.generate_key_file(tmp_path_factory.mktemp("key") / "bench.key")
-    emu = ConsoleEmulator(
-        key_file=key_file, time_scale=0.001, max_failures=100, backoff_initial_s=0.0
-    )
+    emu = ConsoleEmulator(key_file=key_file, time_scale=0.001, backoff_initial_s=0.0)
     with emu:
         yield emu, auth.load_key(key_file)
 
@@ -108,13 +106,14 @@ def console(tmp_path_factory):
 def test_fuzz_the_console_executes_no_forged_line(console, lines, move):
     emu, key = console
     before = emu.executions
-    raw = RawClient(emu.port, key)
-    try:
-        forged = auth.SecureChannel(os.urandom(32), raw.channel.session_id, "C")
-        for line in [*lines, forged.seal(f"MOVE 1 {move[0]:.3f} {move[1]:.3f}")[:-1]]:
+    for line in [*lines, None]:
+        raw = RawClient(emu.port, key)  # each refused line closes its connection
+        try:
+            if line is None:
+                forged = auth.SecureChannel(os.urandom(32), raw.channel.session_id, "C")
+                line = forged.seal(f"MOVE 1 {move[0]:.3f} {move[1]:.3f}")[:-1]
             raw.send(line + b"\n")
-            reply = raw.reply()  # every refusal comes back, authenticated
-            assert reply[0] == "ERR" and reply[2] in ("20", "21")
-    finally:
-        raw.close()
+            assert raw.file.readline() == b""  # closed, and no reply that names a seq
+        finally:
+            raw.close()
     assert emu.executions == before

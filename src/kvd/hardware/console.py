@@ -11,6 +11,7 @@ import math
 import secrets
 import socket
 import sys
+import threading
 import time
 from dataclasses import dataclass
 
@@ -20,7 +21,7 @@ from kvd.hardware.base import (
     CommandLog,
     DriverStatus,
     MotionDriver,
-    SafetyGuard,
+    check_executed,
     defer_sigint,
     logger,
 )
@@ -30,6 +31,7 @@ from kvd.hardware.errors import (
     HardwareError,
     KeyFileError,
     PortNotFoundError,
+    ReplyMismatchError,
     ReplyTimeoutError,
     RobotFaultError,
 )
@@ -180,7 +182,10 @@ class ConsoleClient(MotionDriver):
 
     A MOVE carries a move id (KVDC2; the seq in KVDC1) that stays the same when it is resent
     after a reconnect: the console answers a move it already executed from its cache, so a
-    dropped connection never doubles a move.
+    dropped connection never doubles a move. The executed amounts of every MOVE reply are
+    checked against the command (:func:`~kvd.hardware.base.check_executed`). :meth:`stop` may
+    be called from another thread while a move runs: it sends STOP at once, without waiting
+    for the move's reply, and the console ends the move where it is.
 
     Args:
         config: Console address, key file and timeouts.
@@ -196,10 +201,12 @@ class ConsoleClient(MotionDriver):
         limits: ActionLimits | None = None,
         log: CommandLog | None = None,
     ) -> None:
+        super().__init__(limits, log)
         self.config = config
-        self.guard = SafetyGuard(limits or ActionLimits())
-        self.log = log or CommandLog()
         self.session = secrets.token_hex(4)
+        self._send_lock = threading.Lock()  # seal + send of one line
+        self._exchange_lock = threading.RLock()  # held by the thread waiting for a reply
+        self._link_wanted = False  # connect() was called, disconnect() was not
         self._sock: socket.socket | None = None
         self._buffer = bytearray()
         self._seq = 0
@@ -237,7 +244,8 @@ class ConsoleClient(MotionDriver):
                 )
             self._key = auth.load_key(self.config.key_file)
         self._open_socket()
-        self.guard.zero()
+        self._link_wanted = True
+        self._start_at_device_odometry()
 
     def _open_socket(self) -> None:
         self._close_socket()
@@ -339,8 +347,10 @@ class ConsoleClient(MotionDriver):
     def disconnect(self) -> None:
         """Stop (best effort) and close the connection."""
         if self._sock is None:
+            self._link_wanted = False
             return
         self.stop()
+        self._link_wanted = False
         self._close_socket()
         self.log.record(self.device_name, "event", "close")
 
@@ -350,10 +360,13 @@ class ConsoleClient(MotionDriver):
 
     # -- commands ----------------------------------------------------------------------------
     def move(self, translation_mm: float, rotation_deg: float) -> MotionReport:
-        """Ask the console to rotate then translate; it replies once both are done.
+        """Ask the console to rotate then translate; it replies once both are done, or when a
+        STOP ended the move (the report says ``interrupted`` and how much was done).
 
         Raises:
             SafetyLimitError: Refused before anything was sent.
+            ReplyMismatchError: The reply reports amounts this command cannot have made: not
+                booked; the console's odometry (STATUS) is booked instead.
             ReplyTimeoutError, RobotFaultError, AuthenticationError: After a STOP was sent.
         """
         self._require_link()
@@ -365,10 +378,18 @@ class ConsoleClient(MotionDriver):
             if len(fields) < 4:
                 raise ChecksumError(f"console MOVE reply needs 4 fields, got {fields}")
             t_mm, r_deg, t_p, t_r = (_float(f) for f in fields[:4])
+            code = int(fields[4]) if len(fields) > 4 and fields[4].isdigit() else proto.CODE_OK
+            check_executed("console MOVE translation", translation_mm, t_mm)
+            check_executed("console MOVE rotation", rotation_deg, r_deg)
+        except ReplyMismatchError:
+            self.stop()
+            self._book_from_odometry()
+            raise
         except BaseException:
             self.stop()
             raise
         self.guard.commit(t_mm, r_deg)
+        stopped = code != proto.CODE_OK
         return MotionReport(
             commanded_translation_mm=translation_mm,
             commanded_rotation_deg=rotation_deg,
@@ -376,18 +397,37 @@ class ConsoleClient(MotionDriver):
             rotation_deg=r_deg,
             push_time_ms=t_p,
             rotate_time_ms=t_r,
+            stalled=stopped,
+            message=f"console stopped the move (code {code})" if stopped else "",
+            interrupted=code == proto.CODE_STOPPED,
         )
 
     def stop(self) -> bool:
-        """Send STOP; never raises."""
-        if self._sock is None:
-            return False
+        """Send STOP; never raises.
+
+        From another thread while a move waits for its reply, the STOP line is sent at once and
+        not waited for (the move's thread reads the replies). A link that a refused line
+        closed is reconnected first, so a STOP always gets through to a console that is up.
+        """
+        if not self._exchange_lock.acquire(blocking=False):
+            try:  # a move in flight on another thread: do not wait behind it
+                self._send_line("STOP", ())
+                return True
+            except Exception as exc:
+                logger.warning("console STOP could not be sent: %s", exc)
+                return False
         try:
-            self._exchange("STOP", (), self.config.reply_timeout_s)
+            if self._sock is None:
+                if not self._link_wanted:
+                    return False
+                self._open_socket()
+            self._exchange("STOP", (), self.config.reply_timeout_s, locked=True)
             return True
         except Exception as exc:  # last line of defence: log, do not mask the original error
             logger.warning("console STOP not acknowledged: %s", exc)
             return False
+        finally:
+            self._exchange_lock.release()
 
     def status(self) -> DriverStatus:
         """Query state and odometry."""
@@ -432,22 +472,40 @@ class ConsoleClient(MotionDriver):
             except _LinkTampered as again:
                 raise again.error from again
 
-    def _exchange(
-        self, command: str, fields: tuple[object, ...], timeout_s: float, seq: int | None = None
-    ) -> tuple[str, ...]:
-        assert self._sock is not None
-        if self.secure:
-            assert self._channel is not None
-            line = self._channel.seal(encode_payload(command, *fields))
-            seq = self._channel.sent_seq
-        else:
-            if seq is None:
-                self._seq += 1
-                seq = self._seq
-            line = encode_console_line(command, seq, *fields)
-        with defer_sigint():
-            self._sock.sendall(line)
+    def _send_line(self, command: str, fields: tuple[object, ...], seq: int | None = None) -> int:
+        """Seal (KVDC2) and send one request; returns its seq."""
+        with self._send_lock:
+            sock = self._sock
+            if sock is None:
+                raise ConnectionResetError("console connection closed")
+            if self.secure:
+                assert self._channel is not None
+                line = self._channel.seal(encode_payload(command, *fields))
+                seq = self._channel.sent_seq
+            else:
+                if seq is None:
+                    self._seq += 1
+                    seq = self._seq
+                line = encode_console_line(command, seq, *fields)
+            with defer_sigint():
+                sock.sendall(line)
         self.log.record(self.device_name, "tx", line.decode())
+        return seq
+
+    def _exchange(
+        self,
+        command: str,
+        fields: tuple[object, ...],
+        timeout_s: float,
+        seq: int | None = None,
+        *,
+        locked: bool = False,
+    ) -> tuple[str, ...]:
+        if not locked:
+            with self._exchange_lock:
+                return self._exchange(command, fields, timeout_s, seq, locked=True)
+        assert self._sock is not None
+        seq = self._send_line(command, fields, seq)
         deadline = time.monotonic() + timeout_s
         while True:
             reply = self._read_line(deadline, command, seq)
@@ -457,9 +515,7 @@ class ConsoleClient(MotionDriver):
                 # A console line that fails authentication is never acted on. The session's
                 # sequence is broken from here on: drop it and let _request reconnect (a new
                 # session) and resend; a move already executed is answered from the cache.
-                self._refused_reply(exc)
-                self._close_socket()
-                raise _LinkTampered(exc) from exc
+                self._tampered(exc)
             except ChecksumError as exc:
                 self.log.record(self.device_name, "rx", str(exc), error="parse")
                 continue  # resync on the next line
@@ -472,10 +528,23 @@ class ConsoleClient(MotionDriver):
                 code = int(rfields[0]) if rfields and rfields[0].isdigit() else 0
                 text = " ".join(rfields[1:])
                 if code in (proto.CODE_UNAUTHENTICATED, proto.CODE_REPLAYED):
-                    raise AuthenticationError(
-                        f"the console refused {command} seq {seq}: {text}", "refused-by-console"
+                    # A console refused *a* line claiming this seq: a forged one slipped in
+                    # before ours can be what it refused, so this says nothing about our
+                    # request. Drop the session; the resend of the same move id is answered
+                    # from the console's cache if it ran (issue 33, item 4).
+                    self._tampered(
+                        AuthenticationError(
+                            f"the console refused a line claiming {command} seq {seq}: {text}",
+                            "refused-by-console",
+                        )
                     )
                 raise RobotFaultError(f"console error {code}: {text}", code)
+
+    def _tampered(self, exc: AuthenticationError) -> None:
+        """Count and log ``exc``, drop the session and raise :class:`_LinkTampered`."""
+        self._refused_reply(exc)
+        self._close_socket()
+        raise _LinkTampered(exc) from exc
 
     def _parse_reply(self, line: bytes) -> tuple[str, int, tuple[str, ...]]:
         if not self.secure:
