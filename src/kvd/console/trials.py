@@ -11,12 +11,12 @@ trials that reached the target.
 
 from __future__ import annotations
 
-import json
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from kvd import atomic
 from kvd.evaluation.metrics import episode_metrics, mean_std
 from kvd.evaluation.rollout import Trajectory, to_jsonable
 from kvd.evaluation.tables import format_mean_std
@@ -304,8 +304,8 @@ def efficiency_figure(trials: Sequence[TrialResult], path: str | Path) -> Path:
     ax.spines[["top", "right"]].set_visible(False)
     fig.tight_layout()
     out = Path(path)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=150)
+    with atomic.atomic_write(out, "wb") as handle:
+        fig.savefig(handle, dpi=150, format="png")
     plt.close(fig)
     return out
 
@@ -320,15 +320,13 @@ def write_comparison(dirs: Sequence[str | Path], out: str | Path | None = None) 
     trials = find_trials(dirs)
     out_dir = Path(out) if out is not None else Path(dirs[0])
     out_dir.mkdir(parents=True, exist_ok=True)
-    md = out_dir / "efficiency.md"
-    md.write_text(
+    md = atomic.write_text(
+        out_dir / "efficiency.md",
         f"# Efficiency: MSC vs KVD ({len(trials)} console trials)\n\n" + comparison_table(trials),
-        encoding="utf-8",
     )
-    js = out_dir / "efficiency.json"
     rows = comparison(trials)
     data = to_jsonable({"rows": rows, "trials": [_trial_json(t) for t in trials]})
-    js.write_text(json.dumps(data, indent=1), encoding="utf-8")
+    js = atomic.write_json(out_dir / "efficiency.json", data, indent=1)
     png = efficiency_figure(trials, out_dir / "efficiency.png")
     return [md, png, js]
 

@@ -20,6 +20,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from kvd import atomic
 from kvd.hardware.camera import FrameSource
 from kvd.hardware.errors import EndOfReplayError, HardwareError
 from kvd.platform import Calibration
@@ -125,8 +126,10 @@ class FrameRecording:
                 f"frame must be mono uint8/uint16 (H, W), got {frame.dtype} {frame.shape}"
             )
         name = f"frame_{self.count:06d}.png"
-        if not cv2.imwrite(str(self.folder / name), frame):
-            raise HardwareError(f"cannot write frame {self.folder / name}")
+        ok, png = cv2.imencode(".png", frame)
+        if not ok:
+            raise HardwareError(f"cannot encode frame {self.folder / name} as PNG")
+        atomic.write_bytes(self.folder / name, png.tobytes())  # never half a frame on disk
         entry = {
             "file": name,
             "index": self.count,
@@ -154,11 +157,7 @@ class FrameRecording:
             "calibration": calibration_dict(self.calibration),
             "frames": self.entries,
         }
-        path = self.folder / "manifest.json"
-        tmp = path.with_suffix(".json.tmp")
-        tmp.write_text(json.dumps(data, indent=1), encoding="utf-8")
-        tmp.replace(path)
-        return path
+        return atomic.write_json(self.folder / "manifest.json", data, indent=1)
 
     def __enter__(self) -> FrameRecording:
         return self

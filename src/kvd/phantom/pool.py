@@ -32,6 +32,7 @@ from typing import Any
 
 import numpy as np
 
+from kvd import atomic
 from kvd.phantom.phantom import _FORMAT_VERSION, GENERATOR_VERSION, Phantom, read_meta
 
 #: ``[low, high)`` of the ``Phantom.random`` seeds kept for independent checks.
@@ -142,9 +143,7 @@ def file_name(seed: int, fingerprint: str | None = None) -> str:
 
 
 def _write_atomic_json(path: Path, data: dict) -> None:
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(json.dumps(data, indent=1), encoding="utf-8")
-    os.replace(tmp, path)
+    atomic.write_json(path, data, indent=1)  # temp name, fsync, rename, fsync of the folder
 
 
 def build_phantom_file(seed: int, folder: str | Path, fingerprint: str) -> dict[str, Any]:
@@ -160,10 +159,8 @@ def build_phantom_file(seed: int, folder: str | Path, fingerprint: str) -> dict[
         return {"seed": seed, "problems": problems}
     folder = Path(folder)
     final = folder / file_name(seed, fingerprint)
-    tmp = folder / f".{final.stem}.tmp-{os.getpid()}.npz"
     extra = {"generator": fingerprint, "generator_version": GENERATOR_VERSION, "seed": seed}
-    phantom.save(tmp, extra_meta=extra)
-    os.replace(tmp, final)
+    phantom.save(final, extra_meta=extra)  # atomic: a unique temp name, fsync, rename
     return {
         "seed": seed,
         "file": final.name,
