@@ -16,66 +16,13 @@ import pytest
 from kvd.hardware.console import ConsoleClient, ConsoleConfig
 from kvd.hardware.console_emulator import ConsoleEmulator
 from kvd.hardware.errors import ReplyMismatchError
+from kvd.hardware.faults import InjectingProxy
 
 
 def _config(emu: ConsoleEmulator, key_file, **kw) -> ConsoleConfig:
     fast = dict(reply_timeout_s=1.0, move_timeout_s=3.0, reconnect_attempts=3)
     fast.update(backoff_initial_s=0.01, backoff_max_s=0.05)
     return ConsoleConfig(**{"port": emu.port, "key_file": str(key_file), **fast, **kw})
-
-
-class InjectingProxy:
-    """A man in the middle without the key: relays a connection and, on the first one only,
-    injects ``KVDC2 <n> STOP <bad mac>`` just before the client's ``inject_before``-th line."""
-
-    def __init__(self, target_port: int, inject_before: int) -> None:
-        self.target_port, self.inject_before = target_port, inject_before
-        self.server = socket.create_server(("127.0.0.1", 0))
-        self.port = self.server.getsockname()[1]
-        self.connections = 0
-        self.injected = 0
-        threading.Thread(target=self._accept, daemon=True).start()
-
-    def _accept(self) -> None:
-        while True:
-            try:
-                client, _ = self.server.accept()
-            except OSError:
-                return
-            upstream = socket.create_connection(("127.0.0.1", self.target_port))
-            first = self.connections == 0
-            self.connections += 1
-            threading.Thread(target=self._pipe, args=(upstream, client, False), daemon=True).start()
-            threading.Thread(target=self._pipe, args=(client, upstream, first), daemon=True).start()
-
-    def _pipe(self, src: socket.socket, dst: socket.socket, inject: bool) -> None:
-        lines, buffer = 0, b""
-        try:
-            while data := src.recv(4096):
-                if not inject:
-                    dst.sendall(data)
-                    continue
-                buffer += data
-                while b"\n" in buffer:
-                    line, buffer = buffer.split(b"\n", 1)
-                    if line.startswith(b"KVDC2 ") and line.split(b" ")[1].isdigit():
-                        lines += 1
-                        if lines == self.inject_before:
-                            seq = line.split(b" ")[1]
-                            dst.sendall(b"KVDC2 " + seq + b" STOP " + b"0" * 64 + b"\n")
-                            self.injected += 1
-                    dst.sendall(line + b"\n")
-        except OSError:
-            pass
-        finally:
-            for s in (src, dst):
-                try:
-                    s.shutdown(socket.SHUT_RDWR)
-                except OSError:
-                    pass
-
-    def close(self) -> None:
-        self.server.close()
 
 
 def test_an_injected_line_cannot_make_an_executed_move_look_refused(console_key):
