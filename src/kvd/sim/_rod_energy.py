@@ -13,6 +13,7 @@ more in call overhead than the whole solve.
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numba
 import numpy as np
@@ -63,6 +64,56 @@ P_TINCFREE = 29  # translation increment while the wire is clear of the wall (mm
 P_RINCFREE = 30  # rotation increment while the wire is clear of the wall (rad)
 N_PARAMS = 31
 
+
+class Lumen(NamedTuple):
+    """The lumen SDF as the kernels read it (``kvd.phantom.sdf.SDFGrid``, negative inside)."""
+
+    values: np.ndarray  # (nx, ny, nz) float32 distances (mm)
+    origin: np.ndarray  # (3,) position of voxel (0, 0, 0) (mm)
+    inv_spacing: float  # 1 / voxel size (1/mm)
+
+
+class Wire(NamedTuple):
+    """What the kernels read and never write: the wire, its loads, the sheath and the lumen."""
+
+    prm: np.ndarray  # (N_PARAMS,) parameters, indexed by the P_* constants
+    kbw: np.ndarray  # (cap,) bending weight EI / L per vertex (N mm)
+    rest_kb: np.ndarray  # (cap,) rest curvature |kb| per vertex
+    ext: np.ndarray  # (cap, 3) external force per node (N)
+    p0: np.ndarray  # (3,) sheath point (mm)
+    d0: np.ndarray  # (3,) unit insertion direction
+    uref: np.ndarray  # (3,) unit director the tip bends toward at zero rotation
+    lumen: Lumen
+
+
+class State(NamedTuple):
+    """What one action carries to the next (``Guidewire.state``), per node by material index."""
+
+    pos: np.ndarray  # (cap, 3) node positions (mm)
+    lam: np.ndarray  # (cap,) converged wall normal force of the last increment (N)
+    mult: np.ndarray  # (cap,) contact multipliers (N)
+    anchor: np.ndarray  # (cap, 3) friction stick points (mm)
+    nlag: np.ndarray  # (cap, 3) wall normal at the stick point
+    scal: np.ndarray  # (2,) inserted length (mm), base rotation (rad)
+
+
+class Work(NamedTuple):
+    """Scratch space of the kernels (what a call leaves in it is not part of the wire's state)."""
+
+    hb: np.ndarray  # (3 cap, 9) Newton matrix, lower band; its Cholesky factor after a solve
+    hb0: np.ndarray  # (3 cap, 9) copy of ``hb`` for damping retries
+    grad: np.ndarray  # (3 cap,) gradient; the Newton step after a solve
+    g0: np.ndarray  # (3 cap,) copy of ``grad``
+    phi: np.ndarray  # (cap,) wall distance per node (mm)
+    nrm: np.ndarray  # (cap, 3) unit wall normal per node
+    act: np.ndarray  # (cap,) contact in the Newton model: 2 loaded, 1 activated, 0 free
+    cvec: np.ndarray  # (cap, 3) rest curvature binormals
+    mvec: np.ndarray  # (cap, 3) transported directors
+    pairs: np.ndarray  # (max pairs, 2) int64 segment pairs tracked for self-contact
+    trial: np.ndarray  # (cap, 3) trial positions of a Newton step (mm)
+    saved: State  # the nodes' state before an increment, for an undo
+
+
 #: Nodes whose trilinear wall distance is below this (mm, beyond the wire radius) are far from
 #: the wall: cheap lookup, no contact. Covers a held contact force of up to kc * 0.25 mm.
 _FAR_MARGIN_MM = 0.25
@@ -89,13 +140,18 @@ def rotate_about(v, axis, angle):
 
 
 @_jit
-def rest_curvature(pos, nf, d0, u0, rest_kb, out_c, out_m):
+def rest_curvature(pos, nf, u0, wire, work):
     """World-frame rest curvature binormals ``c_k`` from a parallel-transported director.
 
     The director starts as ``u0`` on the sheath edge (it carries the base rotation) and is
     transported edge by edge toward the tip (Bishop frame: zero twist, i.e. full torque
     transmission). The tip's rest shape turns toward the director, so ``c_k = |c| t_in x m1``.
+    Writes ``work.cvec`` (c_k) and ``work.mvec`` (the director on edge k).
     """
+    d0 = wire.d0
+    rest_kb = wire.rest_kb
+    out_c = work.cvec
+    out_m = work.mvec
     tx, ty, tz = d0[0], d0[1], d0[2]
     mx, my, mz = u0[0], u0[1], u0[2]
     for k in range(nf, 0, -1):
@@ -192,16 +248,18 @@ def _kb_jacobian(e_in, e_out, jac, kb, gi, go, amat, bmat):
 
 
 @_jit
-def wall(pos, k, prm, sdf_v, sdf_o, sdf_inv, out):
+def wall(pos, k, rad, lumen, out):
     """Wall distance of node ``k``: ``out`` = (phi, gradient (3), Hessian xx yy zz xy xz yz).
 
-    Nodes clearly away from the wall (more than ``_FAR_MARGIN_MM`` off it) get the cheap
-    trilinear value and a zero Hessian; the others the C1 B-spline lookup, which the Newton
-    solve needs (continuous normal, wall curvature). Returns True for a near-wall node.
+    Nodes clearly away from the wall (more than ``_FAR_MARGIN_MM`` beyond the wire radius
+    ``rad`` off it) get the cheap trilinear value and a zero Hessian; the others the C1
+    B-spline lookup, which the Newton solve needs (continuous normal, wall curvature).
+    Returns True for a near-wall node.
     """
     x, y, z = pos[k, 0], pos[k, 1], pos[k, 2]
+    sdf_v, sdf_o, sdf_inv = lumen
     ph, gx, gy, gz = sdf_lookup(sdf_v, sdf_o, sdf_inv, x, y, z)
-    if ph + prm[P_RADIUS] < -_FAR_MARGIN_MM:
+    if ph + rad < -_FAR_MARGIN_MM:
         out[0] = ph
         out[1] = gx
         out[2] = gy
@@ -369,30 +427,60 @@ def self_pairs(pos, nf, prm, margin, pairs):
 
 
 @_jit
-def assemble(
-    pos,
-    nf,
-    anchor,
-    nlag,
-    lam,
-    mult,
-    cvec,
-    mvec,
-    rest_kb,
-    kbw,
-    prm,
-    sdf_v,
-    sdf_o,
-    sdf_inv,
-    hb,
-    grad,
-    phi,
-    nrm,
-    ext,
-    pairs,
-    npairs,
-    act,
-):
+def material(prm):
+    """The energy's constants from the parameter vector: (L (mm), wire radius (mm), ks, kc
+    (N/mm), mu, friction smoothing (mm))."""
+    return prm[P_SEG], prm[P_RADIUS], prm[P_KS], prm[P_KC], prm[P_MU], prm[P_EPSV]
+
+
+@_jit
+def vertex_weight(kbw, k, nf):
+    """Bending weight of vertex ``k`` (N mm): ``kbw[k]``, doubled at the vertex at the sheath
+    exit (``k == nf``), where the edge behind it is held rigid in the sheath so only half a
+    segment of wire bends (Voronoi length L/2)."""
+    w = kbw[k]
+    return 2.0 * w if k == nf else w
+
+
+@_jit
+def pair_distance(pos, pairs, p):
+    """Closest points of the tracked segment pair ``pairs[p]``: (i, j, distance, s, t), see
+    :func:`segment_distance`."""
+    i = pairs[p, 0]
+    j = pairs[p, 1]
+    d, s, t = segment_distance(pos, i, j)
+    return i, j, d, s, t
+
+
+@_jit
+def slip(pos, k, anchor, nlag):
+    """Offset of node ``k`` from its friction stick point in the tangent plane of the lagged
+    wall normal: (u0, u1, u2, |u|) (mm)."""
+    nx, ny, nz = nlag[k, 0], nlag[k, 1], nlag[k, 2]
+    u0 = pos[k, 0] - anchor[k, 0]
+    u1 = pos[k, 1] - anchor[k, 1]
+    u2 = pos[k, 2] - anchor[k, 2]
+    un = u0 * nx + u1 * ny + u2 * nz
+    u0 -= un * nx
+    u1 -= un * ny
+    u2 -= un * nz
+    return u0, u1, u2, math.sqrt(u0 * u0 + u1 * u1 + u2 * u2)
+
+
+@_jit
+def friction_ramp(ul, epsv):
+    """The friction potential per unit ``mu N`` at a slip of ``ul`` (mm): (f0, f0' / ul,
+    f0''), a C2 cubic ramp over the smoothing length ``epsv`` and ``ul`` beyond it."""
+    if ul < epsv:
+        f0 = -ul * ul * ul / (3.0 * epsv * epsv) + ul * ul / epsv + epsv / 3.0
+        f1 = 2.0 / epsv - ul / (epsv * epsv)
+        f2 = 2.0 / epsv - 2.0 * ul / (epsv * epsv)
+        return f0, f1, f2
+    return ul, 1.0 / ul, 0.0
+
+
+@_jit
+def assemble(st, nf, wire, work, npairs):
     """Newton normal equations (lower band) and gradient of the increment's energy.
 
     Energy: bending sum_k kbw_k / 2 |kb_k - c_k|^2 (Gauss-Newton Hessian), axial
@@ -401,16 +489,17 @@ def assemble(
     :func:`contact_law`), Coulomb friction on the held normal force ``lam`` about the stick
     points ``anchor`` in the tangent plane of ``nlag`` (exact Hessian), self-contact between
     the segment pairs listed in ``pairs`` (in-band blocks of the Gauss-Newton Hessian) and
-    the external node forces ``ext``. Stores node SDF values and unit normals in
-    ``phi`` / ``nrm``, flags the nodes in contact in the Newton model in ``act`` and returns
-    (the largest residual force on a free node (N), the energy as :func:`energy` gives it).
+    the external node forces ``ext``, at the positions ``st.pos``, with the rest curvatures
+    ``work.cvec`` / ``work.mvec`` of :func:`rest_curvature` and the first ``npairs`` rows of
+    ``work.pairs``. Fills ``work.hb`` / ``work.grad``, stores node SDF values and unit
+    normals in ``work.phi`` / ``work.nrm``, flags the nodes in contact in the Newton model
+    in ``work.act`` and returns (the largest residual force on a free node (N), the energy as
+    :func:`energy` gives it).
     """
-    seg = prm[P_SEG]
-    rad = prm[P_RADIUS]
-    ks = prm[P_KS]
-    kc = prm[P_KC]
-    mu = prm[P_MU]
-    epsv = prm[P_EPSV]
+    pos, lam, mult, anchor, nlag, _scal = st
+    prm, kbw, rest_kb, ext = wire.prm, wire.kbw, wire.rest_kb, wire.ext
+    hb, grad, cvec, mvec = work.hb, work.grad, work.cvec, work.mvec
+    seg, rad, ks, kc, mu, epsv = material(prm)
     geoc = prm[P_GEOC] > 0.5
     n = 3 * nf
     hb[:n, :] = 0.0
@@ -428,13 +517,9 @@ def assemble(
     en = 0.0
     # Bending: vertices 1 .. nf (vertex nf joins the sheath edge and the first free edge).
     for k in range(1, nf + 1):
-        w = kbw[k]
+        w = vertex_weight(kbw, k, nf)
         if w <= 0.0:
             continue
-        if k == nf:
-            # The vertex at the sheath exit: the edge behind it is held rigid in the sheath,
-            # so only half a segment of wire bends there (Voronoi length L/2).
-            w *= 2.0
         for a in range(3):
             e_in[a] = pos[k, a] - pos[k + 1, a]
             e_out[a] = pos[k - 1, a] - pos[k, a]
@@ -517,9 +602,7 @@ def assemble(
         kself = prm[P_KSELF]
         reach = 2.0 * rad
         for p in range(npairs):
-            i = pairs[p, 0]
-            j = pairs[p, 1]
-            d, s, tt = segment_distance(pos, i, j)
+            i, j, d, s, tt = pair_distance(pos, work.pairs, p)
             ov = reach - d
             if ov <= 0.0 or d < 1e-9:
                 continue
@@ -553,40 +636,25 @@ def assemble(
     big = 0.0
     # Wall contact, friction and external forces, node by node.
     for k in range(nf):
-        near = wall(pos, k, prm, sdf_v, sdf_o, sdf_inv, w10)
+        near = wall(pos, k, rad, wire.lumen, w10)
         ph = w10[0]
         gx, gy, gz = w10[1], w10[2], w10[3]
         gn = math.sqrt(gx * gx + gy * gy + gz * gz) + 1e-12
-        phi[k] = ph
-        nrm[k, 0] = gx / gn
-        nrm[k, 1] = gy / gn
-        nrm[k, 2] = gz / gn
+        work.phi[k] = ph
+        work.nrm[k, 0] = gx / gn
+        work.nrm[k, 1] = gy / gn
+        work.nrm[k, 2] = gz / gn
         gap = ph + rad
         lk = lam[k]
         if lk > 0.0 and mu > 0.0:
-            nx, ny, nz = nlag[k, 0], nlag[k, 1], nlag[k, 2]
-            u0 = pos[k, 0] - anchor[k, 0]
-            u1 = pos[k, 1] - anchor[k, 1]
-            u2 = pos[k, 2] - anchor[k, 2]
-            un = u0 * nx + u1 * ny + u2 * nz
-            u0 -= un * nx
-            u1 -= un * ny
-            u2 -= un * nz
-            ul = math.sqrt(u0 * u0 + u1 * u1 + u2 * u2)
-            if ul < epsv:
-                f0 = -ul * ul * ul / (3.0 * epsv * epsv) + ul * ul / epsv + epsv / 3.0
-                f1 = 2.0 / epsv - ul / (epsv * epsv)  # f0'(u) / u
-                f2 = 2.0 / epsv - 2.0 * ul / (epsv * epsv)  # f0''(u)
-            else:
-                f0 = ul
-                f1 = 1.0 / ul
-                f2 = 0.0
+            u0, u1, u2, ul = slip(pos, k, anchor, nlag)
+            f0, f1, f2 = friction_ramp(ul, epsv)
             wf = mu * lk
             en += wf * f0
             grad[3 * k + 0] += wf * f1 * u0
             grad[3 * k + 1] += wf * f1 * u1
             grad[3 * k + 2] += wf * f1 * u2
-            nv = (nx, ny, nz)
+            nv = (nlag[k, 0], nlag[k, 1], nlag[k, 2])
             if ul > 1e-12:
                 uh = (u0 / ul, u1 / ul, u2 / ul)
             else:
@@ -614,7 +682,7 @@ def assemble(
                 # the step lands the node on the wall with the right force in one go.
                 fmodel = tc
                 kcon = kc
-        act[k] = 2.0 if fc > 0.0 else (1.0 if kcon > 0.0 else 0.0)
+        work.act[k] = 2.0 if fc > 0.0 else (1.0 if kcon > 0.0 else 0.0)
         if kcon > 0.0:
             for i in range(3):
                 for j in range(3):
@@ -634,24 +702,18 @@ def assemble(
 
 
 @_jit
-def energy(
-    pos, nf, anchor, nlag, lam, mult, cvec, kbw, prm, sdf_v, sdf_o, sdf_inv, ext, pairs, npairs
-):
-    """The increment's potential (N mm) with the rest curvatures ``cvec`` held fixed."""
-    seg = prm[P_SEG]
-    rad = prm[P_RADIUS]
-    ks = prm[P_KS]
-    kc = prm[P_KC]
-    mu = prm[P_MU]
-    epsv = prm[P_EPSV]
+def energy(x, nf, st, wire, work, npairs):
+    """The increment's potential (N mm) at the positions ``x`` (a trial of ``st.pos``) with the
+    rest curvatures ``work.cvec`` held fixed and the first ``npairs`` rows of ``work.pairs``."""
+    _pos, lam, mult, anchor, nlag, _scal = st
+    pos, prm, ext, cvec = x, wire.prm, wire.ext, work.cvec
+    seg, rad, ks, kc, mu, epsv = material(prm)
     w10 = np.empty(10)
     e = 0.0
     for k in range(1, nf + 1):
-        w = kbw[k]
+        w = vertex_weight(wire.kbw, k, nf)
         if w <= 0.0:
             continue
-        if k == nf:
-            w *= 2.0  # the vertex at the sheath exit (see assemble)
         ax = pos[k, 0] - pos[k + 1, 0]
         ay = pos[k, 1] - pos[k + 1, 1]
         az = pos[k, 2] - pos[k + 1, 2]
@@ -671,34 +733,20 @@ def energy(
         dz = pos[k, 2] - pos[k + 1, 2]
         r = math.sqrt(dx * dx + dy * dy + dz * dz) - seg
         e += 0.5 * ks * r * r
-        near = wall(pos, k, prm, sdf_v, sdf_o, sdf_inv, w10)
+        near = wall(pos, k, rad, wire.lumen, w10)
         gap = w10[0] + rad
         if near:
             e += contact_law(gap, mult[k], kc)[0]
         lk = lam[k]
         if lk > 0.0 and mu > 0.0:
-            nx, ny, nz = nlag[k, 0], nlag[k, 1], nlag[k, 2]
-            u0 = pos[k, 0] - anchor[k, 0]
-            u1 = pos[k, 1] - anchor[k, 1]
-            u2 = pos[k, 2] - anchor[k, 2]
-            un = u0 * nx + u1 * ny + u2 * nz
-            u0 -= un * nx
-            u1 -= un * ny
-            u2 -= un * nz
-            ul = math.sqrt(u0 * u0 + u1 * u1 + u2 * u2)
-            if ul < epsv:
-                f0 = -ul * ul * ul / (3.0 * epsv * epsv) + ul * ul / epsv + epsv / 3.0
-            else:
-                f0 = ul
-            e += mu * lk * f0
+            ul = slip(pos, k, anchor, nlag)[3]
+            e += mu * lk * friction_ramp(ul, epsv)[0]
         e -= ext[k, 0] * pos[k, 0] + ext[k, 1] * pos[k, 1] + ext[k, 2] * pos[k, 2]
     if npairs > 0:
         kself = prm[P_KSELF]
         reach = 2.0 * rad
         for p in range(npairs):
-            i = pairs[p, 0]
-            j = pairs[p, 1]
-            d, _s, _t = segment_distance(pos, i, j)
+            d = pair_distance(pos, work.pairs, p)[2]
             if d < reach:
                 e += 0.5 * kself * (reach - d) ** 2
     return e

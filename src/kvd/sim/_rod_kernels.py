@@ -14,6 +14,7 @@ the friction stick point ``anchor`` and the wall normal ``nlag`` at that point.
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 
@@ -51,10 +52,11 @@ from kvd.sim._rod_energy import (
     band_solve,
     contact_law,
     energy,
+    pair_distance,
     rest_curvature,
     rotate_about,
-    segment_distance,
     self_pairs,
+    slip,
     wall,
 )
 
@@ -72,6 +74,14 @@ O_NONCONV = 9  # increments that ended before the tolerances were met
 O_RESID = 10  # largest residual force left at the end of an increment (N)
 O_SELFPEN = 11  # largest self-penetration of the wire (mm)
 N_OUT = 12
+
+
+class Tally(NamedTuple):
+    """What a kernel call reports: the per-call figures and the iterations of each increment."""
+
+    out: np.ndarray  # (N_OUT,) figures at the O_* indices
+    inc_its: np.ndarray  # (max recorded,) int64 Newton iterations of each increment, in order
+
 
 #: Smallest Levenberg-Marquardt damping (N/mm) after a failed factorisation or step.
 _MU_MIN = 1e-4
@@ -101,16 +111,17 @@ def place_sheath_nodes(pos, inserted, seg, p0, d0, first):
 
 
 @_jit
-def node_stats(pos, nf, prm, sdf_v, sdf_o, sdf_inv, phi, nrm):
-    """Refresh node SDF values/normals; return (max penetration (mm), max |strain|, smallest
-    distance of a node to the wall (mm))."""
-    rad = prm[P_RADIUS]
-    seg = prm[P_SEG]
+def node_stats(pos, nf, wire, work):
+    """Refresh node SDF values/normals (``work.phi`` / ``work.nrm``); return (max penetration
+    (mm), max |strain|, smallest distance of a node to the wall (mm))."""
+    rad = wire.prm[P_RADIUS]
+    seg = wire.prm[P_SEG]
+    phi, nrm = work.phi, work.nrm
     pen = -1e30
     strain = 0.0
     w10 = np.empty(10)
     for k in range(nf):
-        wall(pos, k, prm, sdf_v, sdf_o, sdf_inv, w10)
+        wall(pos, k, rad, wire.lumen, w10)
         gn = math.sqrt(w10[1] ** 2 + w10[2] ** 2 + w10[3] ** 2) + 1e-12
         phi[k] = w10[0]
         nrm[k, 0] = w10[1] / gn
@@ -133,14 +144,14 @@ def _self_penetration(pos, nf, prm, pairs):
     worst = 0.0
     reach = 2.0 * prm[P_RADIUS]
     for p in range(count):
-        d, _s, _t = segment_distance(pos, pairs[p, 0], pairs[p, 1])
-        worst = max(worst, reach - d)
+        worst = max(worst, reach - pair_distance(pos, pairs, p)[2])
     return worst
 
 
 @_jit
-def take_step(pos, out, step, scale, nf, curvi, prm, sdf_v, sdf_o, sdf_inv, phi, nrm, act):
-    """``out`` = ``pos`` moved by ``-scale * step``; with ``curvi``, along the wire's manifold.
+def take_step(pos, out, step, scale, nf, curvi, wire, work):
+    """``out`` = ``pos`` moved by ``-scale * step``; with ``curvi``, along the wire's manifold
+    (reading the wall at ``pos`` and the contact flags from ``work``).
 
     A plain step moves each node by its Newton update. Two second-order effects that the
     Newton model cannot see make plain steps of more than a few micrometres fail:
@@ -161,7 +172,8 @@ def take_step(pos, out, step, scale, nf, curvi, prm, sdf_v, sdf_o, sdf_inv, phi,
             for a in range(3):
                 out[k, a] = pos[k, a] - scale * step[3 * k + a]
     else:
-        rad = prm[P_RADIUS]
+        rad = wire.prm[P_RADIUS]
+        phi, nrm, act = work.phi, work.nrm, work.act
         w10 = np.empty(10)
         for a in range(3):
             out[nf, a] = pos[nf, a]
@@ -189,7 +201,7 @@ def take_step(pos, out, step, scale, nf, curvi, prm, sdf_v, sdf_o, sdf_inv, phi,
                 pred = phi[k] + rad
                 for a in range(3):
                     pred -= scale * nrm[k, a] * step[3 * k + a]
-                wall(out, k, prm, sdf_v, sdf_o, sdf_inv, w10)
+                wall(out, k, rad, wire.lumen, w10)
                 miss = w10[0] + rad - pred
                 # Move along the wall normal's part across the segment, then restore the length.
                 t0 = (out[k, 0] - out[k + 1, 0]) / lnew
@@ -214,7 +226,7 @@ def take_step(pos, out, step, scale, nf, curvi, prm, sdf_v, sdf_o, sdf_inv, phi,
 
 
 @_jit
-def _wall_filter(pos, nf, prm, step, scale, phi, nrm, act):
+def _wall_filter(nf, step, scale, prm, work):
     """Largest fraction of the step after which no node has gone into the wall further than
     ``_LAND_MM`` (from outside) or ``P_PENTOL`` deeper (from inside), to first order.
 
@@ -225,6 +237,7 @@ def _wall_filter(pos, nf, prm, step, scale, phi, nrm, act):
     """
     rad = prm[P_RADIUS]
     allow = prm[P_PENTOL]
+    phi, nrm, act = work.phi, work.nrm, work.act
     frac = 1.0
     for k in range(nf):
         if act[k] > 0.0:
@@ -252,9 +265,7 @@ def _self_filter(pos, nf, step, scale, prm, pairs, npairs):
     allow = prm[P_PENTOL]
     frac = 1.0
     for p in range(npairs):
-        i = pairs[p, 0]
-        j = pairs[p, 1]
-        d, s, t = segment_distance(pos, i, j)
+        i, j, d, s, t = pair_distance(pos, pairs, p)
         if d < 1e-9:
             continue
         dd = 0.0  # first-order change of the distance along the step
@@ -279,15 +290,16 @@ def _self_filter(pos, nf, step, scale, prm, pairs, npairs):
 
 
 @_jit
-def update_multipliers(pos, nf, prm, sdf_v, sdf_o, sdf_inv, mult):
-    """Augmented-Lagrangian update ``mult <- max(0, mult + kc * gap)``; returns the largest
-    penetration (mm) it absorbed."""
-    kc = prm[P_KC]
-    rad = prm[P_RADIUS]
+def update_multipliers(st, nf, wire):
+    """Augmented-Lagrangian update ``mult <- max(0, mult + kc * gap)`` at the state's
+    positions; returns the largest penetration (mm) it absorbed."""
+    pos, mult = st.pos, st.mult
+    kc = wire.prm[P_KC]
+    rad = wire.prm[P_RADIUS]
     w10 = np.empty(10)
     worst = 0.0
     for k in range(nf):
-        if wall(pos, k, prm, sdf_v, sdf_o, sdf_inv, w10):
+        if wall(pos, k, rad, wire.lumen, w10):
             gap = w10[0] + rad
             mult[k] = contact_law(gap, mult[k], kc)[1]
             if mult[k] > 0.0:
@@ -298,35 +310,7 @@ def update_multipliers(pos, nf, prm, sdf_v, sdf_o, sdf_inv, mult):
 
 
 @_jit
-def solve_increment(
-    pos,
-    nf,
-    anchor,
-    nlag,
-    lam,
-    mult,
-    cvec,
-    mvec,
-    kbw,
-    rest_kb,
-    d0,
-    u0,
-    prm,
-    sdf_v,
-    sdf_o,
-    sdf_inv,
-    hb,
-    grad,
-    phi,
-    nrm,
-    ext,
-    pairs,
-    trial,
-    hb0,
-    g0,
-    act,
-    max_iter,
-):
+def solve_increment(st, nf, u0, max_iter, wire, work):
     """Newton with Levenberg-Marquardt damping, a trust region and a wall filter.
 
     Each iteration factorises the Newton matrix plus a damping ``mu``; a matrix that is not
@@ -335,9 +319,12 @@ def solve_increment(
     tenfold (Nocedal and Wright, "Numerical Optimization", 10.3). Converged when the
     residual force on every free node is below ``P_TOLF``, the last step moved no node more
     than ``P_TOL`` and no node is in the wall deeper than ``P_PENTOL``; a converged state that
-    is still too deep updates the contact multipliers and goes on. Returns (iterations,
-    converged, non-finite, final residual (N), segment pairs tracked for self-contact).
+    is still too deep updates the contact multipliers and goes on (at most ``max_iter``
+    iterations, from ``st.pos``, the base director ``u0``). Returns (iterations, converged,
+    non-finite, final residual (N), segment pairs tracked for self-contact).
     """
+    pos, prm = st.pos, wire.prm
+    hb, grad, pairs, trial = work.hb, work.grad, work.pairs, work.trial
     n = 3 * nf
     trust = prm[P_TRUST]
     tol = prm[P_TOL]
@@ -358,24 +345,21 @@ def solve_increment(
             # Segment pairs that could meet within this step (nodes move at most the trust
             # region each).
             npairs = self_pairs(pos, nf, prm, _SELF_MARGIN_MM + 2.0 * trust, pairs)
-        rest_curvature(pos, nf, d0, u0, rest_kb, cvec, mvec)
-        resid, e0 = assemble(
-            pos, nf, anchor, nlag, lam, mult, cvec, mvec, rest_kb, kbw, prm, sdf_v, sdf_o,
-            sdf_inv, hb, grad, phi, nrm, ext, pairs, npairs, act,
-        )  # fmt: skip
+        rest_curvature(pos, nf, u0, wire, work)
+        resid, e0 = assemble(st, nf, wire, work, npairs)
         if not resid < 1e30:
             return its, False, True, resid, npairs
         pen = 0.0
         for k in range(nf):
-            pen = max(pen, phi[k] + rad)
-        hb0[:n] = hb[:n]
-        g0[:n] = grad[:n]
+            pen = max(pen, work.phi[k] + rad)
+        work.hb0[:n] = hb[:n]
+        work.g0[:n] = grad[:n]
         step = 0.0
         accepted = False
         for attempt in range(tries):
             if attempt > 0:
-                hb[:n] = hb0[:n]
-                grad[:n] = g0[:n]
+                hb[:n] = work.hb0[:n]
+                grad[:n] = work.g0[:n]
             if not band_solve(hb, grad, n, mu, False):
                 mu = max(10.0 * mu, _MU_MIN)
                 continue
@@ -387,22 +371,19 @@ def solve_increment(
                 mu = max(10.0 * mu, _MU_MIN)
                 continue
             scale = 1.0 if big <= trust else trust / big
-            scale *= _wall_filter(pos, nf, prm, grad, scale, phi, nrm, act)
+            scale *= _wall_filter(nf, grad, scale, prm, work)
             if npairs > 0:
                 scale *= _self_filter(pos, nf, grad, scale, prm, pairs, npairs)
             step = big * scale
             curvi = prm[P_CURVI] > 0.5 and step > prm[P_CURVIMIN]
-            take_step(pos, trial, grad, scale, nf, curvi, prm, sdf_v, sdf_o, sdf_inv, phi, nrm, act)
+            take_step(pos, trial, grad, scale, nf, curvi, wire, work)
             if step < tol:
                 accepted = True  # a converged iterate: nothing to check
                 break
             # The energy holds the rest curvatures fixed, so it differs slightly from the
             # lagged-frame model near convergence: a relative slack of 1e-10 keeps that from
             # rejecting good steps.
-            e1 = energy(
-                trial, nf, anchor, nlag, lam, mult, cvec, kbw, prm, sdf_v, sdf_o, sdf_inv, ext,
-                pairs, npairs,
-            )  # fmt: skip
+            e1 = energy(trial, nf, st, wire, work, npairs)
             if not e1 <= e0 + 1e-10 * abs(e0) + 1e-15:
                 mu = max(10.0 * mu, _MU_MIN)
                 continue
@@ -417,19 +398,22 @@ def solve_increment(
                 return its, True, False, resid, npairs
             if outer_left > 0:
                 outer_left -= 1
-                update_multipliers(pos, nf, prm, sdf_v, sdf_o, sdf_inv, mult)
+                update_multipliers(st, nf, wire)
     return its, False, False, resid, npairs
 
 
 @_jit
-def finish_increment(nf, prm, pos, phi, nrm, lam, mult, anchor, nlag):
+def finish_increment(st, nf, prm, work):
     """After an increment: the converged normal forces, then stick or slide of the friction
-    anchors (``phi`` / ``nrm`` must hold the wall at the final positions: ``node_stats``).
+    anchors (``work.phi`` / ``work.nrm`` must hold the wall at the final positions:
+    ``node_stats``).
 
     A node in contact keeps its stick point while its tangential offset stays within the
     smoothing length (static friction); beyond it the stick point is dragged along at that
     distance (sliding). A node off the wall forgets it.
     """
+    pos, lam, mult, anchor, nlag, _scal = st
+    phi, nrm = work.phi, work.nrm
     kc = prm[P_KC]
     rad = prm[P_RADIUS]
     epsv = prm[P_EPSV]
@@ -437,15 +421,7 @@ def finish_increment(nf, prm, pos, phi, nrm, lam, mult, anchor, nlag):
         gap = phi[k] + rad
         f = contact_law(gap, mult[k], kc)[1] if gap > -_FAR_MARGIN_MM else 0.0
         if f > 0.0 and lam[k] > 0.0:
-            nx, ny, nz = nlag[k, 0], nlag[k, 1], nlag[k, 2]
-            u0 = pos[k, 0] - anchor[k, 0]
-            u1 = pos[k, 1] - anchor[k, 1]
-            u2 = pos[k, 2] - anchor[k, 2]
-            un = u0 * nx + u1 * ny + u2 * nz
-            u0 -= un * nx
-            u1 -= un * ny
-            u2 -= un * nz
-            ul = math.sqrt(u0 * u0 + u1 * u1 + u2 * u2)
+            u0, u1, u2, ul = slip(pos, k, anchor, nlag)
             c = epsv / ul if ul > epsv else 1.0
             anchor[k, 0] = pos[k, 0] - c * u0
             anchor[k, 1] = pos[k, 1] - c * u1
@@ -481,13 +457,13 @@ def restore_lengths(pos, nf, seg):
 
 
 @_jit
-def project_out(pos, nf, prm, sdf_v, sdf_o, sdf_inv):
+def project_out(pos, nf, wire):
     """Move nodes that are in the wall back to its surface (two projections along the normal)."""
-    rad = prm[P_RADIUS]
+    rad = wire.prm[P_RADIUS]
     w10 = np.empty(10)
     for k in range(nf):
         for _r in range(2):
-            wall(pos, k, prm, sdf_v, sdf_o, sdf_inv, w10)
+            wall(pos, k, rad, wire.lumen, w10)
             gap = w10[0] + rad
             if gap <= 0.0:
                 break
@@ -498,12 +474,12 @@ def project_out(pos, nf, prm, sdf_v, sdf_o, sdf_inv):
 
 
 @_jit
-def cleanup(pos, nf, prm, sdf_v, sdf_o, sdf_inv):
+def cleanup(pos, nf, wire):
     """Safety net after an unconverged increment: restore segment lengths and push penetrating
     nodes back inside (a converged increment is left as it is: it is in equilibrium)."""
     for _ in range(2):
-        restore_lengths(pos, nf, prm[P_SEG])
-        project_out(pos, nf, prm, sdf_v, sdf_o, sdf_inv)
+        restore_lengths(pos, nf, wire.prm[P_SEG])
+        project_out(pos, nf, wire)
 
 
 @_jit
@@ -524,12 +500,14 @@ def _rotation_matrix(a, b, out):
 
 
 @_jit
-def predict(pos, old, nf_new, du, seg, inserted_new, p0, d0, ntip, careful):
+def predict(pos, old, nf_new, du, inserted_new, careful, wire):
     """Follow-the-leader predictor for a feed of ``du``: every node slides along the previous
     wire shape, except the curved distal tip, which is carried rigidly by its first shaft node
     (so its shape is kept, which is exact in free space). ``careful``: every node slides along
     the old shape and the tip is not pushed out beyond its old end (used where the full
     predictor would pass the wire through itself)."""
+    seg = wire.prm[P_SEG]
+    ntip = int(wire.prm[P_TIPN])
     tx = old[0, 0] - old[1, 0]
     ty = old[0, 1] - old[1, 1]
     tz = old[0, 2] - old[1, 2]
@@ -564,13 +542,15 @@ def predict(pos, old, nf_new, du, seg, inserted_new, p0, d0, ntip, careful):
                 for b in range(3):
                     v += rot[a, b] * (old[k, b] - old[nt, b])
                 pos[k, a] = pos[nt, a] + v
-    place_sheath_nodes(pos, inserted_new, seg, p0, d0, nf_new)
+    place_sheath_nodes(pos, inserted_new, seg, wire.p0, wire.d0, nf_new)
 
 
 @_jit
-def predict_rotation(pos, nf, angle, ntip, p0, d0):
+def predict_rotation(pos, nf, angle, wire):
     """Turn the curved tip about the shaft tangent behind it by the base rotation ``angle``
     (full torque transmission; the whole free wire about the sheath axis when it is all tip)."""
+    ntip = int(wire.prm[P_TIPN])
+    p0, d0 = wire.p0, wire.d0
     if ntip < nf:
         c = pos[ntip].copy()
         t = pos[ntip] - pos[ntip + 1]
@@ -588,27 +568,21 @@ def predict_rotation(pos, nf, angle, ntip, p0, d0):
 
 
 @_jit
-def _backup(pos, lam, anchor, nlag, dst, ncopy):
+def copy_nodes(src, dst, ncopy):
+    """Copy what an increment changes of nodes ``0 .. ncopy-1`` (positions, normal forces,
+    stick points and their normals) from the state ``src`` to ``dst``: before an increment
+    into ``work.saved``, and back to undo it."""
     for k in range(ncopy):
         for a in range(3):
-            dst[k, a] = pos[k, a]
-            dst[k, 3 + a] = anchor[k, a]
-            dst[k, 6 + a] = nlag[k, a]
-        dst[k, 9] = lam[k]
+            dst.pos[k, a] = src.pos[k, a]
+            dst.anchor[k, a] = src.anchor[k, a]
+            dst.nlag[k, a] = src.nlag[k, a]
+        dst.lam[k] = src.lam[k]
 
 
 @_jit
-def _restore(pos, lam, anchor, nlag, src, ncopy):
-    for k in range(ncopy):
-        for a in range(3):
-            pos[k, a] = src[k, a]
-            anchor[k, a] = src[k, 3 + a]
-            nlag[k, a] = src[k, 6 + a]
-        lam[k] = src[k, 9]
-
-
-@_jit
-def _record(inc_its, out, its, conv, resid):
+def _record(tally, its, conv, resid):
+    out, inc_its = tally
     i = int(out[O_NINC])
     if i < inc_its.shape[0]:
         inc_its[i] = its
@@ -620,108 +594,66 @@ def _record(inc_its, out, its, conv, resid):
 
 
 @_jit
-def _increment(
-    pos, nf, lam, mult, anchor, nlag, cvec, mvec, kbw, rest_kb, d0, u0, prm, sdf_v, sdf_o,
-    sdf_inv, hb, grad, phi, nrm, ext, pairs, trial, hb0, g0, act, max_iter, out, inc_its,
-):  # fmt: skip
-    """Solve one increment from the predicted ``pos``; returns (converged, non-finite, number of
-    segment pairs tracked for self-contact at the end)."""
-    mult[:nf] = lam[:nf]
-    its, conv, bad, resid, npairs = solve_increment(
-        pos, nf, anchor, nlag, lam, mult, cvec, mvec, kbw, rest_kb, d0, u0, prm, sdf_v, sdf_o,
-        sdf_inv, hb, grad, phi, nrm, ext, pairs, trial, hb0, g0, act, max_iter,
-    )  # fmt: skip
-    _record(inc_its, out, its, conv, resid)
+def _increment(st, nf, u0, max_iter, wire, work, tally):
+    """Solve one increment from the predicted ``st.pos``; returns (converged, non-finite,
+    number of segment pairs tracked for self-contact at the end)."""
+    st.mult[:nf] = st.lam[:nf]
+    its, conv, bad, resid, npairs = solve_increment(st, nf, u0, max_iter, wire, work)
+    _record(tally, its, conv, resid)
     return conv, bad, npairs
 
 
 @_jit
-def _accept(
-    pos,
-    nf,
-    lam,
-    mult,
-    anchor,
-    nlag,
-    prm,
-    sdf_v,
-    sdf_o,
-    sdf_inv,
-    phi,
-    nrm,
-    pairs,
-    conv,
-    npairs,
-    stats,
-    out,
-):
+def _accept(st, nf, wire, work, tally, conv, npairs, stats):
     """Keep a solved increment: clean-up if unconverged, contact/friction state, statistics.
 
     ``stats`` holds (penetration, strain, clearance) of ``node_stats`` at the solved positions,
     refreshed here when the clean-up moves nodes. Returns the clearance (mm).
     """
-    pen, st, clear = stats
+    pos, prm, out = st.pos, wire.prm, tally.out
+    pen, strain, clear = stats
     if not conv:
-        cleanup(pos, nf, prm, sdf_v, sdf_o, sdf_inv)
-        pen, st, clear = node_stats(pos, nf, prm, sdf_v, sdf_o, sdf_inv, phi, nrm)
-    finish_increment(nf, prm, pos, phi, nrm, lam, mult, anchor, nlag)
+        cleanup(pos, nf, wire)
+        pen, strain, clear = node_stats(pos, nf, wire, work)
+    finish_increment(st, nf, prm, work)
     out[O_PEN] = max(out[O_PEN], pen)
-    out[O_STRETCH] = max(out[O_STRETCH], st)
+    out[O_STRETCH] = max(out[O_STRETCH], strain)
     if npairs > 0:  # no segment pair within the self-contact margin: no overlap to measure
-        out[O_SELFPEN] = max(out[O_SELFPEN], _self_penetration(pos, nf, prm, pairs))
+        out[O_SELFPEN] = max(out[O_SELFPEN], _self_penetration(pos, nf, prm, work.pairs))
     return clear
 
 
 @_jit
-def step_kernel(
-    pos,
-    lam,
-    mult,
-    anchor,
-    nlag,
-    backup,
-    cvec,
-    mvec,
-    kbw,
-    rest_kb,
-    scal,
-    p0,
-    d0,
-    uref,
-    prm,
-    sdf_v,
-    sdf_o,
-    sdf_inv,
-    hb,
-    grad,
-    phi,
-    nrm,
-    ext,
-    pairs,
-    trial,
-    hb0,
-    g0,
-    act,
-    translation,
-    rotation,
-    out,
-    inc_its,
-):
+def _held_increment(st, nf, u0, max_iter, wire, work, tally):
+    """Solve and keep one increment with the base held where it is (a settle, or after a
+    rotation's prediction). Returns (kept, segment pairs tracked for self-contact, clearance
+    (mm)); a non-finite solve is counted and not kept (the caller undoes it)."""
+    conv, bad, npairs = _increment(st, nf, u0, max_iter, wire, work, tally)
+    if bad:
+        tally.out[O_NONFINITE] += 1.0
+        return False, npairs, 0.0
+    stats = node_stats(st.pos, nf, wire, work)
+    return True, npairs, _accept(st, nf, wire, work, tally, conv, npairs, stats)
+
+
+@_jit
+def step_kernel(st, wire, work, tally, translation, rotation):
     """One action: rotation increments first, then translation increments with stall handling.
 
-    ``scal`` holds (inserted length (mm), base rotation (rad)) and is updated in place; ``out``
-    receives the figures listed by the ``O_*`` indices and ``inc_its`` the iterations of each
-    increment (as many as fit). While every node is clear of the wall before and after the
-    prediction, increments of up to ``P_TINCFREE`` / ``P_RINCFREE`` are taken: there the
-    predictors are exact and one Newton iteration confirms them.
+    ``st.scal`` holds (inserted length (mm), base rotation (rad)) and is updated in place;
+    ``tally.out`` receives the figures listed by the ``O_*`` indices and ``tally.inc_its`` the
+    iterations of each increment (as many as fit). While every node is clear of the wall
+    before and after the prediction, increments of up to ``P_TINCFREE`` / ``P_RINCFREE`` are
+    taken: there the predictors are exact and one Newton iteration confirms them.
     """
+    pos, lam, _mult, anchor, _nlag, scal = st
+    prm, saved, trial, out = wire.prm, work.saved, work.trial, tally.out
     seg = prm[P_SEG]
     iters = int(prm[P_ITERS])
-    ntip = int(prm[P_TIPN])
     out[:] = 0.0
-    axis = -d0  # + rotation = counter-clockwise seen from the proximal end
+    axis = -wire.d0  # + rotation = counter-clockwise seen from the proximal end
     nf = n_free(scal[0], seg)
-    clear = node_stats(pos, nf, prm, sdf_v, sdf_o, sdf_inv, phi, nrm)[2]
+    clear = node_stats(pos, nf, wire, work)[2]
     # Whether two wire segments were within the self-contact margin at the last solve (unknown
     # at the start: check); when not, a prediction cannot make them cross.
     near_self = True
@@ -729,43 +661,34 @@ def step_kernel(
     left = rotation
     while abs(left) > 1e-12:
         nf = n_free(scal[0], seg)
-        _backup(pos, lam, anchor, nlag, backup, nf + 2)
+        copy_nodes(st, saved, nf + 2)
         big = clear > _FREE_CLEARANCE_MM and prm[P_RINCFREE] > prm[P_RINC]
         while True:
             inc = prm[P_RINCFREE] if big else prm[P_RINC]
             dr = math.copysign(min(abs(left), inc), left)
-            predict_rotation(pos, nf, dr, ntip, p0, d0)
+            predict_rotation(pos, nf, dr, wire)
             if not big:
                 break
-            if node_stats(pos, nf, prm, sdf_v, sdf_o, sdf_inv, phi, nrm)[2] > _FREE_CLEARANCE_MM:
+            if node_stats(pos, nf, wire, work)[2] > _FREE_CLEARANCE_MM:
                 break
-            _restore(pos, lam, anchor, nlag, backup, nf + 2)
+            copy_nodes(saved, st, nf + 2)
             big = False
-        project_out(pos, nf, prm, sdf_v, sdf_o, sdf_inv)
+        project_out(pos, nf, wire)
         restore_lengths(pos, nf, seg)
-        if near_self and _self_penetration(pos, nf, prm, pairs) > prm[P_PENTOL]:
-            _restore(pos, lam, anchor, nlag, backup, nf + 2)  # a folded tip swung through
+        if near_self and _self_penetration(pos, nf, prm, work.pairs) > prm[P_PENTOL]:
+            copy_nodes(saved, st, nf + 2)  # a folded tip swung through
         scal[1] += dr
         left -= dr
-        u0 = rotate_about(uref, axis, scal[1])
-        conv, bad, npairs = _increment(
-            pos, nf, lam, mult, anchor, nlag, cvec, mvec, kbw, rest_kb, d0, u0, prm, sdf_v,
-            sdf_o, sdf_inv, hb, grad, phi, nrm, ext, pairs, trial, hb0, g0, act, iters, out,
-            inc_its,
-        )  # fmt: skip
+        u0 = rotate_about(wire.uref, axis, scal[1])
+        kept, npairs, cleared = _held_increment(st, nf, u0, iters, wire, work, tally)
         near_self = npairs > 0 or prm[P_SELF] < 0.5
-        if bad:
-            _restore(pos, lam, anchor, nlag, backup, nf + 2)
-            out[O_NONFINITE] += 1.0
+        if not kept:
+            copy_nodes(saved, st, nf + 2)
             continue
-        stats = node_stats(pos, nf, prm, sdf_v, sdf_o, sdf_inv, phi, nrm)
-        clear = _accept(
-            pos, nf, lam, mult, anchor, nlag, prm, sdf_v, sdf_o, sdf_inv, phi, nrm, pairs, conv,
-            npairs, stats, out,
-        )  # fmt: skip
+        clear = cleared
     out[O_ROT] = rotation
     # Translation.
-    u0 = rotate_about(uref, axis, scal[1])
+    u0 = rotate_about(wire.uref, axis, scal[1])
     target = min(max(scal[0] + translation, prm[P_MINLEN]), prm[P_MAXLEN])
     if abs(target - (scal[0] + translation)) > 1e-9:
         out[O_CLAMP] = 1.0
@@ -780,38 +703,34 @@ def step_kernel(
             new_len = scal[0] + du
             nf = n_free(new_len, seg)
             ncopy = max(nf, nf_old) + 3
-            _backup(pos, lam, anchor, nlag, backup, ncopy)
+            copy_nodes(st, saved, ncopy)
             trial[:ncopy] = pos[:ncopy]
             for careful in (False, True):
-                predict(pos, trial, nf, du, seg, new_len, p0, d0, ntip, careful)
+                predict(pos, trial, nf, du, new_len, careful, wire)
                 # Interpolated chords of a curved shape are a little short (at ks ~ 1e4 N/mm
                 # that would start the solve with tens of N of spurious compression), and the
                 # extrapolated tip may be in the wall: restore lengths and push nodes out.
-                cleanup(pos, nf, prm, sdf_v, sdf_o, sdf_inv)
+                cleanup(pos, nf, wire)
                 restore_lengths(pos, nf, seg)
-                if not near_self or _self_penetration(pos, nf, prm, pairs) <= prm[P_PENTOL]:
+                if not near_self or _self_penetration(pos, nf, prm, work.pairs) <= prm[P_PENTOL]:
                     break  # (a folded tip carried rigidly may cross the shaft: then careful)
             if not big:
                 break
-            if node_stats(pos, nf, prm, sdf_v, sdf_o, sdf_inv, phi, nrm)[2] > _FREE_CLEARANCE_MM:
+            if node_stats(pos, nf, wire, work)[2] > _FREE_CLEARANCE_MM:
                 break
-            _restore(pos, lam, anchor, nlag, backup, ncopy)
+            copy_nodes(saved, st, ncopy)
             big = False
         # Friction state follows the material points; nodes fresh from the sheath have none.
         for k in range(nf_old, nf):
             lam[k] = 0.0
             for a in range(3):
                 anchor[k, a] = pos[k, a]
-        conv, bad, npairs = _increment(
-            pos, nf, lam, mult, anchor, nlag, cvec, mvec, kbw, rest_kb, d0, u0, prm, sdf_v,
-            sdf_o, sdf_inv, hb, grad, phi, nrm, ext, pairs, trial, hb0, g0, act, iters, out,
-            inc_its,
-        )  # fmt: skip
+        conv, bad, npairs = _increment(st, nf, u0, iters, wire, work, tally)
         near_self = npairs > 0 or prm[P_SELF] < 0.5
         jam = bad
         stats = (0.0, 0.0, 0.0)
         if not bad:
-            stats = node_stats(pos, nf, prm, sdf_v, sdf_o, sdf_inv, phi, nrm)
+            stats = node_stats(pos, nf, wire, work)
             # Axial force the drive has to deliver at the sheath (compression when pushing).
             dx = pos[nf - 1, 0] - pos[nf, 0]
             dy = pos[nf - 1, 1] - pos[nf, 1]
@@ -823,7 +742,7 @@ def step_kernel(
         else:
             out[O_NONFINITE] += 1.0
         if jam:
-            _restore(pos, lam, anchor, nlag, backup, ncopy)
+            copy_nodes(saved, st, ncopy)
             clear = 0.0  # (the restored state is not clear: it jammed from there)
             inc *= 0.5
             if inc < prm[P_MININC]:
@@ -833,56 +752,15 @@ def step_kernel(
         scal[0] = new_len
         remaining -= du
         executed += du
-        clear = _accept(
-            pos, nf, lam, mult, anchor, nlag, prm, sdf_v, sdf_o, sdf_inv, phi, nrm, pairs, conv,
-            npairs, stats, out,
-        )  # fmt: skip
+        clear = _accept(st, nf, wire, work, tally, conv, npairs, stats)
     out[O_TRANS] = executed
 
 
 @_jit
-def settle_kernel(
-    pos,
-    nf,
-    lam,
-    mult,
-    anchor,
-    nlag,
-    cvec,
-    mvec,
-    kbw,
-    rest_kb,
-    d0,
-    u0,
-    prm,
-    sdf_v,
-    sdf_o,
-    sdf_inv,
-    hb,
-    grad,
-    phi,
-    nrm,
-    ext,
-    pairs,
-    trial,
-    hb0,
-    g0,
-    act,
-    max_iter,
-    out,
-    inc_its,
-):
-    """Solve one increment with the base held still (a freshly laid-out wire, or new loads)."""
-    out[:] = 0.0
-    conv, bad, npairs = _increment(
-        pos, nf, lam, mult, anchor, nlag, cvec, mvec, kbw, rest_kb, d0, u0, prm, sdf_v, sdf_o,
-        sdf_inv, hb, grad, phi, nrm, ext, pairs, trial, hb0, g0, act, max_iter, out, inc_its,
-    )  # fmt: skip
-    if bad:
-        out[O_NONFINITE] = 1.0
-        return
-    stats = node_stats(pos, nf, prm, sdf_v, sdf_o, sdf_inv, phi, nrm)
-    _accept(
-        pos, nf, lam, mult, anchor, nlag, prm, sdf_v, sdf_o, sdf_inv, phi, nrm, pairs, conv,
-        npairs, stats, out,
-    )  # fmt: skip
+def settle_kernel(st, max_iter, wire, work, tally):
+    """Solve one increment with the base held still (a freshly laid-out wire, or new loads),
+    at most ``max_iter`` Newton iterations; ``tally`` as for :func:`step_kernel`."""
+    tally.out[:] = 0.0
+    nf = n_free(st.scal[0], wire.prm[P_SEG])
+    u0 = rotate_about(wire.uref, -wire.d0, st.scal[1])
+    _held_increment(st, nf, u0, max_iter, wire, work, tally)

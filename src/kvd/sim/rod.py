@@ -318,8 +318,8 @@ def _unit(v: np.ndarray, name: str) -> np.ndarray:
 _MAX_RECORDED_INCREMENTS = 1024
 #: Segment pairs the self-contact tracks at most.
 _MAX_SELF_PAIRS = 4096
-#: The arrays a step carries to the next one (the rest is scratch space of the kernels).
-_STATE_ARRAYS = ("_pos", "_lam", "_mult", "_anchor", "_nlag", "_scal")
+#: The names of the arrays a step carries to the next one in a ``Guidewire.state()``.
+_STATE_ARRAYS = tuple("_" + name for name in _e.State._fields)
 
 
 class Guidewire:
@@ -341,44 +341,58 @@ class Guidewire:
     ) -> None:
         self.config = config if config is not None else RodConfig()
         cfg = self.config
-        self._sdf_v = sdf.values
-        self._sdf_o = np.ascontiguousarray(sdf.origin_mm, dtype=np.float64)
-        self._sdf_inv = float(sdf.inv_spacing)
-        self._p0 = np.asarray(start_position_mm, dtype=np.float64).reshape(3).copy()
-        if not np.all(np.isfinite(self._p0)):
-            raise ValueError(f"start_position_mm must be finite, got {self._p0!r}")
-        self._d0 = _unit(start_direction, "start_direction")
+        p0 = np.asarray(start_position_mm, dtype=np.float64).reshape(3).copy()
+        if not np.all(np.isfinite(p0)):
+            raise ValueError(f"start_position_mm must be finite, got {p0!r}")
+        d0 = _unit(start_direction, "start_direction")
         ref = np.asarray(cfg.reference_axis, dtype=np.float64)
-        ref = ref - ref.dot(self._d0) * self._d0
+        ref = ref - ref.dot(d0) * d0
         if np.linalg.norm(ref) < 1e-6:  # reference along the insertion axis: fall back to z
-            ref = np.array([0.0, 0.0, 1.0]) - self._d0[2] * self._d0
-        self._uref = ref / np.linalg.norm(ref)
+            ref = np.array([0.0, 0.0, 1.0]) - d0[2] * d0
         seg = cfg.segment_length_mm
         cap = int(math.ceil(cfg.max_inserted_mm / seg)) + 6
         self._cap = cap
-        self._pos = np.zeros((cap, 3))
-        self._lam = np.zeros(cap)
-        self._mult = np.zeros(cap)
-        self._anchor = np.zeros((cap, 3))
-        self._nlag = np.zeros((cap, 3))
-        self._backup = np.zeros((cap, 10))
-        self._trial = np.zeros((cap, 3))
-        self._ext = np.zeros((cap, 3))
-        self._pairs = np.zeros((_MAX_SELF_PAIRS, 2), dtype=np.int64)
-        self._cvec = np.zeros((cap, 3))
-        self._mvec = np.zeros((cap, 3))
-        self._hb = np.zeros((3 * cap, 9))
-        self._hb0 = np.zeros((3 * cap, 9))
-        self._g0 = np.zeros(3 * cap)
-        self._act = np.zeros(cap)
-        self._grad = np.zeros(3 * cap)
-        self._phi = np.zeros(cap)
-        self._nrm = np.zeros((cap, 3))
-        self._scal = np.zeros(2)  # inserted length (mm), base rotation (rad)
-        self._out = np.zeros(_k.N_OUT)
-        self._inc_its = np.zeros(_MAX_RECORDED_INCREMENTS, dtype=np.int64)
-        self._kbw, self._rest_kb, self._rest_turn = self._material_profile(cap)
-        self._prm = self._pack_params()
+        kbw, rest_kb, self._rest_turn = self._material_profile(cap)
+        lumen = _e.Lumen(
+            sdf.values,
+            np.ascontiguousarray(sdf.origin_mm, dtype=np.float64),
+            float(sdf.inv_spacing),
+        )
+        self._wire = _e.Wire(
+            prm=self._pack_params(),
+            kbw=kbw,
+            rest_kb=rest_kb,
+            ext=np.zeros((cap, 3)),
+            p0=p0,
+            d0=d0,
+            uref=ref / np.linalg.norm(ref),
+            lumen=lumen,
+        )
+        self._st = _e.State(
+            pos=np.zeros((cap, 3)),
+            lam=np.zeros(cap),
+            mult=np.zeros(cap),
+            anchor=np.zeros((cap, 3)),
+            nlag=np.zeros((cap, 3)),
+            scal=np.zeros(2),  # inserted length (mm), base rotation (rad)
+        )
+        self._work = _e.Work(
+            hb=np.zeros((3 * cap, 9)),
+            hb0=np.zeros((3 * cap, 9)),
+            grad=np.zeros(3 * cap),
+            g0=np.zeros(3 * cap),
+            phi=np.zeros(cap),
+            nrm=np.zeros((cap, 3)),
+            act=np.zeros(cap),
+            cvec=np.zeros((cap, 3)),
+            mvec=np.zeros((cap, 3)),
+            pairs=np.zeros((_MAX_SELF_PAIRS, 2), dtype=np.int64),
+            trial=np.zeros((cap, 3)),
+            saved=_e.State(*(np.zeros_like(a) for a in self._st)),
+        )
+        self._tally = _k.Tally(
+            np.zeros(_k.N_OUT), np.zeros(_MAX_RECORDED_INCREMENTS, dtype=np.int64)
+        )
         self.reset()
 
     # ------------------------------------------------------------------ set-up
@@ -445,7 +459,7 @@ class Guidewire:
     def _result(
         self, tip0: np.ndarray, dir0: np.ndarray, translation_mm: float, rotation_deg: float
     ) -> RodStepResult:
-        out = self._out
+        out, inc_its = self._tally
         n_inc = int(out[_k.O_NINC])
         return RodStepResult(
             translation_mm=translation_mm,
@@ -460,22 +474,14 @@ class Guidewire:
             nonfinite=int(out[_k.O_NONFINITE]),
             nonconverged_increments=int(out[_k.O_NONCONV]),
             increment_iterations=tuple(
-                int(i) for i in self._inc_its[: min(n_inc, _MAX_RECORDED_INCREMENTS)]
+                int(i) for i in inc_its[: min(n_inc, _MAX_RECORDED_INCREMENTS)]
             ),
             max_residual_n=float(out[_k.O_RESID]),
             self_penetration_mm=max(0.0, float(out[_k.O_SELFPEN])),
         )
 
     def _settle(self, max_iterations: int) -> None:
-        nf = self.n_free
-        u0 = _e.rotate_about(self._uref, -self._d0, self._scal[1])
-        _k.settle_kernel(
-            self._pos, nf, self._lam, self._mult, self._anchor, self._nlag, self._cvec, self._mvec,
-            self._kbw, self._rest_kb, self._d0, u0, self._prm, self._sdf_v, self._sdf_o,
-            self._sdf_inv, self._hb, self._grad, self._phi, self._nrm, self._ext, self._pairs,
-            self._trial, self._hb0, self._g0, self._act, max_iterations, self._out,
-            self._inc_its,
-        )  # fmt: skip
+        _k.settle_kernel(self._st, max_iterations, self._wire, self._work, self._tally)
 
     def reset(self, rotation_deg: float = 0.0, inserted_mm: float | None = None) -> None:
         """Straight shaft out of the sheath with the tip curved in the plane set by the rotation.
@@ -491,20 +497,21 @@ class Guidewire:
         want = min(max(want, cfg.min_inserted_mm), cfg.max_inserted_mm)
         first = min(want, cfg.initial_inserted_mm)
         seg = cfg.segment_length_mm
-        self._scal[0] = first
-        self._scal[1] = math.radians(float(rotation_deg))
-        self._lam[:] = 0.0
-        self._nlag[:] = 0.0
+        st, wire = self._st, self._wire
+        st.scal[0] = first
+        st.scal[1] = math.radians(float(rotation_deg))
+        st.lam[:] = 0.0
+        st.nlag[:] = 0.0
         nf = _k.n_free(first, seg)
-        _k.place_sheath_nodes(self._pos, first, seg, self._p0, self._d0, nf)
-        u0 = _e.rotate_about(self._uref, -self._d0, self._scal[1])
-        t = self._d0.copy()
+        _k.place_sheath_nodes(st.pos, first, seg, wire.p0, wire.d0, nf)
+        u0 = _e.rotate_about(wire.uref, -wire.d0, st.scal[1])
+        t = wire.d0.copy()
         m = u0.copy()
         for k in range(nf - 1, -1, -1):
             phi = self._rest_turn[k + 1]
             t, m = math.cos(phi) * t + math.sin(phi) * m, -math.sin(phi) * t + math.cos(phi) * m
-            self._pos[k] = self._pos[k + 1] + seg * t
-        self._anchor[:] = self._pos
+            st.pos[k] = st.pos[k + 1] + seg * t
+        st.anchor[:] = st.pos
         self._settle(max(100, cfg.max_iterations))
         if want > first + 1e-9:
             self.step(want - first, 0.0)
@@ -520,15 +527,8 @@ class Guidewire:
             )
         tip0 = self.tip_mm
         dir0 = self.tip_direction
-        out = self._out
-        _k.step_kernel(
-            self._pos, self._lam, self._mult, self._anchor, self._nlag, self._backup, self._cvec,
-            self._mvec, self._kbw, self._rest_kb, self._scal, self._p0, self._d0, self._uref,
-            self._prm, self._sdf_v, self._sdf_o, self._sdf_inv, self._hb, self._grad,
-            self._phi, self._nrm, self._ext, self._pairs, self._trial, self._hb0, self._g0,
-            self._act, t, math.radians(r),
-            out, self._inc_its,
-        )  # fmt: skip
+        _k.step_kernel(self._st, self._wire, self._work, self._tally, t, math.radians(r))
+        out = self._tally.out
         return self._result(tip0, dir0, float(out[_k.O_TRANS]), math.degrees(float(out[_k.O_ROT])))
 
     def settle(self, max_iterations: int | None = None) -> RodStepResult:
@@ -554,7 +554,7 @@ class Guidewire:
                 follows its material node as the wire is fed or pulled, and acts only while
                 that node is outside the sheath.
         """
-        self._ext[:] = 0.0
+        self._wire.ext[:] = 0.0
         if forces_n is None:
             return
         f = np.asarray(forces_n, dtype=np.float64)
@@ -564,14 +564,14 @@ class Guidewire:
             )
         if not np.all(np.isfinite(f)):
             raise ValueError("forces_n must be finite")
-        self._ext[: f.shape[0]] = f
+        self._wire.ext[: f.shape[0]] = f
 
     # ------------------------------------------------------------------ state
     def state(self) -> dict[str, np.ndarray]:
         """A copy of everything a step carries from one action to the next (node positions,
         contact forces and multipliers, friction stick points and normals, inserted length and
         base rotation), for :meth:`set_state`."""
-        return {name: getattr(self, name).copy() for name in _STATE_ARRAYS}
+        return {name: arr.copy() for name, arr in zip(_STATE_ARRAYS, self._st, strict=True)}
 
     def set_state(self, state: dict[str, np.ndarray]) -> None:
         """Restore a :meth:`state` of this wire: the same actions then give the same results.
@@ -579,63 +579,64 @@ class Guidewire:
         Raises:
             ValueError: ``state`` is not a snapshot of a wire of this length.
         """
-        for name in _STATE_ARRAYS:
+        pairs = list(zip(_STATE_ARRAYS, self._st, strict=True))
+        for name, arr in pairs:
             value = state.get(name) if isinstance(state, dict) else None
-            if not isinstance(value, np.ndarray) or value.shape != getattr(self, name).shape:
+            if not isinstance(value, np.ndarray) or value.shape != arr.shape:
                 raise ValueError(f"state is not a Guidewire.state() of this wire ({name!r})")
-        for name in _STATE_ARRAYS:
-            getattr(self, name)[...] = state[name]
+        for name, arr in pairs:
+            arr[...] = state[name]
 
     @property
     def n_free(self) -> int:
         """Number of free (inserted) nodes."""
-        return _k.n_free(self._scal[0], self.config.segment_length_mm)
+        return _k.n_free(self._st.scal[0], self.config.segment_length_mm)
 
     @property
     def sheath_position_mm(self) -> np.ndarray:
         """(3,) the sheath point the wire is fed from (a copy)."""
-        return self._p0.copy()
+        return self._wire.p0.copy()
 
     @property
     def nodes_mm(self) -> np.ndarray:
         """(n, 3) wire polyline from the sheath point to the tip (a copy)."""
         nf = self.n_free
-        return np.vstack([self._p0[None, :], self._pos[nf - 1 :: -1]])
+        return np.vstack([self._wire.p0[None, :], self._st.pos[nf - 1 :: -1]])
 
     @property
     def tip_mm(self) -> np.ndarray:
         """(3,) tip position."""
-        return self._pos[0].copy()
+        return self._st.pos[0].copy()
 
     @property
     def tip_direction(self) -> np.ndarray:
         """(3,) unit direction of the distal segment."""
-        d = self._pos[0] - self._pos[1]
+        d = self._st.pos[0] - self._st.pos[1]
         return d / np.linalg.norm(d)
 
     @property
     def inserted_mm(self) -> float:
         """Inserted wire length (mm)."""
-        return float(self._scal[0])
+        return float(self._st.scal[0])
 
     @property
     def rotation_deg(self) -> float:
         """Accumulated base rotation (deg)."""
-        return math.degrees(float(self._scal[1]))
+        return math.degrees(float(self._st.scal[1]))
 
     @property
     def contact_forces_n(self) -> np.ndarray:
         """(n,) converged wall normal force per free node (N), sheath to tip, as held for
         the friction of the next increment."""
         nf = self.n_free
-        return self._lam[nf - 1 :: -1].copy()
+        return self._st.lam[nf - 1 :: -1].copy()
 
     @property
     def axial_force_n(self) -> float:
         """Axial force in the wire at the sheath (N): positive in tension (pulling), negative
         in compression (pushing)."""
         nf = self.n_free
-        e = self._pos[nf - 1] - self._pos[nf]
+        e = self._st.pos[nf - 1] - self._st.pos[nf]
         return float(
             self.config.axial_stiffness_n_per_mm
             * (np.linalg.norm(e) - self.config.segment_length_mm)
@@ -644,9 +645,9 @@ class Guidewire:
     @property
     def base_direction(self) -> np.ndarray:
         """(3,) insertion direction at the sheath."""
-        return self._d0.copy()
+        return self._wire.d0.copy()
 
     @property
     def tip_bend_direction(self) -> np.ndarray:
         """(3,) unit director the tip bends toward at the sheath (carries the base rotation)."""
-        return _e.rotate_about(self._uref, -self._d0, self._scal[1])
+        return _e.rotate_about(self._wire.uref, -self._wire.d0, self._st.scal[1])
