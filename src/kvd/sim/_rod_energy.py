@@ -427,32 +427,6 @@ def self_pairs(pos, nf, prm, margin, pairs):
 
 
 @_jit
-def material(prm):
-    """The energy's constants from the parameter vector: (L (mm), wire radius (mm), ks, kc
-    (N/mm), mu, friction smoothing (mm))."""
-    return prm[P_SEG], prm[P_RADIUS], prm[P_KS], prm[P_KC], prm[P_MU], prm[P_EPSV]
-
-
-@_jit
-def vertex_weight(kbw, k, nf):
-    """Bending weight of vertex ``k`` (N mm): ``kbw[k]``, doubled at the vertex at the sheath
-    exit (``k == nf``), where the edge behind it is held rigid in the sheath so only half a
-    segment of wire bends (Voronoi length L/2)."""
-    w = kbw[k]
-    return 2.0 * w if k == nf else w
-
-
-@_jit
-def pair_distance(pos, pairs, p):
-    """Closest points of the tracked segment pair ``pairs[p]``: (i, j, distance, s, t), see
-    :func:`segment_distance`."""
-    i = pairs[p, 0]
-    j = pairs[p, 1]
-    d, s, t = segment_distance(pos, i, j)
-    return i, j, d, s, t
-
-
-@_jit
 def slip(pos, k, anchor, nlag):
     """Offset of node ``k`` from its friction stick point in the tangent plane of the lagged
     wall normal: (u0, u1, u2, |u|) (mm)."""
@@ -498,8 +472,9 @@ def assemble(st, nf, wire, work, npairs):
     """
     pos, lam, mult, anchor, nlag, _scal = st
     prm, kbw, rest_kb, ext = wire.prm, wire.kbw, wire.rest_kb, wire.ext
-    hb, grad, cvec, mvec = work.hb, work.grad, work.cvec, work.mvec
-    seg, rad, ks, kc, mu, epsv = material(prm)
+    hb, grad, cvec, mvec, pairs = work.hb, work.grad, work.cvec, work.mvec, work.pairs
+    seg, rad, ks, kc = prm[P_SEG], prm[P_RADIUS], prm[P_KS], prm[P_KC]
+    mu, epsv = prm[P_MU], prm[P_EPSV]
     geoc = prm[P_GEOC] > 0.5
     n = 3 * nf
     hb[:n, :] = 0.0
@@ -517,9 +492,13 @@ def assemble(st, nf, wire, work, npairs):
     en = 0.0
     # Bending: vertices 1 .. nf (vertex nf joins the sheath edge and the first free edge).
     for k in range(1, nf + 1):
-        w = vertex_weight(kbw, k, nf)
+        w = kbw[k]
         if w <= 0.0:
             continue
+        if k == nf:
+            # The vertex at the sheath exit: the edge behind it is held rigid in the sheath,
+            # so only half a segment of wire bends there (Voronoi length L/2).
+            w *= 2.0
         for a in range(3):
             e_in[a] = pos[k, a] - pos[k + 1, a]
             e_out[a] = pos[k - 1, a] - pos[k, a]
@@ -602,7 +581,9 @@ def assemble(st, nf, wire, work, npairs):
         kself = prm[P_KSELF]
         reach = 2.0 * rad
         for p in range(npairs):
-            i, j, d, s, tt = pair_distance(pos, work.pairs, p)
+            i = pairs[p, 0]
+            j = pairs[p, 1]
+            d, s, tt = segment_distance(pos, i, j)
             ov = reach - d
             if ov <= 0.0 or d < 1e-9:
                 continue
@@ -706,14 +687,17 @@ def energy(x, nf, st, wire, work, npairs):
     """The increment's potential (N mm) at the positions ``x`` (a trial of ``st.pos``) with the
     rest curvatures ``work.cvec`` held fixed and the first ``npairs`` rows of ``work.pairs``."""
     _pos, lam, mult, anchor, nlag, _scal = st
-    pos, prm, ext, cvec = x, wire.prm, wire.ext, work.cvec
-    seg, rad, ks, kc, mu, epsv = material(prm)
+    pos, prm, ext, cvec, pairs = x, wire.prm, wire.ext, work.cvec, work.pairs
+    seg, rad, ks, kc = prm[P_SEG], prm[P_RADIUS], prm[P_KS], prm[P_KC]
+    mu, epsv = prm[P_MU], prm[P_EPSV]
     w10 = np.empty(10)
     e = 0.0
     for k in range(1, nf + 1):
-        w = vertex_weight(wire.kbw, k, nf)
+        w = wire.kbw[k]
         if w <= 0.0:
             continue
+        if k == nf:
+            w *= 2.0  # the vertex at the sheath exit (see assemble)
         ax = pos[k, 0] - pos[k + 1, 0]
         ay = pos[k, 1] - pos[k + 1, 1]
         az = pos[k, 2] - pos[k + 1, 2]
@@ -746,7 +730,7 @@ def energy(x, nf, st, wire, work, npairs):
         kself = prm[P_KSELF]
         reach = 2.0 * rad
         for p in range(npairs):
-            d = pair_distance(pos, work.pairs, p)[2]
+            d, _s, _t = segment_distance(pos, pairs[p, 0], pairs[p, 1])
             if d < reach:
                 e += 0.5 * kself * (reach - d) ** 2
     return e

@@ -52,9 +52,9 @@ from kvd.sim._rod_energy import (
     band_solve,
     contact_law,
     energy,
-    pair_distance,
     rest_curvature,
     rotate_about,
+    segment_distance,
     self_pairs,
     slip,
     wall,
@@ -144,7 +144,8 @@ def _self_penetration(pos, nf, prm, pairs):
     worst = 0.0
     reach = 2.0 * prm[P_RADIUS]
     for p in range(count):
-        worst = max(worst, reach - pair_distance(pos, pairs, p)[2])
+        d, _s, _t = segment_distance(pos, pairs[p, 0], pairs[p, 1])
+        worst = max(worst, reach - d)
     return worst
 
 
@@ -265,7 +266,9 @@ def _self_filter(pos, nf, step, scale, prm, pairs, npairs):
     allow = prm[P_PENTOL]
     frac = 1.0
     for p in range(npairs):
-        i, j, d, s, t = pair_distance(pos, pairs, p)
+        i = pairs[p, 0]
+        j = pairs[p, 1]
+        d, s, t = segment_distance(pos, i, j)
         if d < 1e-9:
             continue
         dd = 0.0  # first-order change of the distance along the step
@@ -624,19 +627,6 @@ def _accept(st, nf, wire, work, tally, conv, npairs, stats):
 
 
 @_jit
-def _held_increment(st, nf, u0, max_iter, wire, work, tally):
-    """Solve and keep one increment with the base held where it is (a settle, or after a
-    rotation's prediction). Returns (kept, segment pairs tracked for self-contact, clearance
-    (mm)); a non-finite solve is counted and not kept (the caller undoes it)."""
-    conv, bad, npairs = _increment(st, nf, u0, max_iter, wire, work, tally)
-    if bad:
-        tally.out[O_NONFINITE] += 1.0
-        return False, npairs, 0.0
-    stats = node_stats(st.pos, nf, wire, work)
-    return True, npairs, _accept(st, nf, wire, work, tally, conv, npairs, stats)
-
-
-@_jit
 def step_kernel(st, wire, work, tally, translation, rotation):
     """One action: rotation increments first, then translation increments with stall handling.
 
@@ -680,12 +670,14 @@ def step_kernel(st, wire, work, tally, translation, rotation):
         scal[1] += dr
         left -= dr
         u0 = rotate_about(wire.uref, axis, scal[1])
-        kept, npairs, cleared = _held_increment(st, nf, u0, iters, wire, work, tally)
+        conv, bad, npairs = _increment(st, nf, u0, iters, wire, work, tally)
         near_self = npairs > 0 or prm[P_SELF] < 0.5
-        if not kept:
+        if bad:
             copy_nodes(saved, st, nf + 2)
+            out[O_NONFINITE] += 1.0
             continue
-        clear = cleared
+        stats = node_stats(pos, nf, wire, work)
+        clear = _accept(st, nf, wire, work, tally, conv, npairs, stats)
     out[O_ROT] = rotation
     # Translation.
     u0 = rotate_about(wire.uref, axis, scal[1])
@@ -763,4 +755,8 @@ def settle_kernel(st, max_iter, wire, work, tally):
     tally.out[:] = 0.0
     nf = n_free(st.scal[0], wire.prm[P_SEG])
     u0 = rotate_about(wire.uref, -wire.d0, st.scal[1])
-    _held_increment(st, nf, u0, max_iter, wire, work, tally)
+    conv, bad, npairs = _increment(st, nf, u0, max_iter, wire, work, tally)
+    if bad:
+        tally.out[O_NONFINITE] = 1.0
+        return
+    _accept(st, nf, wire, work, tally, conv, npairs, node_stats(st.pos, nf, wire, work))
