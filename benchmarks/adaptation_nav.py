@@ -49,15 +49,11 @@ def main(argv: list[str] | None = None) -> int:
     from tqdm import tqdm
 
     torch.set_num_threads(1)
+    from kvd.agents.loading import load_policy, make_run_env
     from kvd.cli.demo import DEMO_HEIGHT_PX, DEMO_WIDTH_PX, shipped_policy_path
     from kvd.cli.sim import load_phantom
-    from kvd.evaluation.rollout import (
-        PlatformTap,
-        Trajectory,
-        load_policy,
-        make_run_env,
-        run_episode,
-    )
+    from kvd.envs import sim_camera
+    from kvd.evaluation.rollout import PlatformTap, Trajectory, run_episode
     from kvd.perception.weights import resolve_weights
     from kvd.sim import SimPlatform, appearance_style
 
@@ -71,10 +67,13 @@ def main(argv: list[str] | None = None) -> int:
         for target in args.targets:
             path = shipped_policy_path(target, args.policy_dir, "state" if name == "dir" else name)
             policy = load_policy(path)
-            env_cfg = policy.config.env_config()
-            camera = env_cfg.camera(DEMO_WIDTH_PX, DEMO_HEIGHT_PX)
+            env_cfg = policy.config.env
+            camera = sim_camera(env_cfg, DEMO_WIDTH_PX, DEMO_HEIGHT_PX)
             platform = SimPlatform(
-                load_phantom(args.phantom), camera=camera, limits=env_cfg.limits, appearance=look
+                load_phantom(args.phantom),
+                camera=camera,
+                limits=env_cfg.task.limits,
+                appearance=look,
             )
             env = make_run_env(
                 policy,

@@ -317,19 +317,23 @@ def main(argv: list[str] | None = None) -> None:
 
     import numpy as np
 
+    from kvd.agents.loading import load_policy
     from kvd.cli.demo import shipped_policy_path
+    from kvd.config import RandomizationConfig
     from kvd.console import ChunkConfig, ConsoleConfig, ConsoleSession, PolicyChoice
     from kvd.console.app import ServerThread, create_app
     from kvd.console.demos import DemonstrationWriter
     from kvd.console.trials import comparison, find_trials, write_comparison
-    from kvd.envs import TARGETS
-    from kvd.evaluation.rollout import load_policy
+    from kvd.constants import TARGETS
+    from kvd.envs import sim_camera
     from kvd.sim import SimPlatform
 
     choice = PolicyChoice(
         args.policies, {t: shipped_policy_path(t, None, args.policies) for t in TARGETS}
     )
-    env_cfg = load_policy(choice.paths["LSA"]).config.env_config()
+    env_cfg = load_policy(choice.paths["LSA"]).config.env.replace(
+        phantoms={"seeds": None, "pool": None}, randomization=RandomizationConfig()
+    )  # test mode, as kvd console's manual trials
     overrides: dict[str, Any] = {
         "tip_source": "detector" if args.tip == "yolo" else "oracle",
         "segmenter_weights": None,
@@ -339,7 +343,9 @@ def main(argv: list[str] | None = None) -> None:
 
         overrides["segmenter_weights"] = str(DEFAULT_WEIGHTS)
     t0 = time.perf_counter()
-    sim = SimPlatform(camera=env_cfg.camera(args.width_px, args.height_px), limits=env_cfg.limits)
+    sim = SimPlatform(
+        camera=sim_camera(env_cfg, args.width_px, args.height_px), limits=env_cfg.task.limits
+    )
     targets_px = {
         n: tuple(float(v) for v in sim.calibration.mm_to_px(np.asarray(xyz)[:2]))
         for n, xyz in sim.phantom.targets_mm.items()

@@ -8,7 +8,7 @@ path direction, offset to the target, remaining path). Prints the held-out R^2 o
 (the last quarter of each target's frames is held out) as ``r2_ENTRY_FEATURES: value``.
 
 Feature sets: ``avg`` (the 1280 globally pooled features, what the PC variants feed SAC)
-and ``pcaK``, their first K principal components (``TrainConfig.feature_projection``).
+and ``pcaK``, their first K principal components (``SACConfig.feature_projection``).
 
 Then how far the features move (L2 norm, median over 4 wire poses) for what should not
 matter against what should: ``feature_change_step`` (one 12 mm / 25 deg step of the wire),
@@ -79,14 +79,16 @@ def main() -> None:
     from kvd.agents.encoders import FrozenEncoder
     from kvd.agents.export import load_exported
     from kvd.cli.demo import shipped_policy_path
-    from kvd.envs import STATE_FEATURES, TARGETS
+    from kvd.config import BASE_STATE_FEATURES
+    from kvd.constants import TARGETS
+    from kvd.envs import entry_names
 
     rng = np.random.default_rng(args.seed)
     encoder = FrozenEncoder()
     feats, states, train_rows = [], [], []
     for target in TARGETS:
         policy, _ = load_exported(shipped_policy_path(target))
-        env = gym.make("kvd/GuidewireNavState-v0", target=target)
+        env = gym.make("kvd/GuidewireNavState-v1", task={"target": target})
         rows = []
         for ep in range(args.episodes):
             obs, _ = env.reset(seed=int(rng.integers(1 << 30)))
@@ -114,7 +116,7 @@ def main() -> None:
         sets[f"pca{k}"] = (x - mean) @ vt[:k].T
         print(f"variance_kept_pca{k}: {(sv[:k] ** 2).sum() / (sv**2).sum():.3f}")
     for entry, names in ENTRIES.items():
-        cols = [STATE_FEATURES.index(n) for n in names]
+        cols = [entry_names(BASE_STATE_FEATURES).index(n) for n in names]
         y = s[:, cols]
         for name, f in sets.items():
             print(f"r2_{entry}_{name}: {ridge_r2(f[tr], y[tr], f[~tr], y[~tr]):.2f}")

@@ -35,10 +35,12 @@ os.environ.setdefault("NUMBA_NUM_THREADS", "1")
 
 _TRAIN = """
 import json, resource, sys
-from kvd.agents.sac import TrainConfig, train
-cfg = TrainConfig(target="any", variant="state", total_steps={steps}, learning_starts=200,
-    checkpoint_every=0, eval_every=0, progress=False, buffer_size=50_000,
-    env={{"phantom_seeds": (0, {n}), "phantom_pool": {pool!r}, "max_episode_steps": {ep}}})
+from kvd.agents.train import train
+from kvd.config import TrainConfig, from_dict
+cfg = from_dict(TrainConfig, {{"schema_version": 2, "env": {{"task": {{"target": "any", "max_episode_steps": {ep}}},
+    "observation": {{"variant": "state"}}, "phantoms": {{"seeds": [0, {n}], "pool": {pool!r}}}}},
+    "sac": {{"learning_starts": 200, "buffer_size": 50_000}},
+    "run": {{"steps": {steps}, "checkpoint_every": 0, "eval_every": 0, "progress": False}}}})
 import kvd.envs.nav_env as nav
 seen = set()
 reset = nav.GuidewireNavEnv.reset
@@ -59,11 +61,11 @@ def _median_switch(env, n: int) -> float:
 
     times, seed = [], 1000
     while len(times) < n:
-        before = env.phantom_seed
+        before = env.unwrapped.phantom_seed
         t0 = time.perf_counter()
         env.reset(seed=seed)
         dt = time.perf_counter() - t0
-        if env.phantom_seed != before:
+        if env.unwrapped.phantom_seed != before:
             times.append(dt)
         seed += 1
     return float(np.median(times))
@@ -115,7 +117,8 @@ def main() -> None:
     args = parser.parse_args()
     pool_dir = args.pool or default_pool_dir()
 
-    from kvd.envs import GuidewireNavEnv
+    from kvd.config import EnvConfig
+    from kvd.envs import make
     from kvd.phantom.pool import PhantomPool
 
     pool = PhantomPool(pool_dir)
@@ -125,31 +128,26 @@ def main() -> None:
     print(f"build_s: {report.wall_s:.0f}")
     print(f"build_s_per_phantom: {report.wall_s / n_built:.2f} (with {args.jobs} workers)")
 
-    kw = dict(knowledge_state=True, target="any")
+    base = EnvConfig(task={"target": "any"}, observation={"variant": "kvd+state"})
+    seeds = (0, args.phantoms)
     n = min(args.switches, args.phantoms - 1)
-    # platform_cache_size 1 and a new seed per reset: every reset brings in a new phantom.
-    fresh = GuidewireNavEnv(phantom_seeds=(0, args.phantoms), platform_cache_size=1, **kw)
+    # cache_size 1 and a new seed per reset: every reset brings in a new phantom.
+    fresh = make(base.replace(phantoms={"seeds": seeds, "cache_size": 1}))
     fresh.reset(seed=0)  # compile / warm
 
     print(f"switch_random_s: {_median_switch(fresh, n):.3f}")
-    pooled = GuidewireNavEnv(
-        phantom_seeds=(0, args.phantoms),
-        phantom_pool=str(pool.folder),
-        platform_cache_size=1,
-        **kw,
+    pooled = make(
+        base.replace(phantoms={"seeds": seeds, "pool": str(pool.folder), "cache_size": 1})
     )
     pooled.reset(seed=0)
     print(f"switch_pool_s: {_median_switch(pooled, n):.3f}")
-    single = GuidewireNavEnv(**kw)
+    single = make(base)
     single.reset(seed=0)
     print(f"reset_cached_s: {_median_reset(single, range(1, n + 1)):.3f}")
     print(f"steps_per_s_single: {_steps_per_s(single, args.steps, args.episode_steps):.1f}")
     for repeat in (1, 4):
-        drawn = GuidewireNavEnv(
-            phantom_seeds=(0, args.phantoms),
-            phantom_pool=str(pool.folder),
-            phantom_repeat=repeat,
-            **kw,
+        drawn = make(
+            base.replace(phantoms={"seeds": seeds, "pool": str(pool.folder), "repeat": repeat})
         )
         rate = _steps_per_s(drawn, args.steps, args.episode_steps)
         print(f"steps_per_s_pool{'' if repeat == 1 else f'_repeat{repeat}'}: {rate:.1f}")

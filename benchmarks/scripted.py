@@ -66,7 +66,8 @@ def main() -> None:
             return
         import dataclasses
 
-        from kvd.envs.randomization import RandomizationConfig, draw
+        from kvd.config import RandomizationConfig
+        from kvd.envs.randomization import draw
         from kvd.sim.rod import RodConfig
 
         base = RodConfig()  # the platforms here are built with the default wire

@@ -8,6 +8,8 @@ import statistics
 import tempfile
 import time
 
+from kvd.config import EnvConfig, RunConfig, SACConfig, TrainConfig
+
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 os.environ.setdefault("NUMBA_NUM_THREADS", "1")
@@ -24,14 +26,13 @@ def main() -> None:
 
     torch.set_num_threads(1)
     from kvd.agents.encoders import DEFAULT_ENCODER, FrozenEncoder
-    from kvd.agents.sac import TrainConfig, train
-    from kvd.envs import GuidewireNavEnv, NavEnvConfig
+    from kvd.agents.train import train
+    from kvd.envs import GuidewireNavEnv
 
-    cfg = NavEnvConfig()  # kvd variant: explicit observation, PNR, oracle tip, 612x512 render
+    cfg = EnvConfig()  # kvd variant: explicit observation, PNR, oracle tip, 612x512 render
+    obs_w, obs_h = cfg.observation.size_px
     enc = FrozenEncoder(DEFAULT_ENCODER)
-    img = np.random.default_rng(0).integers(
-        0, 256, (cfg.obs_height_px, cfg.obs_width_px, 3), np.uint8
-    )
+    img = np.random.default_rng(0).integers(0, 256, (obs_h, obs_w, 3), np.uint8)
     for _ in range(3):
         enc.encode(img)
     times = []
@@ -39,7 +40,7 @@ def main() -> None:
         t0 = time.perf_counter()
         enc.encode(img)
         times.append(time.perf_counter() - t0)
-    print(f"encoder: {DEFAULT_ENCODER} at {cfg.obs_width_px}x{cfg.obs_height_px}")
+    print(f"encoder: {DEFAULT_ENCODER} at {obs_w}x{obs_h}")
     print(f"encoder_ms: {1e3 * statistics.median(times):.1f}")
 
     env = GuidewireNavEnv(cfg)
@@ -59,17 +60,14 @@ def main() -> None:
 
     with tempfile.TemporaryDirectory() as out:
         tc = TrainConfig(
-            variant="kvd",
-            total_steps=args.train_steps,
-            checkpoint_every=0,
-            eval_every=0,
-            progress=False,
-            learning_starts=100,
+            env=cfg,
+            sac=SACConfig(learning_starts=100),
+            run=RunConfig(steps=args.train_steps, checkpoint_every=0, eval_every=0, progress=False),
         )
         t0 = time.perf_counter()
         train(tc, out)
         dt = time.perf_counter() - t0
-    print(f"train_batch_size: {tc.batch_size}")
+    print(f"train_batch_size: {tc.sac.batch_size}")
     print(f"train_steps: {args.train_steps}")
     print(f"train_steps_per_s: {args.train_steps / dt:.2f}")
 

@@ -26,8 +26,10 @@ NOT_TRUSTED = {
     ("atomic.py", "atomic_write", "os.replace"): "the implementation",
     ("atomic.py", "commit_temp_file", "open"): "the implementation (fsync of a finished file)",
     ("atomic.py", "commit_temp_file", "os.replace"): "the implementation",
-    ("agents/sac.py", "trim_partial_last_line", ".open"): "truncates a cut row of a log",
-    ("agents/sac.py", "restore_evaluations", "shutil.move"): "moves a damaged file aside",
+    ("agents/run_folder.py", "trim_partial_last_line", ".open"): "truncates a cut row of a log",
+    ("agents/train.py", "restore_evaluations", "shutil.move"): "moves a damaged file aside",
+    ("cli/train.py", "_temporary_yaml.__enter__", "yaml.safe_dump"): "a temporary file, read once",
+    ("config/io.py", "parse", "yaml.safe_dump"): "a temporary file, read once",
     ("cli/demo.py", "run_demo", "cv2.imwrite"): "an image for people",
     ("cli/knowledge.py", "draw_knowledge", ".savefig"): "a figure",
     ("cli/perception_seg.py", "_segment", "cv2.imwrite"): "a mask for people",
@@ -50,24 +52,16 @@ NOT_TRUSTED = {
 IN_PLACE_TO_FIX = {
     # report.json is trusted by evaluation/selection.py as a done marker (issue 33, item 8).
     ("evaluation/generalization.py", "GeneralizationReport.save", ".write_text"),
-    ("perception/segmentation/finetune.py", "_sim_working", "np.savez_compressed"),  # a cache
-    ("perception/segmentation/finetune.py", "finetune_segmenter", ".write_text"),
     ("perception/tip/finetune.py", "write_labelled_dataset", "cv2.imwrite"),
     ("perception/tip/finetune.py", "write_labelled_dataset", ".write_text"),
     ("perception/tip/finetune.py", "mine_hard_negatives", "cv2.imwrite"),
     ("perception/tip/finetune.py", "mine_hard_negatives", ".write_text"),
-    ("perception/tip/finetune.py", "finetune_tip_detector", ".write_text"),
-    ("perception/tip/finetune.py", "finetune_tip_detector", ".replace"),
-    ("perception/tip/finetune.py", "finetune_tip_detector", "shutil.copyfile"),
-    ("perception/tip/train.py", "_copy_best", "shutil.copyfile"),
     ("perception/tip/dataset.py", "write_yolo_dataset", "cv2.imwrite"),
     ("perception/tip/dataset.py", "write_yolo_dataset", ".write_text"),
     ("perception/labels/formats.py", "write_png_mask", "cv2.imwrite"),
     ("perception/labels/formats.py", "write_yolo", ".write_text"),
     ("perception/labels/formats.py", "write_coco", ".write_text"),
     ("perception/labels/formats.py", "write_labelme", ".write_text"),
-    ("perception/model_card.py", "write_model_card", ".write_text"),
-    ("cli/train.py", "_export", ".write_text"),  # the model card beside an exported policy
     # Frames a replay source reads back (kvd bench record --camera ...).
     ("hardware/camera.py", "FrameRecorder.write", "cv2.imwrite"),
 }

@@ -77,7 +77,7 @@ def test_reproduce_ray_gpus_with_device_cpu_is_refused(tmp_path, capsys):
 
 
 def test_the_commands_hand_device_cpu_to_the_library(tmp_path, monkeypatch):
-    import kvd.agents.sac as sac
+    import kvd.agents.train as agents_train
     import kvd.evaluation.policy_eval as policy_eval
     import kvd.evaluation.reproduce.driver as driver
 
@@ -93,7 +93,7 @@ def test_the_commands_hand_device_cpu_to_the_library(tmp_path, monkeypatch):
 
         return f
 
-    monkeypatch.setattr(sac, "train", grab("train"))
+    monkeypatch.setattr(agents_train, "train", grab("train"))
     monkeypatch.setattr(policy_eval, "evaluate_policy", grab("eval"))
     monkeypatch.setattr(driver, "reproduce", grab("reproduce"))
     for argv in (
@@ -118,19 +118,22 @@ def _saved_as_cuda(monkeypatch):
 
 
 def test_policies_saved_on_a_gpu_load_on_the_cpu(two_seed_local, tmp_path, monkeypatch, no_gpu):
-    from kvd.agents.export import export_policy
-    from kvd.evaluation.rollout import load_policy
+    from kvd.agents.export import config_json, export_policy
+    from kvd.agents.loading import load_policy
+    from kvd.agents.run_folder import RunFolder
 
     run = two_seed_local[0] / "LSA" / "kvd" / "seed_0"  # a tiny trained kvd run
     loaded = load_policy(run, device="cpu")
     assert {p.device.type for p in loaded.model.policy.parameters()} == {"cpu"}
     (tmp_path / "gpu").mkdir()
     with _saved_as_cuda(monkeypatch):
-        pt = export_policy(loaded.model, loaded.config.to_json(), tmp_path / "nav.pt", half=False)
+        pt = export_policy(
+            loaded.model, config_json(loaded.config), tmp_path / "nav.pt", half=False
+        )
         loaded.model.save(tmp_path / "gpu" / "model.zip")
     with pytest.raises(RuntimeError, match="CUDA"):  # what a plain torch.load does here
         torch.load(pt, weights_only=True)
-    (tmp_path / "gpu" / "config.json").write_text(loaded.config.to_json())
+    RunFolder(tmp_path / "gpu").write_config(loaded.config)
     obs = np.random.default_rng(0).normal(size=loaded.model.observation_space.shape)
     want = loaded.model.predict(obs.astype(np.float32), deterministic=True)[0]
     for path in (pt, tmp_path / "gpu" / "model.zip"):

@@ -18,26 +18,22 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from kvd.agents.sac import (
-    TrainConfig,
-    checkpoint_damage,
-    latest_checkpoint,
-    restore_evaluations,
-    resume_checkpoint,
-    train,
-    trim_partial_last_line,
-)
+from kvd.agents.run_folder import RunFolder, checkpoint_damage, trim_partial_last_line
+from kvd.agents.train import ResumeError, restore_evaluations, train
 from kvd.atomic import stale_temp_files
 from kvd.envs.testing import FakePlatform
-from tests.helpers import TINY_TRAIN
+from tests.helpers import tiny_config
 
-TINY = {**TINY_TRAIN, "progress": False, "checkpoint_every": 100}
+
+def tiny(**changes):
+    """:func:`tiny_config` of the kvd variant, checkpoints every 100 steps, no progress bar."""
+    return tiny_config(**{"variant": "kvd", "progress": False, "checkpoint_every": 100, **changes})
 
 
 def test_resume_skips_a_damaged_checkpoint_and_takes_the_previous_one(tmp_path, caplog):
-    cfg = TrainConfig(variant="kvd", **{**TINY, "total_steps": 200})
-    train(cfg, tmp_path, platform_factory=FakePlatform)
-    ckpts = tmp_path / "checkpoints"
+    train(tiny(total_steps=200), tmp_path, platform_factory=FakePlatform)
+    folder = RunFolder(tmp_path)
+    ckpts = folder.checkpoint_dir
     good_zip = ckpts / "sac_200_steps.zip"
     # What a run killed while writing in place (before kvd wrote atomically) left behind:
     # the 300-step buffer complete, its model zip cut short under its final name.
@@ -45,16 +41,11 @@ def test_resume_skips_a_damaged_checkpoint_and_takes_the_previous_one(tmp_path, 
         (ckpts / "sac_replay_buffer_200_steps.pkl").read_bytes()
     )
     (ckpts / "sac_300_steps.zip").write_bytes(good_zip.read_bytes()[: good_zip.stat().st_size // 2])
-    assert latest_checkpoint(tmp_path)[0] == 300  # by name alone the damaged one is newest
-    found, skipped = resume_checkpoint(tmp_path)
+    assert folder.latest_checkpoint()[0] == 300  # by name alone the damaged one is newest
+    found, skipped = folder.resume_checkpoint()
     assert found[0] == 200 and len(skipped) == 1 and "300 steps" in skipped[0]
     with caplog.at_level(logging.WARNING, logger="kvd.agents"):
-        res = train(
-            TrainConfig(variant="kvd", **{**TINY, "total_steps": 300}),
-            tmp_path,
-            resume=True,
-            platform_factory=FakePlatform,
-        )
+        res = train(tiny(total_steps=300), tmp_path, resume=True, platform_factory=FakePlatform)
     assert res.resumed_from == 200 and res.num_timesteps == 300
     assert res.skipped_checkpoints and "sac_300_steps.zip: " in res.skipped_checkpoints[0]
     assert "damaged, skipped" in caplog.text
@@ -76,14 +67,12 @@ def test_damage_checks_name_what_is_wrong(tmp_path):
 
 
 def test_resume_refuses_when_every_checkpoint_is_damaged(tmp_path):
-    from kvd.agents.sac import ResumeError
-
-    ckpts = tmp_path / "checkpoints"
-    ckpts.mkdir()
-    (ckpts / "sac_100_steps.zip").write_bytes(b"PK")
-    (ckpts / "sac_replay_buffer_100_steps.pkl").write_bytes(b"\x80\x05")
-    cfg = TrainConfig(variant="kvd", **{**TINY, "total_steps": 200})
-    (tmp_path / "config.json").write_text(cfg.to_json())
+    folder = RunFolder(tmp_path)
+    folder.checkpoint_dir.mkdir()
+    folder.checkpoint_model(100).write_bytes(b"PK")
+    folder.checkpoint_buffer(100).write_bytes(b"\x80\x05")
+    cfg = tiny(total_steps=200)
+    folder.write_config(cfg)
     with pytest.raises(ResumeError, match="no intact checkpoint.*1 damaged"):
         train(cfg, tmp_path, resume=True, platform_factory=FakePlatform)
 
@@ -114,8 +103,9 @@ def test_a_half_written_monitor_row_is_cut(tmp_path):
 STEPS = 400
 EVERY = 100
 _TRAIN = [
-    "train", "--variant", "state", "--steps", str(STEPS), "--learning-starts", "50",
-    "--checkpoint-every", str(EVERY), "--eval-every", "0", "--batch-size", "32", "--no-progress",
+    "train", "--variant", "state", "--steps", str(STEPS), "--sac.learning_starts", "50",
+    "--run.checkpoint_every", str(EVERY), "--run.eval_every", "0", "--sac.batch_size", "32",
+    "--no-progress",
 ]  # fmt: skip
 
 
@@ -161,8 +151,8 @@ def _complete_checkpoint(run: Path) -> int | None:
     for p in ckpts.glob("sac_replay_buffer_*_steps.pkl"):
         with p.open("rb") as handle:
             pickle.load(handle)  # raises on a truncated pickle
-    TrainConfig.from_json((run / "config.json").read_text())
-    ckpt = latest_checkpoint(run)
+    RunFolder(run).read_config()  # raises on a truncated config.yaml
+    ckpt = RunFolder(run).latest_checkpoint()
     return None if ckpt is None else ckpt[0]
 
 

@@ -1,4 +1,4 @@
-"""Scripted demonstrations (``kvd train --demos N``): collected through the run's own env,
+"""Scripted demonstrations (``run.demo_episodes``): collected through the run's own env,
 saved, reused, and written into SAC's replay buffer before learning starts."""
 
 from __future__ import annotations
@@ -16,13 +16,15 @@ from kvd.agents.demos import (
     add_to_replay_buffer,
     collect_scripted,
 )
-from kvd.agents.sac import ResumeError, TrainConfig, make_env, train
+from kvd.agents.envs import make_env
+from kvd.agents.run_folder import RunFolder
+from kvd.agents.train import ResumeError, train
+from kvd.config import ConfigError, TrainConfig, from_dict
 from kvd.envs.testing import FakePlatform
-from tests.helpers import TINY_TRAIN
+from tests.helpers import legacy_config_json, tiny_config
 
 # The state variant on arch-I, LSA: the scripted controller reaches it in ~14 moves (< 1 s).
 STATE_LSA = {
-    **TINY_TRAIN,
     "variant": "state",
     "target": "LSA",
     "total_steps": 120,
@@ -31,9 +33,18 @@ STATE_LSA = {
 }
 
 
+def state_lsa(**changes) -> TrainConfig:
+    return tiny_config(**{**STATE_LSA, **changes})
+
+
+def with_run(config: TrainConfig, **run) -> TrainConfig:
+    """``config`` with these ``run`` fields."""
+    return dataclasses.replace(config, run=dataclasses.replace(config.run, **run))
+
+
 @pytest.fixture(scope="module")
 def lsa_demos() -> Demonstrations:
-    env = make_env(TrainConfig(**STATE_LSA))
+    env = make_env(state_lsa())
     try:
         return collect_scripted(env, 2, seed=5, progress=False)
     finally:
@@ -54,7 +65,7 @@ def test_scripted_episodes_are_the_envs_own_transitions(lsa_demos):
     first = d.episode == 0
     np.testing.assert_array_equal(d.next_observations[first][:-1], d.observations[first][1:])
     # The same reset seed and the recorded actions give the same rewards in a fresh env.
-    env = make_env(TrainConfig(**STATE_LSA))
+    env = make_env(state_lsa())
     obs, _ = env.reset(seed=int(d.seeds[0]))
     np.testing.assert_allclose(obs, d.observations[0], atol=1e-6)
     rewards = [env.step(a)[1] for a in d.actions[first]]
@@ -78,7 +89,7 @@ def test_save_load_head_extend_round_trip(lsa_demos, tmp_path):
 
 
 def test_add_to_replay_buffer_writes_every_transition_and_checks_shapes(lsa_demos):
-    env = make_env(TrainConfig(**STATE_LSA))
+    env = make_env(state_lsa())
     space, actions = env.observation_space, env.action_space
     env.close()
     buf = ReplayBuffer(500, space, actions, n_envs=1)
@@ -99,20 +110,21 @@ def test_add_to_replay_buffer_writes_every_transition_and_checks_shapes(lsa_demo
 
 
 def test_demonstrations_need_the_sim_platform():
-    env = make_env(TrainConfig(**STATE_LSA), platform_factory=FakePlatform)
+    env = make_env(state_lsa(), platform_factory=FakePlatform)
     with pytest.raises(ValueError, match="sim platform"):
         collect_scripted(env, 1, seed=0, progress=False)
     env.close()
 
 
 def test_a_run_with_demos_starts_from_them_and_reuses_the_saved_file(tmp_path, monkeypatch):
-    cfg = TrainConfig(**{**STATE_LSA, "demo_episodes": 1, "checkpoint_every": 100})
-    train(cfg, tmp_path / "run")
-    saved = Demonstrations.load(tmp_path / "run" / "demos.npz")
+    cfg = state_lsa(demo_episodes=1, checkpoint_every=100)
+    run = RunFolder(tmp_path / "run")
+    train(cfg, run.root)
+    saved = Demonstrations.load(run.demos)
     assert saved.episodes == 1 and saved.successes.all()
     from stable_baselines3.common.save_util import load_from_pkl
 
-    buf = load_from_pkl(tmp_path / "run" / "checkpoints" / "sac_replay_buffer_100_steps.pkl")
+    buf = load_from_pkl(run.checkpoint_buffer(100))
     n = len(saved)
     np.testing.assert_array_equal(buf.observations[:n, 0], saved.observations)
     np.testing.assert_array_equal(buf.actions[:n, 0], saved.actions)
@@ -123,31 +135,31 @@ def test_a_run_with_demos_starts_from_them_and_reuses_the_saved_file(tmp_path, m
         raise AssertionError("demonstrations collected again")
 
     monkeypatch.setattr(demos_mod, "collect_scripted", no_collecting)
-    (tmp_path / "again").mkdir()
-    saved.save(tmp_path / "again" / "demos.npz")
-    train(dataclasses.replace(cfg, total_steps=60, checkpoint_every=0), tmp_path / "again")
+    again = RunFolder(tmp_path / "again")
+    again.root.mkdir()
+    saved.save(again.demos)
+    train(with_run(cfg, steps=60, checkpoint_every=0), again.root)
     with pytest.raises(AssertionError, match="collected again"):  # a folder without the file
-        train(dataclasses.replace(cfg, total_steps=60, checkpoint_every=0), tmp_path / "new")
+        train(with_run(cfg, steps=60, checkpoint_every=0), tmp_path / "new")
     with pytest.raises(AssertionError, match="collected again"):  # another seed's file
-        train(dataclasses.replace(cfg, total_steps=60, seed=1), tmp_path / "again")
+        train(with_run(cfg, steps=60, seed=1), again.root)
     # Cut short before the first checkpoint: --resume says how to go on without losing them.
     with pytest.raises(ResumeError, match="without --resume.*demos.npz"):
-        train(cfg, tmp_path / "again", resume=True)
+        train(cfg, again.root, resume=True)
 
 
 def test_config_refuses_negative_demos_and_old_configs_load_without_them():
-    with pytest.raises(ValueError, match="demo_episodes"):
-        TrainConfig(**{**STATE_LSA, "demo_episodes": -1})
-    cfg = TrainConfig(**STATE_LSA)
-    import json
-
-    d = json.loads(cfg.to_json())
-    del d["demo_episodes"]
-    assert TrainConfig.from_json(json.dumps(d)).demo_episodes == 0
+    with pytest.raises(ConfigError, match="demo_episodes"):
+        state_lsa(demo_episodes=-1)
+    cfg = state_lsa(demo_episodes=3)
+    d = legacy_config_json(cfg)  # the flat config.json of a run before schema 2
+    assert from_dict(TrainConfig, d) == cfg
+    del d["demo_episodes"]  # written before the option
+    assert from_dict(TrainConfig, d) == with_run(cfg, demo_episodes=0)
 
 
 def test_timeout_terminal_marks_an_episodes_last_move_done(lsa_demos):
-    env = make_env(TrainConfig(**STATE_LSA))
+    env = make_env(state_lsa())
     space, actions = env.observation_space, env.action_space
     env.close()
     cut = lsa_demos.head(1)  # an episode cut before its last move: it ends in a truncation

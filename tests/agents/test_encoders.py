@@ -5,14 +5,19 @@ import pytest
 import torch
 
 from kvd.agents.encoders import ENCODERS, EncoderWrapper, FrozenEncoder
+from kvd.config import EnvConfig, ObservationConfig
 from kvd.envs import GuidewireNavEnv
 from kvd.envs.testing import FakePlatform
 
 
+def nav_env(variant: str = "kvd") -> GuidewireNavEnv:
+    """The nav env of ``variant`` with 48 px observations on the fake platform."""
+    obs = ObservationConfig(variant=variant, width_px=48, height_px=48)
+    return GuidewireNavEnv(EnvConfig(observation=obs), platform=FakePlatform())
+
+
 def test_wrapper_output_shape_and_frozen_weights():
-    env = EncoderWrapper(
-        GuidewireNavEnv(platform=FakePlatform(), obs_width_px=48, obs_height_px=48), "test-cnn"
-    )
+    env = EncoderWrapper(nav_env(), "test-cnn")
     assert env.observation_space.shape == (16,)
     before = [p.clone() for p in env.encoder.parameters()]
     obs, _ = env.reset(seed=0)
@@ -63,13 +68,12 @@ def test_resnet18_loads_a_local_weights_file(tmp_path):
 
 
 def test_wrapper_appends_the_knowledge_state_to_the_features():
-    from kvd.envs import STATE_FEATURES
+    from kvd.config import BASE_STATE_FEATURES
+    from kvd.envs.observables import entry_names
 
-    base = GuidewireNavEnv(
-        platform=FakePlatform(), obs_width_px=48, obs_height_px=48, knowledge_state=True
-    )
+    base = nav_env("kvd+state")
     env = EncoderWrapper(base, "test-cnn")
-    n = len(STATE_FEATURES)
+    n = len(entry_names(BASE_STATE_FEATURES))
     assert env.observation_space.shape == (16 + n,)
     obs, _ = env.reset(seed=0)
     raw, _ = base.reset(seed=0)

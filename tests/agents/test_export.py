@@ -5,9 +5,10 @@ import json
 import numpy as np
 import pytest
 
-from kvd.agents.export import export_policy, load_exported
-from kvd.evaluation.rollout import load_policy
-from tests.helpers import train_tiny_policy
+from kvd.agents.export import config_json, export_policy, load_exported
+from kvd.agents.loading import load_policy
+from kvd.config import TrainConfig, from_dict
+from tests.helpers import legacy_config_json, train_tiny_policy
 
 
 @pytest.fixture(scope="module")
@@ -19,10 +20,14 @@ def tiny_run(tmp_path_factory):
 def test_exported_actor_gives_the_models_actions(tiny_run, tmp_path, half):
     loaded = load_policy(tiny_run)
     out = export_policy(
-        loaded.model, loaded.config.to_json(), tmp_path / "nav.pt", evaluation={"sr": 1}, half=half
+        loaded.model,
+        config_json(loaded.config),
+        tmp_path / "nav.pt",
+        evaluation={"sr": 1},
+        half=half,
     )
     exported, cfg_text = load_exported(out)
-    assert json.loads(cfg_text)["variant"] == "kvd+state"
+    assert from_dict(TrainConfig, json.loads(cfg_text)) == loaded.config
     assert exported.num_timesteps == loaded.model.num_timesteps
     assert exported.evaluation == {"sr": 1}
     obs = np.random.default_rng(0).normal(size=(6, *exported.observation_space.shape))
@@ -30,7 +35,14 @@ def test_exported_actor_gives_the_models_actions(tiny_run, tmp_path, half):
     got = np.stack([exported.predict(o.astype(np.float32))[0] for o in obs])
     np.testing.assert_allclose(got, want, atol=2e-3 if half else 1e-6)
     again = load_policy(out)  # what kvd run / eval / demo call
-    assert again.config.variant == "kvd+state" and again.model_path == out
+    assert again.config.variant.name == "kvd+state" and again.model_path == out
+
+
+def test_a_file_exported_before_schema_2_loads(tiny_run, tmp_path):
+    loaded = load_policy(tiny_run)
+    flat = json.dumps(legacy_config_json(loaded.config))  # what older kvd stored
+    out = export_policy(loaded.model, flat, tmp_path / "old.pt")
+    assert load_policy(out).config == loaded.config
 
 
 def test_bad_policy_files_say_what_is_wrong(tmp_path):

@@ -12,9 +12,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from kvd.agents.export import export_policy
+from kvd.agents.export import config_json, export_policy
+from kvd.agents.loading import load_policy, make_run_env
+from kvd.agents.run_folder import CONFIG_FILE, LEGACY_CONFIG_FILE, RunFolder
 from kvd.envs.testing import FakePlatform
-from kvd.evaluation.rollout import load_policy, make_run_env
 from tests.helpers import fuzz_examples, train_tiny_policy
 
 
@@ -32,7 +33,7 @@ def files(tmp_path_factory):
     kvd_run = train_tiny_policy(root / "kvd", variant="kvd")
     state_run = train_tiny_policy(root / "state", variant="state")
     loaded = load_policy(kvd_run)
-    pt = export_policy(loaded.model, loaded.config.to_json(), root / "nav.pt")
+    pt = export_policy(loaded.model, config_json(loaded.config), root / "nav.pt")
     obs = np.random.default_rng(0).normal(size=(4, *loaded.model.observation_space.shape))
     return {
         "obs": obs.astype(np.float32),
@@ -40,7 +41,7 @@ def files(tmp_path_factory):
         "zip_actions": _actions(loaded, obs),
         "pt": pt.read_bytes(),
         "zip": (kvd_run / "final_model.zip").read_bytes(),
-        "config": (kvd_run / "config.json").read_text(),
+        "config": RunFolder(kvd_run).config_file.read_text(),
         "state_zip": (state_run / "final_model.zip").read_bytes(),
     }
 
@@ -86,7 +87,7 @@ def test_fuzz_damaged_exported_policy_files(files, tmp_path_factory, data):
 @given(data=st.data())
 def test_fuzz_damaged_checkpoint_zips(files, tmp_path_factory, data):
     folder = tmp_path_factory.mktemp("zip")
-    (folder / "config.json").write_text(files["config"])
+    (folder / CONFIG_FILE).write_text(files["config"])
     path = folder / "sac_100_steps.zip"
     path.write_bytes(data.draw(damaged(files["zip"])))
     out = _load(path)
@@ -95,10 +96,14 @@ def test_fuzz_damaged_checkpoint_zips(files, tmp_path_factory, data):
 
 
 @settings(max_examples=fuzz_examples(0.2))
-@given(text=st.text(max_size=300) | st.sampled_from(["{}", "[]", '{"net_arch": [8]}', "null"]))
-def test_fuzz_damaged_run_configs(files, tmp_path_factory, text):
+@given(
+    text=st.text(max_size=300)
+    | st.sampled_from(["{}", "[]", '{"net_arch": [8]}', "null", "env: 5", "sac: [1]"]),
+    name=st.sampled_from([CONFIG_FILE, LEGACY_CONFIG_FILE]),
+)
+def test_fuzz_damaged_run_configs(files, tmp_path_factory, text, name):
     folder = tmp_path_factory.mktemp("cfg")
-    (folder / "config.json").write_text(text)
+    (folder / name).write_text(text)
     (folder / "final_model.zip").write_bytes(files["zip"])
     out = _load(folder)
     assert isinstance(out, ValueError) or out.config is not None
@@ -107,7 +112,7 @@ def test_fuzz_damaged_run_configs(files, tmp_path_factory, text):
 def test_wrong_format_files_are_refused(files, tmp_path):
     import torch
 
-    (tmp_path / "config.json").write_text(files["config"])
+    (tmp_path / CONFIG_FILE).write_text(files["config"])
     torch.save({"weights": [1, 2]}, tmp_path / "weights.pt")
     assert "kvd-policy-v1" in str(_load(tmp_path / "weights.pt"))
     (tmp_path / "policy.pt").write_text(json.dumps({"format": "kvd-policy-v1"}))
@@ -121,8 +126,8 @@ def test_wrong_format_files_are_refused(files, tmp_path):
 
 
 def test_another_variants_checkpoint_is_refused_before_anything_moves(files, tmp_path):
-    # A `state` policy's zip next to a `kvd` run's config.json (a copy gone wrong).
-    (tmp_path / "config.json").write_text(files["config"])
+    # A `state` policy's zip next to a `kvd` run's config (a copy gone wrong).
+    (tmp_path / CONFIG_FILE).write_text(files["config"])
     (tmp_path / "final_model.zip").write_bytes(files["state_zip"])
     policy = load_policy(tmp_path)
     platform = CountingPlatform()

@@ -6,8 +6,12 @@ from __future__ import annotations
 
 import numpy as np
 
-from kvd.agents.sac import TrainConfig, make_env, train
-from kvd.evaluation.rollout import load_policy, run_episode
+from kvd.agents.envs import make_env
+from kvd.agents.loading import load_policy
+from kvd.agents.run_folder import RunFolder
+from kvd.agents.train import train
+from kvd.config import TrainConfig, from_dict
+from kvd.evaluation.rollout import run_episode
 
 
 def _remaining_and_return(env, policy, seeds):
@@ -20,28 +24,33 @@ def _remaining_and_return(env, policy, seeds):
 
 
 def test_any_target_state_policy_beats_random_actions(phantom_pool, tmp_path):
-    cfg = TrainConfig(
-        target="any",
-        variant="state",
-        total_steps=1000,
-        learning_starts=300,
-        train_freq=2,
-        batch_size=64,
-        net_arch=(64, 64),
-        learning_rate=1e-3,
-        buffer_size=5000,
-        checkpoint_every=0,
-        eval_every=0,
-        progress=False,
-        seed=0,
-        env={
-            "phantom_seeds": (0, 3),
-            "phantom_pool": str(phantom_pool.folder),
-            "max_episode_steps": 25,
+    cfg = from_dict(
+        TrainConfig,
+        {
+            "env": {
+                "phantoms": {"seeds": [0, 3], "pool": str(phantom_pool.folder)},
+                "task": {"target": "any", "max_episode_steps": 25},
+                "observation": {"variant": "state"},
+            },
+            "sac": {
+                "learning_starts": 300,
+                "train_freq": 2,
+                "batch_size": 64,
+                "net_arch": [64, 64],
+                "learning_rate": 1e-3,
+                "buffer_size": 5000,
+            },
+            "run": {
+                "steps": 1000,
+                "checkpoint_every": 0,
+                "eval_every": 0,
+                "progress": False,
+                "seed": 0,
+            },
         },
     )
     train(cfg, tmp_path / "run")
-    assert TrainConfig.from_json((tmp_path / "run" / "config.json").read_text()) == cfg
+    assert RunFolder(tmp_path / "run").read_config() == cfg
     policy = load_policy(tmp_path / "run")
     env = make_env(cfg)
     seeds = range(100, 106)

@@ -2,36 +2,38 @@
 
 import csv
 import dataclasses
+import json
 
 import pytest
+import yaml
 
-from kvd.agents.sac import (
-    VARIANTS,
-    InitError,
-    ResumeError,
-    TrainConfig,
-    init_weights,
-    latest_checkpoint,
-    train,
-)
+from kvd.agents.run_folder import RunFolder
+from kvd.agents.train import InitError, ResumeError, init_weights, resolve_init, train
+from kvd.config import VARIANT_NAMES, VARIANTS, ConfigError, TrainConfig, dumps, from_dict, load
 from kvd.envs.testing import FakePlatform
-from tests.helpers import TINY_TRAIN
-
-TINY = {**TINY_TRAIN, "total_steps": 300, "progress": False}
+from tests.helpers import legacy_config_json, tiny_config
 
 
-@pytest.mark.parametrize("variant", sorted(VARIANTS))
+def tiny(**changes):
+    """:func:`tiny_config` of a 300-step run without a progress bar."""
+    return tiny_config(**{"total_steps": 300, "progress": False, **changes})
+
+
+@pytest.mark.parametrize("variant", VARIANT_NAMES)
 def test_smoke_run_per_variant(variant, tmp_path):
     extra = {"eval_every": 150, "eval_episodes": 1} if variant == "kvd" else {}
-    cfg = TrainConfig(variant=variant, **{**TINY, **extra})
+    cfg = tiny(variant=variant, **extra)
     res = train(cfg, tmp_path, platform_factory=FakePlatform)
-    assert res.num_timesteps == 300 and res.final_model.is_file()
+    folder = RunFolder(tmp_path)
+    assert res.num_timesteps == 300 and res.final_model == folder.final_model
+    assert folder.final_model.is_file()
+    assert folder.read_config() == cfg  # the resolved config.yaml is the run asked for
     if extra:
-        assert (tmp_path / "eval" / "evaluations.npz").is_file()
-    with open(tmp_path / "monitor" / "train_0.monitor.csv") as f:
+        assert folder.evaluations.is_file()
+    with open(folder.monitor_files()[0]) as f:
         rows = list(csv.DictReader(line for line in f if not line.startswith("#")))
     assert len(rows) >= 300 // 20 and {"r", "l", "is_success"} <= set(rows[0])
-    assert any((tmp_path / "tb").rglob("events.out.tfevents*"))
+    assert any(folder.tensorboard_dir.rglob("events.out.tfevents*"))
 
 
 def test_variant_table_flags():
@@ -39,14 +41,26 @@ def test_variant_table_flags():
     assert (v.observation, v.reward, v.policy) == ("explicit", "pnr", "MlpPolicy")
     b = VARIANTS["baseline"]
     assert (b.observation, b.reward, b.policy) == ("raw", "euclidean", "CnnPolicy")
-    assert TrainConfig(variant="pc+eo").env_config().observation == "explicit"
-    with pytest.raises(ValueError, match="TrainConfig.variant"):
-        TrainConfig(variant="pc+xx")
+    cfg = tiny(variant="pc+eo")
+    assert cfg.variant is VARIANTS["pc+eo"] and cfg.env.observation.variant == "pc+eo"
+    assert cfg.variant.observation == "explicit" and cfg.variant.reward == "euclidean"
+    with pytest.raises(ConfigError, match="variant"):
+        tiny(variant="pc+xx")
 
 
-def test_config_json_round_trip():
-    cfg = TrainConfig(variant="pc+pnr", env={"phantom_seeds": (0, 10), "tip_noise_px": 2.0})
-    assert TrainConfig.from_json(cfg.to_json()) == cfg
+def test_config_round_trips_through_yaml_and_the_run_folder(tmp_path):
+    cfg = tiny(variant="pc+pnr", env={"phantom_seeds": (0, 10), "tip_noise_px": 2.0})
+    assert cfg.env.phantoms.seeds == (0, 10) and cfg.env.knowledge.tip_noise_px == 2.0
+    folder = RunFolder(tmp_path)
+    folder.write_config(cfg)
+    assert folder.config_file.read_text() == dumps(cfg)
+    assert folder.read_config() == cfg == load(folder.config_file)
+    # The flat config.json of a run before schema 2 reads as the same config.
+    folder.config_file.unlink()
+    flat = legacy_config_json(cfg)
+    flat["env"]["tip_noise_px"] = 2.0
+    folder.legacy_config_file.write_text(json.dumps(flat))
+    assert folder.read_config() == cfg
 
 
 def test_resume_continues_step_count_and_replay(tmp_path):
@@ -54,14 +68,19 @@ def test_resume_continues_step_count_and_replay(tmp_path):
     from stable_baselines3 import SAC
 
     every = {"checkpoint_every": 100, "eval_every": 50, "eval_episodes": 1}
-    cfg = TrainConfig(variant="kvd", **{**TINY, "total_steps": 250, **every})
+    folder = RunFolder(tmp_path)
+    cfg = tiny(variant="kvd", total_steps=250, **every)
     train(cfg, tmp_path, platform_factory=FakePlatform)  # "killed" after its 200-step checkpoint
-    npz = tmp_path / "eval" / "evaluations.npz"
+    npz = folder.evaluations
     assert np.load(npz)["timesteps"].tolist() == [50, 100, 150, 200, 250]
-    steps, model_zip, buf = latest_checkpoint(tmp_path)
-    assert steps == 200
+    steps, model_zip, buf = folder.latest_checkpoint()
+    assert (steps, model_zip, buf) == (
+        200,
+        folder.checkpoint_model(200),
+        folder.checkpoint_buffer(200),
+    )
     # Every model zip stays; only the newest replay buffer (they are ~1 GB on real runs).
-    ckpts = tmp_path / "checkpoints"
+    ckpts = folder.checkpoint_dir
     assert {p.name for p in ckpts.glob("sac_*_steps.zip")} == {
         "sac_100_steps.zip",
         "sac_200_steps.zip",
@@ -70,31 +89,25 @@ def test_resume_continues_step_count_and_replay(tmp_path):
     m = SAC.load(model_zip)
     m.load_replay_buffer(buf)
     assert m.num_timesteps == 200 and m.replay_buffer.size() == 200
-    res = train(
-        TrainConfig(variant="kvd", **{**TINY, **every}),
-        tmp_path,
-        resume=True,
-        platform_factory=FakePlatform,
-    )
+    res = train(tiny(variant="kvd", **every), tmp_path, resume=True, platform_factory=FakePlatform)
     assert res.resumed_from == 200 and res.num_timesteps == 300
     # The evaluations before the checkpoint are kept; the one after it (250) is redone.
     d = np.load(npz)
     assert d["timesteps"].tolist() == [50, 100, 150, 200, 250, 300]
     assert d["results"].shape == d["successes"].shape == (6, 1)
-    assert latest_checkpoint(tmp_path)[0] == 300
-    with pytest.raises(ValueError, match="another config"):
-        train(
-            TrainConfig(variant="pc", **TINY), tmp_path, resume=True, platform_factory=FakePlatform
-        )
+    assert folder.latest_checkpoint()[0] == 300
+    with pytest.raises(ResumeError, match="another config.*env.observation.variant: 'kvd' -> 'pc'"):
+        train(tiny(variant="pc", **every), tmp_path, resume=True, platform_factory=FakePlatform)
     # Extending to fewer steps than the checkpoint would write a total below the model's.
     with pytest.raises(ResumeError, match="below the newest checkpoint"):
         train(
-            TrainConfig(variant="kvd", **{**TINY, **every, "total_steps": 250}),
+            tiny(variant="kvd", **{**every, "total_steps": 250}),
             tmp_path,
             resume=True,
             platform_factory=FakePlatform,
         )
-    assert TrainConfig.from_json((tmp_path / "config.json").read_text()).total_steps == 300
+    # The saved config is the extended run's (a refused resume writes nothing).
+    assert folder.read_config() == tiny(variant="kvd", **every)
 
 
 def test_feature_normalization_learns_the_statistics_and_holds_them_in_test_mode(tmp_path):
@@ -102,16 +115,15 @@ def test_feature_normalization_learns_the_statistics_and_holds_them_in_test_mode
     import torch
     from stable_baselines3 import SAC
 
-    from kvd.agents.sac import NormalizedFeatures
+    from kvd.agents.envs import make_env
+    from kvd.agents.policies import NormalizedFeatures
 
-    cfg = TrainConfig(variant="kvd+state", normalize_features=True, feature_projection=0, **TINY)
+    cfg = tiny(variant="kvd+state", normalize_features=True, feature_projection=0)
     res = train(cfg, tmp_path, platform_factory=FakePlatform)
     m = SAC.load(res.final_model)
     ext = m.policy.actor.features_extractor
     assert isinstance(ext, NormalizedFeatures)
     # The running mean moved from 0 towards the mean of the observations.
-    from kvd.agents.sac import make_env
-
     env = make_env(cfg, platform_factory=FakePlatform)
     env.action_space.seed(0)
     obs = [env.reset(seed=0)[0]]
@@ -129,31 +141,31 @@ def test_feature_normalization_learns_the_statistics_and_holds_them_in_test_mode
         alone = m.policy.actor(x[:1], deterministic=True)
         batch = m.policy.actor(x, deterministic=True)[:1]
     np.testing.assert_allclose(alone.numpy(), batch.numpy(), atol=1e-6)
-    # Old runs (no such fields in config.json) neither normalized nor projected.
-    old = TrainConfig.from_json('{"net_arch": [8], "env": {}}')
-    assert old.normalize_features is False and old.feature_projection == 0
+    # Old runs (no such fields in their flat config.json) neither normalized nor projected.
+    old = from_dict(TrainConfig, {"net_arch": [8], "env": {}})
+    assert old.sac.normalize_features is False and old.sac.feature_projection == 0
 
 
 def test_best_checkpoint_prefers_success_then_reward(tmp_path):
     import numpy as np
 
-    from kvd.agents.sac import best_checkpoint
-
-    assert best_checkpoint(tmp_path) is None
-    (tmp_path / "eval").mkdir()
-    (tmp_path / "checkpoints").mkdir()
+    folder = RunFolder(tmp_path)
+    assert folder.best_checkpoint() is None
+    folder.eval_dir.mkdir()
+    folder.checkpoint_dir.mkdir()
     np.savez(
-        tmp_path / "eval" / "evaluations.npz",
+        folder.evaluations,
         timesteps=np.array([100, 200, 300, 400]),
         results=np.array([[-5.0, -5.0], [-50.0, -40.0], [-10.0, -20.0], [-1.0, -1.0]]),
         successes=np.array([[1, 0], [1, 1], [1, 1], [0, 0]], dtype=bool),
         ep_lengths=np.ones((4, 2)),
     )
     for n in (100, 200, 300):  # no checkpoint at 400: not a candidate
-        (tmp_path / "checkpoints" / f"sac_{n}_steps.zip").write_bytes(b"")
-    steps, path, sr, reward = best_checkpoint(tmp_path)
+        folder.checkpoint_model(n).write_bytes(b"")
+    steps, path, sr, reward = folder.best_checkpoint()
     assert (steps, sr, reward) == (300, 1.0, -15.0)  # 200 and 300 both 100%: 300 has more reward
-    assert path.name == "sac_300_steps.zip"
+    assert path == folder.checkpoint_model(300)
+    assert [row[0] for row in folder.evaluated_checkpoints()] == [100, 200, 300]
 
 
 def test_projected_features_fit_pca_of_the_data():
@@ -161,7 +173,7 @@ def test_projected_features_fit_pca_of_the_data():
     import torch
     from gymnasium import spaces
 
-    from kvd.agents.sac import ProjectedFeatures
+    from kvd.agents.policies import ProjectedFeatures
 
     rng = np.random.default_rng(0)
     # Data in a 2-d subspace of R^6 around an offset: two components keep all of it.
@@ -187,9 +199,9 @@ def test_projected_features_fit_pca_of_the_data():
 def test_feature_projection_is_fitted_when_learning_starts_and_survives_resume(tmp_path):
     from stable_baselines3 import SAC
 
-    from kvd.agents.sac import ProjectedFeatures
+    from kvd.agents.policies import ProjectedFeatures
 
-    cfg = TrainConfig(variant="kvd", feature_projection=4, **{**TINY, "checkpoint_every": 150})
+    cfg = tiny(variant="kvd", feature_projection=4, checkpoint_every=150)
     res = train(cfg, tmp_path, platform_factory=FakePlatform)
     m = SAC.load(res.final_model)
     exts = [x for x in m.policy.modules() if isinstance(x, ProjectedFeatures)]
@@ -199,21 +211,20 @@ def test_feature_projection_is_fitted_when_learning_starts_and_survives_resume(t
         assert e.proj_components.equal(exts[0].proj_components)
     # It was fitted on the random-action steps only: later steps did not refit it.
     fitted = exts[0].proj_mean.clone()
-    more = TrainConfig(
-        variant="kvd", feature_projection=4, **{**TINY, "checkpoint_every": 150, "total_steps": 450}
-    )
+    more = dataclasses.replace(cfg, run=dataclasses.replace(cfg.run, steps=450))
     res2 = train(more, tmp_path, resume=True, platform_factory=FakePlatform)
+    assert res2.resumed_from == 300 and res2.num_timesteps >= 450
     m2 = SAC.load(res2.final_model)
     assert m2.policy.actor.features_extractor.proj_mean.equal(fitted)
-    with pytest.raises(ValueError, match="normalize_features or feature_projection"):
-        TrainConfig(variant="kvd", feature_projection=4, normalize_features=True)
+    with pytest.raises(ConfigError, match="normalize_features or feature_projection"):
+        tiny(variant="kvd", feature_projection=4, normalize_features=True)
 
 
 def test_restore_evaluations_keeps_history_best_and_counter(tmp_path):
     import numpy as np
     from stable_baselines3.common.callbacks import EvalCallback
 
-    from kvd.agents.sac import restore_evaluations
+    from kvd.agents.train import restore_evaluations
 
     npz = tmp_path / "evaluations.npz"
     results = np.array([[-5.0, -7.0], [-1.0, -1.0], [-3.0, -3.0]])
@@ -261,9 +272,16 @@ def gym_env():
     return gym.make("Pendulum-v1")
 
 
+def _with_phantom_seeds(folder: RunFolder, seeds: tuple[int, int]) -> None:
+    """Rewrite a run's config as if it had trained on ``Phantom.random`` seeds ``seeds`` (the
+    fake platform has one phantom)."""
+    cfg = folder.read_config()
+    phantoms = dataclasses.replace(cfg.env.phantoms, seeds=seeds)
+    folder.write_config(dataclasses.replace(cfg, env=cfg.env.replace(phantoms=phantoms)))
+
+
 def test_init_from_starts_a_new_run_from_another_runs_weights(tmp_path, capsys):
     import functools
-    import json
     from types import SimpleNamespace
 
     import torch
@@ -272,33 +290,29 @@ def test_init_from_starts_a_new_run_from_another_runs_weights(tmp_path, capsys):
     from kvd.evaluation.generalization import check_unseen
 
     parent = tmp_path / "parent"
-    base = {**TINY, "variant": "state", "checkpoint_every": 100, "total_steps": 200}
-    train(TrainConfig(**base), parent, platform_factory=FakePlatform)
-    # As if the parent had trained on a phantom pool (the fake platform has one phantom).
-    cfg_file = parent / "config.json"
-    saved = json.loads(cfg_file.read_text())
-    saved["env"]["phantom_seeds"] = [0, 3]
-    cfg_file.write_text(json.dumps(saved))
-    start = parent / "checkpoints" / "sac_200_steps.zip"
+    base = {"variant": "state", "checkpoint_every": 100, "total_steps": 200}
+    train(tiny(**base), parent, platform_factory=FakePlatform)
+    _with_phantom_seeds(RunFolder(parent), (0, 3))
+    start = RunFolder(parent).checkpoint_model(200)
 
     # learning_starts past the run's end: no gradient step, so the weights stay the loaded ones.
-    child_cfg = TrainConfig(
-        **{**base, "total_steps": 60, "learning_starts": 100, "checkpoint_every": 0},
-        init_from=str(start),
-    )
-    assert child_cfg.init_phantom_seeds == ((0, 3),)
-    assert TrainConfig.from_json(child_cfg.to_json()) == child_cfg
+    child_changes = {**base, "total_steps": 60, "learning_starts": 100, "checkpoint_every": 0}
+    child_cfg = tiny(**child_changes, init_from=str(start))
+    assert child_cfg.run.init_phantom_seeds is None  # filled from the parent when it starts
+    resolved = resolve_init(child_cfg)
+    assert resolved.run.init_phantom_seeds == ((0, 3),)
+    assert resolved.run.init_from == str(start.resolve())
+    assert from_dict(TrainConfig, yaml.safe_load(dumps(resolved))) == resolved
     res = train(child_cfg, tmp_path / "child", platform_factory=FakePlatform)
     assert res.num_timesteps == 60  # a new run: its own step count
-    said = dataclasses.replace(child_cfg, total_steps=10, progress=True)
+    assert RunFolder(tmp_path / "child").read_config() == resolved  # the lineage is saved
+    said = dataclasses.replace(
+        child_cfg, run=dataclasses.replace(child_cfg.run, steps=10, progress=True)
+    )
     capsys.readouterr()
     train(said, tmp_path / "said", platform_factory=FakePlatform)
     assert f"starting weights: {start.resolve()} (trained on random:0-3)" in capsys.readouterr().out
-    fresh = train(
-        TrainConfig(**{**base, "total_steps": 60, "learning_starts": 100, "checkpoint_every": 0}),
-        tmp_path / "fresh",
-        platform_factory=FakePlatform,
-    )
+    fresh = train(tiny(**child_changes), tmp_path / "fresh", platform_factory=FakePlatform)
     p, c, f = (SAC.load(x) for x in (start, res.final_model, fresh.final_model))
     for name, value in p.policy.state_dict().items():
         assert torch.equal(value, c.policy.state_dict()[name]), name
@@ -308,15 +322,14 @@ def test_init_from_starts_a_new_run_from_another_runs_weights(tmp_path, capsys):
     assert p.log_ent_coef.item() != 0.0  # trained, so its entropy coefficient is not 1
     assert c.log_ent_coef.item() == pytest.approx(p.log_ent_coef.item())
     for opt in ("actor.optimizer", "critic.optimizer", "ent_coef_optimizer"):
-        a, b = (m for m in (p, c))
-        sa = functools.reduce(getattr, opt.split("."), a).state_dict()["state"]
-        sb = functools.reduce(getattr, opt.split("."), b).state_dict()["state"]
+        sa = functools.reduce(getattr, opt.split("."), p).state_dict()["state"]
+        sb = functools.reduce(getattr, opt.split("."), c).state_dict()["state"]
         assert sa.keys() == sb.keys() and all(
             torch.equal(sa[i]["exp_avg"], sb[i]["exp_avg"]) for i in sa
         ), opt
 
     # The evaluation refuses the phantoms the starting weights were trained on.
-    loaded = TrainConfig.from_json((tmp_path / "child" / "config.json").read_text())
+    loaded = RunFolder(tmp_path / "child").read_config()
     with pytest.raises(ValueError, match="started from"):
         check_unseen({"child": SimpleNamespace(config=loaded)}, [2, 50])
     check_unseen({"child": SimpleNamespace(config=loaded)}, [3, 50])
@@ -324,47 +337,60 @@ def test_init_from_starts_a_new_run_from_another_runs_weights(tmp_path, capsys):
     # Another variant's weights do not fit: the configs say so before anything is written,
     # and the spaces would (a model of another observation).
     with pytest.raises(InitError, match="variant 'state'"):
-        TrainConfig(**{**TINY, "variant": "kvd", "total_steps": 20}, init_from=str(start))
+        resolve_init(tiny(variant="kvd", total_steps=20, init_from=str(start)))
+    with pytest.raises(InitError, match="variant 'state'"):
+        train(
+            tiny(variant="kvd", total_steps=20, init_from=str(start)),
+            tmp_path / "refused",
+            platform_factory=FakePlatform,
+        )
+    assert not RunFolder(tmp_path / "refused").has_config()
     other = SAC("MlpPolicy", "Pendulum-v1", policy_kwargs={"net_arch": [8]}, device="cpu")
     with pytest.raises(InitError, match="observation_space"):
         init_weights(other, start)
-    with pytest.raises(ValueError, match="not an SB3 .zip"):
-        TrainConfig(**TINY, init_from=str(tmp_path / "nope.zip"))
+    with pytest.raises(InitError, match="not an SB3 .zip"):
+        resolve_init(tiny(init_from=str(tmp_path / "nope.zip")))
     with pytest.raises(InitError, match="would overwrite"):
-        train(TrainConfig(**base, init_from=str(start)), parent, platform_factory=FakePlatform)
+        train(tiny(**base, init_from=str(start)), parent, platform_factory=FakePlatform)
     lone = tmp_path / "lone" / "model.zip"
     lone.parent.mkdir()
     lone.write_bytes(start.read_bytes())
-    with pytest.raises(ValueError, match="no config.json"):
-        TrainConfig(**TINY, init_from=str(lone))
+    with pytest.raises(InitError, match="no config.yaml"):
+        resolve_init(tiny(init_from=str(lone)))
 
 
 def test_init_from_refuses_weights_of_another_observation_and_carries_the_lineage(tmp_path):
     # pc and kvd both observe 16 encoder features here: only the parent's config tells them apart.
-    def fake_run(name, **kw):
-        folder = tmp_path / name
-        (folder / "checkpoints").mkdir(parents=True)
-        (folder / "checkpoints" / "sac_5_steps.zip").write_bytes(b"PK")
-        (folder / "config.json").write_text(TrainConfig(**{**TINY, **kw}).to_json())
-        return str(folder / "checkpoints" / "sac_5_steps.zip")
+    def fake_run(name, legacy=False, **kw):
+        folder = RunFolder(tmp_path / name)
+        folder.checkpoint_dir.mkdir(parents=True)
+        folder.checkpoint_model(5).write_bytes(b"PK")
+        cfg = resolve_init(tiny(**kw))
+        if legacy:  # a run from before schema 2: its flat config.json
+            assert cfg.run.init_from is None
+            folder.legacy_config_file.write_text(json.dumps(legacy_config_json(cfg)))
+        else:
+            folder.write_config(cfg)
+        return str(folder.checkpoint_model(5))
 
     pc = fake_run("pc", variant="pc")
     with pytest.raises(InitError, match="variant 'pc' \\(this run: 'kvd'\\)"):
-        TrainConfig(**TINY, variant="kvd", init_from=pc)
+        resolve_init(tiny(variant="kvd", init_from=pc))
     heading = fake_run("heading", variant="state", env={"state_heading": True})
-    with pytest.raises(InitError, match="state_heading"):
-        TrainConfig(**TINY, variant="state", init_from=heading)
-    # A grandchild: the parent's own phantoms and those its weights started from.
-    parent = fake_run(
-        "parent",
-        variant="state",
-        env={"phantom_seeds": (0, 40)},
-        init_from=fake_run("grandparent", variant="state", env={"phantom_seeds": (100, 200)}),
+    with pytest.raises(InitError, match="state_features .*'tip_heading'"):
+        resolve_init(tiny(variant="state", init_from=heading))
+    # A grandchild: the parent's own phantoms and those its weights started from (the
+    # grandparent an old run with a flat config.json).
+    grandparent = fake_run(
+        "grandparent", legacy=True, variant="state", env={"phantom_seeds": (100, 200)}
     )
-    child = TrainConfig(**TINY, variant="state", init_from=parent)
-    assert child.init_phantom_seeds == ((0, 40), (100, 200))
-    with pytest.raises(ValueError, match="init_phantom_seeds"):
-        TrainConfig(**TINY, variant="state", init_from=parent, init_phantom_seeds=((5, 5),))
+    parent = fake_run(
+        "parent", variant="state", env={"phantom_seeds": (0, 40)}, init_from=grandparent
+    )
+    child = resolve_init(tiny(variant="state", init_from=parent))
+    assert child.run.init_phantom_seeds == ((0, 40), (100, 200))
+    with pytest.raises(ConfigError, match="init_phantom_seeds"):
+        tiny(variant="state", init_from=parent, init_phantom_seeds=((5, 5),))
 
 
 @pytest.mark.parametrize("timeout_terminal", [False, True])
@@ -373,17 +399,17 @@ def test_timeout_terminal_ends_the_episode_at_the_step_limit_in_sacs_targets(
 ):
     from stable_baselines3.common.save_util import load_from_pkl
 
-    from kvd.agents.export import train_command
-
-    cfg = TrainConfig(
+    cfg = tiny(
         variant="state",
         timeout_terminal=timeout_terminal,
-        **{**TINY, "total_steps": 100, "checkpoint_every": 100, "env": {"max_episode_steps": 4}},
+        total_steps=100,
+        checkpoint_every=100,
+        env={"max_episode_steps": 4},
     )
-    assert TrainConfig.from_json(cfg.to_json()) == cfg
-    assert ("--timeout-terminal" in train_command(cfg)) is timeout_terminal
     train(cfg, tmp_path, platform_factory=FakePlatform)
-    buf = load_from_pkl(tmp_path / "checkpoints" / "sac_replay_buffer_100_steps.pkl")
+    folder = RunFolder(tmp_path)
+    assert folder.read_config().sac.timeout_terminal is timeout_terminal
+    buf = load_from_pkl(folder.checkpoint_buffer(100))
     ends = buf.dones[: buf.pos, 0] > 0  # every episode end, truncations included
     truncated = buf.timeouts[: buf.pos, 0] > 0
     counted = ends & ~truncated  # the ends SAC does not bootstrap past

@@ -74,29 +74,32 @@ def test_shipped_models_reach_the_lsa(policies, tmp_path, capsys):
 
 @pytest.mark.parametrize("target", ["LSA", "LCA", "BCA"])
 def test_shipped_image_policies_are_the_papers_variant(target):
+    from kvd.agents.loading import load_policy
     from kvd.cli.demo import shipped_policy_path
-    from kvd.evaluation.rollout import load_policy
 
     policy = load_policy(shipped_policy_path(target, policies="kvd"))
-    env = policy.config.env_config()
-    assert policy.config.variant == "kvd" and policy.config.target == target
-    assert (env.observation, env.reward, env.binned_noise) == ("explicit", "pnr", True)
-    assert env.phantom_seeds is None  # trained on the default phantom
+    env = policy.config.env
+    assert policy.config.variant.name == "kvd" and policy.config.target == target
+    v = env.variant
+    assert (v.observation, v.reward, env.camera.binned_noise) == ("explicit", "pnr", True)
+    assert env.phantoms.seeds is None  # trained on the default phantom
 
 
 def test_shipped_generalist_serves_every_target_and_was_trained_on_random_arches():
+    from kvd.agents.loading import load_policy
     from kvd.cli.demo import shipped_policy_path
-    from kvd.evaluation.rollout import load_policy
+    from kvd.seeds import RESERVED_PHANTOM_SEEDS
 
     paths = {shipped_policy_path(t, policies="any") for t in ("LSA", "LCA", "BCA")}
     assert len(paths) == 1 and next(iter(paths)).name == "nav_any.pt"
     policy = load_policy(next(iter(paths)))
-    env = policy.config.env_config()
-    assert policy.config.target == "any" and policy.config.variant == "state"
-    low, high = env.phantom_seeds
-    assert high <= 10000  # the reserved seeds 10000-99999 were not trained on
+    env = policy.config.env
+    assert policy.config.target == "any" and policy.config.variant.name == "state"
+    low, high = env.phantoms.seeds
+    assert high <= RESERVED_PHANTOM_SEEDS[0]  # the reserved seeds were not trained on
     assert env.randomization.wire and env.randomization.start and env.randomization.tip
-    assert env.knowledge_state and env.state_heading  # it sees where its tip points
+    assert env.variant.knowledge_state  # it sees where its tip points:
+    assert "tip_heading" in env.observation.state_features
 
 
 def test_unknown_policy_set_is_refused():

@@ -202,10 +202,10 @@ def test_sim_bench_takes_the_policys_camera_noise(binned):
     import argparse
 
     from kvd.cli.run import _sim_platform
-    from kvd.envs import NavEnvConfig
+    from kvd.config import EnvConfig
 
     args = argparse.Namespace(phantom="arch-I", width_px=612, height_px=512)
-    env_cfg = NavEnvConfig(binned_noise=binned)
+    env_cfg = EnvConfig(camera={"binned_noise": binned})
     platform = _sim_platform(args, env_cfg)
     assert platform.camera.config.binning == (4.0 if binned else 1.0)
-    assert platform.limits == env_cfg.limits
+    assert platform.limits == env_cfg.task.limits

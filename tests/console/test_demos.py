@@ -7,8 +7,8 @@ import builtins
 import numpy as np
 import pytest
 
+from kvd.config import EnvConfig
 from kvd.console.demos import MINARI_HINT, env_name, infos_table, require_minari
-from kvd.envs import NavEnvConfig
 
 
 def test_infos_take_the_union_of_keys_with_typed_fill_values():
@@ -25,9 +25,10 @@ def test_infos_take_the_union_of_keys_with_typed_fill_values():
 
 
 def test_env_names_follow_the_registered_ids():
-    assert env_name(NavEnvConfig()) == "GuidewireNav"
-    assert env_name(NavEnvConfig(knowledge_state=True)) == "GuidewireNavState"
-    assert env_name(NavEnvConfig(observation="raw", reward="euclidean")) == "GuidewireNavRaw"
+    assert env_name(EnvConfig()) == "GuidewireNav"
+    assert env_name(EnvConfig(observation={"variant": "kvd+state"})) == "GuidewireNavState"
+    assert env_name(EnvConfig(observation={"variant": "baseline"})) == "GuidewireNavRaw"
+    assert env_name(EnvConfig(observation={"variant": "pc+eo"})) == "GuidewireNavExplicit"
 
 
 def test_missing_minari_says_how_to_install_it(monkeypatch):

@@ -9,6 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
+from kvd.config.migrate import legacy_env_config
 from kvd.envs import ActionError, GuidewireNavEnv
 from kvd.envs.testing import FakePlatform
 from tests.helpers import fuzz_examples
@@ -25,7 +26,9 @@ class CountingPlatform(FakePlatform):
 @pytest.fixture(scope="module")
 def env():
     platform = CountingPlatform()
-    e = GuidewireNavEnv(platform=platform, observation="raw", obs_width_px=40, obs_height_px=32)
+    e = GuidewireNavEnv(
+        legacy_env_config(observation="raw", obs_width_px=40, obs_height_px=32), platform=platform
+    )
     e.reset(seed=0)
     yield e, platform
     e.close()
@@ -61,6 +64,6 @@ def test_fuzz_actions_step_or_are_refused_before_moving(env, action):
         return
     obs, reward, terminated, truncated, info = e.step(action)
     assert np.isfinite(reward) and e.observation_space.contains(obs)
-    assert abs(info["commanded_translation_mm"]) <= e.config.max_translation_mm
+    assert abs(info["commanded_translation_mm"]) <= e.config.task.max_translation_mm
     if terminated or truncated:
         e.reset()

@@ -1,13 +1,45 @@
 """The navigation env: checkers on every id, determinism, EO pixels, boundary, truncation."""
 
+import dataclasses
+
 import gymnasium as gym
 import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env as gym_check_env
 from stable_baselines3.common.env_checker import check_env as sb3_check_env
 
-from kvd.envs import ENV_IDS, STATE_FEATURES, GuidewireNavEnv, NavEnvConfig
+from kvd.config import BASE_STATE_FEATURES, EnvConfig
+from kvd.config.migrate import legacy_env_config
+from kvd.envs import ENV_IDS, entry_names, make, sim_camera
 from kvd.envs.testing import FakePlatform
+
+STATE_FEATURES = entry_names(BASE_STATE_FEATURES)
+STATE_HEADING_FEATURES = entry_names(["tip_heading"])
+STATE_SLACK_FEATURES = entry_names(["slack"])
+STATE_NEAR_FEATURES = entry_names(["near_target"])
+STATE_AHEAD_FEATURES = entry_names(["path_ahead"])
+
+
+def state_feature_names(heading=False, slack=False, near=False, ahead=False):
+    """The entries of the base state vector with the old flags' observables appended."""
+    extra = [
+        n
+        for n, on in zip(
+            ("tip_heading", "slack", "near_target", "path_ahead"),
+            (heading, slack, near, ahead),
+            strict=True,
+        )
+        if on
+    ]
+    return entry_names([*BASE_STATE_FEATURES, *extra])
+
+
+def nav_env(config=None, *, platform=None, knowledge=None, render_mode=None, **flat):
+    """The env of ``config``, or of the schema-1 flat keywords (the old tests' spelling)."""
+    cfg = config if config is not None else legacy_env_config(**flat)
+    return make(
+        cfg, platform=platform, knowledge=knowledge, render_mode=render_mode, state_only=False
+    )
 
 
 @pytest.fixture(scope="module")
@@ -15,27 +47,29 @@ def sim_platform():
     from kvd.phantom import Phantom
     from kvd.sim import CameraConfig, SimPlatform
 
-    cfg = NavEnvConfig()
+    cfg = EnvConfig()
     return SimPlatform(
         Phantom.default(),
-        camera=CameraConfig(width_px=cfg.render_width_px, height_px=cfg.render_height_px),
-        limits=cfg.limits,
+        camera=CameraConfig(
+            width_px=cfg.camera.render_width_px, height_px=cfg.camera.render_height_px
+        ),
+        limits=cfg.task.limits,
     )
 
 
 @pytest.mark.parametrize("env_id", sorted(ENV_IDS))
 def test_checkers_on_registered_ids(env_id, sim_platform):
-    env = gym.make(env_id, platform=sim_platform, obs_width_px=64, obs_height_px=48)
+    env = gym.make(env_id, platform=sim_platform, observation={"width_px": 64, "height_px": 48})
     gym_check_env(env.unwrapped, skip_render_check=True)
     sb3_check_env(env.unwrapped, warn=True)
     obs, info = env.reset(seed=3)
     assert env.observation_space.contains(obs)
-    assert info["distance_to_target_px"] > NavEnvConfig().success_distance_px
+    assert info["distance_to_target_px"] > legacy_env_config().task.success_distance_px
 
 
 def test_sim_episode_info_and_same_seed_determinism(sim_platform):
     def rollout(seed):
-        env = GuidewireNavEnv(platform=sim_platform, target="LCA")
+        env = nav_env(platform=sim_platform, target="LCA")
         env.action_space.seed(seed)
         obs, info = env.reset(seed=seed)
         out = [(obs, info["tip_px"], info["initial_rotation_deg"])]
@@ -73,11 +107,11 @@ def test_sim_episode_info_and_same_seed_determinism(sim_platform):
 
 def test_explicit_observation_marks_the_tip_and_target():
     kw = dict(platform=FakePlatform(), obs_width_px=80, obs_height_px=64)
-    raw_env = GuidewireNavEnv(observation="raw", **kw)
-    eo_env = GuidewireNavEnv(observation="explicit", **kw)
+    raw_env = nav_env(observation="raw", **kw)
+    eo_env = nav_env(observation="explicit", **kw)
     raw, _ = raw_env.reset(seed=5)
     eo, info = eo_env.reset(seed=5)
-    marks = eo_env.config.marks
+    marks = eo_env.config.observation.marks
     scale = np.array([80 / 160, 64 / 128])
     for point, rgb, alpha in (
         (info["tip_px"], marks.tip_rgb, marks.tip_alpha),
@@ -98,9 +132,9 @@ def test_explicit_observation_marks_the_tip_and_target():
 
 def test_any_target_draws_all_three_and_the_observation_marks_the_drawn_one():
     kw = dict(platform=FakePlatform(), obs_width_px=80, obs_height_px=64, knowledge_state=True)
-    env = GuidewireNavEnv(target="any", **kw)
-    raw_env = GuidewireNavEnv(observation="raw", **kw)
-    marks = env.config.marks
+    env = nav_env(target="any", **kw)
+    raw_env = nav_env(observation="raw", **{k: v for k, v in kw.items() if k != "knowledge_state"})
+    marks = env.config.observation.marks
     scale = np.array([80 / 160, 64 / 128])
     plat = env.platform
     all_px = {
@@ -117,7 +151,7 @@ def test_any_target_draws_all_three_and_the_observation_marks_the_drawn_one():
         for name, px in all_px.items():
             x, y = np.floor(px * scale).astype(int)
             blend = np.rint(
-                (1 - marks.target_alpha) * raw["image"][y, x]
+                (1 - marks.target_alpha) * raw[y, x]
                 + marks.target_alpha * np.array(marks.target_rgb, float)
             ).astype(np.uint8)
             # The drawn target is marked; the other two are not.
@@ -141,7 +175,7 @@ def test_any_target_draws_all_three_and_the_observation_marks_the_drawn_one():
 
 def test_boundary_penalty_terminates_without_moving():
     plat = FakePlatform()
-    env = GuidewireNavEnv(platform=plat, backward_range_mm=5.0, boundary_penalty=-33.0)
+    env = nav_env(platform=plat, backward_range_mm=5.0, boundary_penalty=-33.0)
     _, info0 = env.reset(seed=0)
     obs, r, term, trunc, info = env.step(np.array([-1.0, 0.5], dtype=np.float32))
     assert term and not trunc and r == -33.0 and info["out_of_range"]
@@ -156,7 +190,7 @@ def test_boundary_penalty_terminates_without_moving():
 def test_default_boundary_penalty_is_never_better_than_standing_still():
     # Leaving the range earns the current step cost times the steps left: what standing
     # still until truncation would earn (undiscounted), so retracting out of range never pays.
-    env = GuidewireNavEnv(platform=FakePlatform(), backward_range_mm=5.0, max_episode_steps=10)
+    env = nav_env(platform=FakePlatform(), backward_range_mm=5.0, max_episode_steps=10)
     env.reset(seed=0)
     _, r_still, *_ = env.step(np.zeros(2, dtype=np.float32))  # step 1: stay
     _, r_out, term, _, info = env.step(np.array([-1.0, 0.0], dtype=np.float32))  # step 2: out
@@ -167,11 +201,11 @@ def test_default_boundary_penalty_is_never_better_than_standing_still():
 
 
 def test_truncation_at_the_step_limit_and_success():
-    env = GuidewireNavEnv(platform=FakePlatform(), max_episode_steps=3)
+    env = nav_env(platform=FakePlatform(), max_episode_steps=3)
     env.reset(seed=1)
     flags = [env.step(np.zeros(2, dtype=np.float32))[2:4] for _ in range(3)]
     assert flags == [(False, False), (False, False), (False, True)]
-    env = GuidewireNavEnv(platform=FakePlatform(), success_distance_px=1e6)
+    env = nav_env(platform=FakePlatform(), success_distance_px=1e6)
     env.reset(seed=1)
     _, r, term, _, info = env.step(np.zeros(2, dtype=np.float32))
     assert term and info["is_success"] and r == 50.0
@@ -179,7 +213,7 @@ def test_truncation_at_the_step_limit_and_success():
 
 def test_action_scaling_and_pnr_reward_in_info():
     plat = FakePlatform()
-    env = GuidewireNavEnv(platform=plat)
+    env = nav_env(platform=plat)
     env.reset(seed=2)
     _, r, _, _, info = env.step(np.array([0.25, -0.5], dtype=np.float32))
     assert info["commanded_translation_mm"] == pytest.approx(5.0)
@@ -189,21 +223,25 @@ def test_action_scaling_and_pnr_reward_in_info():
 
 
 def test_config_validation_names_the_field():
-    with pytest.raises(ValueError, match="NavEnvConfig.observation"):
-        NavEnvConfig(observation="depth")
-    with pytest.raises(ValueError, match="NavEnvConfig.success_distance_px"):
-        NavEnvConfig(success_distance_px=0.0)
-    with pytest.raises(ValueError, match="phantom_seeds"):
-        NavEnvConfig(phantom_seeds=(5, 5))
+    from kvd.config import ObservationConfig, PhantomsConfig, TaskConfig
+
+    with pytest.raises(ValueError, match="ObservationConfig.variant"):
+        ObservationConfig(variant="depth")
+    with pytest.raises(ValueError, match="TaskConfig.success_distance_px"):
+        TaskConfig(success_distance_px=0.0)
+    with pytest.raises(ValueError, match="PhantomsConfig.seeds"):
+        PhantomsConfig(seeds=(5, 5))
+    with pytest.raises(ValueError, match="no variant observes depth"):
+        legacy_env_config(observation="depth")
 
 
 def test_random_target_and_oracle_noise_in_frame_px():
-    env = GuidewireNavEnv(platform=FakePlatform(), target="random")
-    assert env.config.target == "any"  # the old name is an alias
+    env = nav_env(platform=FakePlatform(), target="random")
+    assert env.config.task.target == "any"  # the old name is an alias
     names = {env.reset(seed=s)[1]["target"] for s in range(12)}
     assert names == {"LSA", "LCA", "BCA"}
     plat = FakePlatform()
-    env = GuidewireNavEnv(platform=plat, tip_noise_px=2448.0 / 160 * 3.0)  # 3 frame px
+    env = nav_env(platform=plat, tip_noise_px=2448.0 / 160 * 3.0)  # 3 frame px
     err = []
     for s in range(10):
         _, info = env.reset(seed=s)
@@ -213,7 +251,7 @@ def test_random_target_and_oracle_noise_in_frame_px():
 
 @pytest.mark.slow
 def test_phantom_drawn_per_episode():
-    env = GuidewireNavEnv(phantom_seeds=(0, 3), render_width_px=306, render_height_px=256)
+    env = nav_env(phantom_seeds=(0, 3), render_width_px=306, render_height_px=256)
     seen = set()
     for s in range(4):
         obs, info = env.reset(seed=s)
@@ -223,9 +261,8 @@ def test_phantom_drawn_per_episode():
 
 
 def test_knowledge_state_vector_matches_the_step(sim_platform):
-    from kvd.envs import STATE_FEATURES
 
-    env = GuidewireNavEnv(platform=sim_platform, target="LSA", knowledge_state=True)
+    env = nav_env(platform=sim_platform, target="LSA", knowledge_state=True)
     obs, info0 = env.reset(seed=5)
     assert set(obs) == {"image", "state"} and obs["state"].shape == (len(STATE_FEATURES),)
     s0 = dict(zip(STATE_FEATURES, obs["state"], strict=True))
@@ -235,50 +272,47 @@ def test_knowledge_state_vector_matches_the_step(sim_platform):
     s = dict(zip(STATE_FEATURES, obs["state"], strict=True))
     cal = sim_platform.calibration
     cfg = env.config
-    moved_mm = (info["tip_px"] - info0["tip_px"]) * cal.mm_per_px / cfg.max_translation_mm
+    moved_mm = (info["tip_px"] - info0["tip_px"]) * cal.mm_per_px / cfg.task.max_translation_mm
     assert (s["tip_dx"], s["tip_dy"]) == pytest.approx(tuple(moved_mm), abs=1e-5)
     to_target = (info["target_px"] - info["tip_px"]) * cal.mm_per_px / 100.0
     assert (s["to_target_x"], s["to_target_y"]) == pytest.approx(tuple(to_target), abs=1e-5)
-    span = cfg.forward_range_mm + cfg.backward_range_mm
-    inserted = 2 * (info["accumulated_translation_mm"] + cfg.backward_range_mm) / span - 1
+    span = cfg.task.forward_range_mm + cfg.task.backward_range_mm
+    inserted = 2 * (info["accumulated_translation_mm"] + cfg.task.backward_range_mm) / span - 1
     assert s["inserted"] == pytest.approx(inserted, abs=1e-5)
     assert (s["last_translation"], s["last_rotation"]) == pytest.approx((0.5, -0.25))
-    assert s["time"] == pytest.approx(1 / cfg.max_episode_steps)
+    assert s["time"] == pytest.approx(1 / cfg.task.max_episode_steps)
     assert np.hypot(s["path_dir_x"], s["path_dir_y"]) == pytest.approx(1.0, abs=1e-5)
     assert s["path_remaining"] < s0["path_remaining"]  # a push up the descending aorta
     # Only the image goes to the image channel: the same frame as without the state.
-    plain = GuidewireNavEnv(platform=sim_platform, target="LSA")
+    plain = nav_env(platform=sim_platform, target="LSA")
     img, _ = plain.reset(seed=5)
     obs2, _ = env.reset(seed=5)
     np.testing.assert_array_equal(obs2["image"], img)
 
 
 def test_binned_noise_reaches_the_sim_camera():
-    cfg = NavEnvConfig(binned_noise=True)
-    assert cfg.camera().sensor_width_px == cfg.reference_width_px
-    assert cfg.camera(2448, 2048).binning == 1.0  # the detector's full-res frames
-    assert NavEnvConfig().camera().sensor_width_px is None
-    env = GuidewireNavEnv(binned_noise=True, render_width_px=306, render_height_px=256)
+    cfg = legacy_env_config(binned_noise=True)
+    assert sim_camera(cfg).sensor_width_px == cfg.camera.reference_width_px
+    assert sim_camera(cfg, 2448, 2048).binning == 1.0  # the detector's full-res frames
+    assert sim_camera(legacy_env_config()).sensor_width_px is None
+    env = nav_env(binned_noise=True, render_width_px=306, render_height_px=256)
     camera = env.platform.camera
     assert camera.noise_sigma == pytest.approx(camera.appearance.noise_sigma * 306 / 2448)
     from kvd.evaluation.reproduce import _sim_platform
 
-    small = NavEnvConfig(binned_noise=True, render_width_px=306, render_height_px=256)
+    small = legacy_env_config(binned_noise=True, render_width_px=306, render_height_px=256)
     assert _sim_platform(small).camera.config.sensor_width_px == 2448  # `kvd eval`'s platform
     with pytest.raises(ValueError, match="binned_noise"):
-        NavEnvConfig(binned_noise="yes")
+        legacy_env_config(binned_noise="yes")
 
 
 def test_state_heading_appends_where_the_tip_points(sim_platform):
-    from kvd.envs import STATE_HEADING_FEATURES
 
-    env = GuidewireNavEnv(
-        platform=sim_platform, target="LSA", knowledge_state=True, state_heading=True
-    )
+    env = nav_env(platform=sim_platform, target="LSA", knowledge_state=True, state_heading=True)
     assert env.state_features == (*STATE_FEATURES, *STATE_HEADING_FEATURES)
     obs, _ = env.reset(seed=5)
     assert obs["state"].shape == (len(STATE_FEATURES) + 2,) and env.observation_space.contains(obs)
-    plain = GuidewireNavEnv(platform=sim_platform, target="LSA", knowledge_state=True)
+    plain = nav_env(platform=sim_platform, target="LSA", knowledge_state=True)
     base, _ = plain.reset(seed=5)
     np.testing.assert_array_equal(obs["state"][: len(STATE_FEATURES)], base["state"])
     for _ in range(3):
@@ -292,28 +326,26 @@ def test_state_heading_appends_where_the_tip_points(sim_platform):
 
 def test_target_weights_set_how_often_each_target_is_drawn():
     kw = dict(platform=FakePlatform(), obs_width_px=32, obs_height_px=32, target="any")
-    only_bca = GuidewireNavEnv(target_weights=(0.0, 0.0, 1.0), **kw)
+    only_bca = nav_env(target_weights=(0.0, 0.0, 1.0), **kw)
     assert {only_bca.reset(seed=s)[1]["target"] for s in range(10)} == {"BCA"}
-    skewed = GuidewireNavEnv(target_weights=(1, 1, 8), **kw)
+    skewed = nav_env(target_weights=(1, 1, 8), **kw)
     drawn = [skewed.reset(seed=s)[1]["target"] for s in range(60)]
     assert drawn.count("BCA") > 30 and {"LSA", "LCA"} & set(drawn)
     for bad in [(1, 1), (1, -1, 1), (0, 0, 0), (1, float("nan"), 1)]:
         with pytest.raises(ValueError, match="target_weights"):
-            NavEnvConfig(target="any", target_weights=bad)
+            legacy_env_config(target="any", target_weights=bad)
 
 
 def test_remaining_geodesic_pays_the_way_through_the_lumen(sim_platform):
     import math
 
     with pytest.raises(ValueError, match="remaining"):
-        NavEnvConfig(remaining="euclid")
-    plain = GuidewireNavEnv(platform=sim_platform, target="LCA", knowledge_state=True)
+        legacy_env_config(remaining="euclid")
+    plain = nav_env(platform=sim_platform, target="LCA", knowledge_state=True)
     _, info = plain.reset(seed=3)
     assert "geodesic_remaining_px" not in info
     assert info["remaining_px"] == info["path_remaining_px"]
-    env = GuidewireNavEnv(
-        platform=sim_platform, target="LCA", knowledge_state=True, remaining="geodesic"
-    )
+    env = nav_env(platform=sim_platform, target="LCA", knowledge_state=True, remaining="geodesic")
     obs, info = env.reset(seed=3)
     assert info["remaining_px"] == info["geodesic_remaining_px"]
     assert obs["state"][STATE_FEATURES.index("path_remaining")] == pytest.approx(1.0)
@@ -326,7 +358,8 @@ def test_remaining_geodesic_pays_the_way_through_the_lumen(sim_platform):
     assert not terminated and info["geodesic_remaining_px"] < start - 50  # 20 mm pushed in
     cfg = env.config
     want = -(
-        math.exp(cfg.w1 * info["distance_to_path_px"]) + cfg.w2 * info["geodesic_remaining_px"]
+        math.exp(cfg.task.w1 * info["distance_to_path_px"])
+        + cfg.task.w2 * info["geodesic_remaining_px"]
     )
     assert reward == pytest.approx(want)
     assert obs["state"][STATE_FEATURES.index("path_remaining")] == pytest.approx(
@@ -337,8 +370,8 @@ def test_remaining_geodesic_pays_the_way_through_the_lumen(sim_platform):
 def test_slack_counts_wire_fed_into_a_stall_as_way_left(sim_platform):
     for bad in (dict(slack_margin_mm=20.0), dict(remaining="geodesic", slack_margin_mm=-1.0)):
         with pytest.raises(ValueError, match="slack_margin_mm"):
-            NavEnvConfig(**bad)
-    env = GuidewireNavEnv(
+            legacy_env_config(**bad)
+    env = nav_env(
         platform=sim_platform,
         target="LCA",
         knowledge_state=True,
@@ -361,11 +394,11 @@ def test_slack_counts_wire_fed_into_a_stall_as_way_left(sim_platform):
 
 
 def test_state_slack_appends_the_slack_to_the_state(sim_platform):
-    from kvd.envs import STATE_HEADING_FEATURES, STATE_SLACK_FEATURES, state_feature_names
 
-    with pytest.raises(ValueError, match="state_slack"):
-        NavEnvConfig(state_slack=True)  # the slack is measured through the lumen
-    env = GuidewireNavEnv(
+    with pytest.raises(ValueError, match="'slack' needs task.remaining: geodesic"):
+        # the slack is measured through the lumen
+        legacy_env_config(knowledge_state=True, state_slack=True)
+    env = nav_env(
         platform=sim_platform,
         target="LCA",
         knowledge_state=True,
@@ -390,12 +423,9 @@ def test_state_slack_appends_the_slack_to_the_state(sim_platform):
 
 
 def test_state_near_target_appends_the_offset_to_the_target_at_a_finer_scale(sim_platform):
-    from kvd.envs import STATE_NEAR_FEATURES, state_feature_names
 
-    env = GuidewireNavEnv(
-        platform=sim_platform, target="LSA", knowledge_state=True, state_near_target=True
-    )
-    assert env.state_features == state_feature_names(state_near_target=True)
+    env = nav_env(platform=sim_platform, target="LSA", knowledge_state=True, state_near_target=True)
+    assert env.state_features == state_feature_names(near=True)
     assert env.state_features[-2:] == STATE_NEAR_FEATURES
     obs, _ = env.reset(seed=5)
     assert env.observation_space.contains(obs)
@@ -411,17 +441,16 @@ def test_state_near_target_appends_the_offset_to_the_target_at_a_finer_scale(sim
 
 
 def test_state_path_ahead_appends_the_path_past_the_nearest_point(sim_platform):
-    from kvd.envs import STATE_AHEAD_FEATURES, state_feature_names
-    from kvd.envs.nav_env import PATH_AHEAD_MM
+    from kvd.envs.observables import PATH_AHEAD_MM
 
-    env = GuidewireNavEnv(
+    env = nav_env(
         platform=sim_platform,
         target="LCA",
         knowledge_state=True,
         state_near_target=True,
         state_path_ahead=True,
     )
-    names = state_feature_names(state_near_target=True, state_path_ahead=True)
+    names = state_feature_names(near=True, ahead=True)
     assert env.state_features == names and names[-4:] == STATE_AHEAD_FEATURES
     obs, info = env.reset(seed=5)
     assert obs["state"].shape == (len(names),) and env.observation_space.contains(obs)
@@ -450,20 +479,24 @@ def test_success_region_section_counts_a_tip_on_the_wall_at_the_target_depth():
     from kvd.sim import CameraConfig, SimPlatform
 
     with pytest.raises(ValueError, match="success_region"):
-        NavEnvConfig(success_region="disc")
-    cfg = NavEnvConfig()
+        legacy_env_config(success_region="disc")
+    cfg = legacy_env_config()
     platform = SimPlatform(
         Phantom.default(),
-        camera=CameraConfig(width_px=cfg.render_width_px, height_px=cfg.render_height_px),
-        limits=cfg.limits,
+        camera=CameraConfig(
+            width_px=cfg.camera.render_width_px, height_px=cfg.camera.render_height_px
+        ),
+        limits=cfg.task.limits,
     )
-    env = GuidewireNavEnv(platform=platform, target="BCA", success_region="section")
+    env = nav_env(platform=platform, target="BCA", success_region="section")
     _, info = env.reset(seed=2)
     assert info["success_point"] is False and info["success_section"] is False
     # the region contains the paper's disc: never farther from the section than the point
     assert info["distance_to_section_px"] <= info["distance_to_target_px"]
-    delta = env.config.success_distance_px
-    axis, half = env._section
+    delta = env.config.task.success_distance_px
+    section = env.section  # in mm on the camera plane
+    to_mm = env.platform.calibration.mm_per_px / env._to_full  # full-res px -> mm
+    axis, half = section.axis, section.half_width_mm / to_mm
     assert np.hypot(*axis) == pytest.approx(1.0)
     # the BCA's lumen is wider than delta: the reason for the option
     assert delta < half <= 1.5 * delta
@@ -486,12 +519,12 @@ def test_success_region_section_counts_a_tip_on_the_wall_at_the_target_depth():
     assert centre["success_point"] is True and centre["success_section"] is True
     # the region contains the point's disc, also where the chord is short (a map whose target
     # pixel lies off the mask has no width there)
-    env._section = (axis, 0.0)
+    env.section = dataclasses.replace(section, half_width_mm=0.0)
     for r in (0.2, 0.6, 0.95):
         for a in np.linspace(0.0, 2.0 * np.pi, 12, endpoint=False):
             m = at(r * delta * np.array([np.cos(a), np.sin(a)]))
             assert m["success_point"] and m["success_section"], (r, a)
-    env._section = (axis, half)
+    env.section = section
     # the episode ends on the configured region
     env._tip = target + normal * (half - 4.0) * to_frame
     platform.move = lambda t, r: MotionReport(0.0, 0.0, 0.0, 0.0, 0.0, 0.0)  # nothing moves

@@ -9,10 +9,17 @@ import math
 import numpy as np
 import pytest
 
-from kvd.envs import GuidewireNavEnv
-from kvd.envs.randomization import GROUPS, PerturbedTipDetector, RandomizationConfig
+from kvd.config.migrate import legacy_env_config
+from kvd.config.randomization import GROUPS, RandomizationConfig
+from kvd.envs import make
+from kvd.envs.randomization import PerturbedTipDetector
 from kvd.envs.testing import FakePlatform
 from kvd.perception.tip import TipDetection
+
+
+def nav_env(*, platform=None, **flat):
+    """The env of schema-1 flat keywords (the old tests' spelling)."""
+    return make(legacy_env_config(**flat), platform=platform, state_only=False)
 
 
 @pytest.fixture(scope="module")
@@ -24,7 +31,7 @@ def platform():
 
 
 def _env(platform, **fields):
-    return GuidewireNavEnv(platform=platform, randomization=RandomizationConfig(**fields))
+    return nav_env(platform=platform, randomization=RandomizationConfig(**fields))
 
 
 @pytest.mark.parametrize(
@@ -83,7 +90,7 @@ def test_camera_look_and_pose_change_the_frame_and_calibration(platform):
 
     look = AppearanceConfig(shift_mm=0.0, scale=(1.0, 1.0))
     env = _env(platform, appearance=look, camera_shift_mm=2.0, camera_scale=0.02)
-    plain = GuidewireNavEnv(platform=platform)
+    plain = nav_env(platform=platform)
     nominal = platform.camera.calibration
     obs_a, info_a = env.reset(seed=4)
     cal = platform.calibration
@@ -105,9 +112,7 @@ def test_camera_look_and_pose_change_the_frame_and_calibration(platform):
 
 def test_tip_noise_and_dropout():
     plat = FakePlatform()
-    noisy = GuidewireNavEnv(
-        platform=plat, randomization=RandomizationConfig(tip_noise_px=(40.0, 40.0))
-    )
+    noisy = nav_env(platform=plat, randomization=RandomizationConfig(tip_noise_px=(40.0, 40.0)))
     err = []
     for seed in range(8):
         _, info = noisy.reset(seed=seed)
@@ -115,7 +120,7 @@ def test_tip_noise_and_dropout():
         err.append(np.hypot(*(info["tip_px"] - plat.ground_truth().tip_px)))
     # 40 full-res px on a 160 px frame is 2.6 px per axis: the median error ~3 px.
     assert 1.0 < np.median(err) < 8.0
-    drop = GuidewireNavEnv(platform=plat, randomization=RandomizationConfig(tip_dropout=0.9))
+    drop = nav_env(platform=plat, randomization=RandomizationConfig(tip_dropout=0.9))
     lost = []
     for seed in range(3):
         _, info = drop.reset(seed=seed)
@@ -142,8 +147,8 @@ def test_off_by_default_draws_what_it_drew_before():
     # An env with randomization (drawn after everything else) keeps the episode's other draws,
     # and one without it draws exactly as before: same target, rotation, start.
     kw = dict(platform=FakePlatform(), target="any")
-    plain = GuidewireNavEnv(**kw)
-    tip = GuidewireNavEnv(**kw, randomization=RandomizationConfig(tip_noise_px=(0.0, 0.0)))
+    plain = nav_env(**kw)
+    tip = nav_env(**kw, randomization=RandomizationConfig(tip_noise_px=(0.0, 0.0)))
     for seed in range(5):
         _, a = plain.reset(seed=seed)
         _, b = tip.reset(seed=seed)
@@ -157,7 +162,7 @@ def test_off_by_default_draws_what_it_drew_before():
 
 
 def test_needs_the_sim_for_wire_and_camera():
-    env = GuidewireNavEnv(
+    env = nav_env(
         platform=FakePlatform(), randomization=RandomizationConfig(friction_coefficient=(0.1, 0.2))
     )
     with pytest.raises(ValueError, match="sim platform"):
@@ -186,8 +191,8 @@ def test_config_validation_groups_and_json_round_trip():
         assert all(hasattr(std, n) for n in names), group
     again = RandomizationConfig.from_any(json.loads(json.dumps(std.to_dict())))
     assert again == std
-    from kvd.agents.sac import TrainConfig
+    from kvd.config import TrainConfig, from_dict, to_dict
 
     cfg = TrainConfig(env={"randomization": std})
-    assert TrainConfig.from_json(cfg.to_json()) == cfg  # a saved run resumes as the same run
+    assert from_dict(TrainConfig, to_dict(cfg)) == cfg  # a saved run resumes as the same run
     assert len(std.describe()) == 13

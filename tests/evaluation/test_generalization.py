@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import shutil
 
 import pytest
 
+from kvd.agents.run_folder import RunFolder
+from kvd.config.migrate import flat_overrides
 from kvd.evaluation.generalization import (
     ENDINGS,
     EpisodeRecord,
@@ -51,14 +54,14 @@ def tiny_run(tmp_path_factory):
 
 
 def _with_config(run, tmp_path, **changes):
-    """A copy of a run folder whose config.json has ``changes`` (target, env entries)."""
+    """A copy of a run folder whose config has ``changes`` (env settings by flat field name:
+    ``target``, ``success_region``, ``phantom_seeds`` ...)."""
     out = tmp_path / "run_copy"
     shutil.copytree(run, out)
-    cfg = json.loads((out / "config.json").read_text())
-    env = changes.pop("env", {})
-    cfg.update(changes)
-    cfg["env"].update(env)
-    (out / "config.json").write_text(json.dumps(cfg))
+    folder = RunFolder(out)
+    cfg = folder.read_config()
+    env = cfg.env.replace(**flat_overrides(changes))
+    folder.write_config(dataclasses.replace(cfg, env=env))
     return out
 
 
@@ -77,14 +80,14 @@ def test_policy_sets(tiny_run, tmp_path):
     generalist = _with_config(tiny_run, tmp_path, target="any")
     assert main(["export-policy", str(generalist), "--out", str(folder / "nav_any.pt")]) == 0
     card = (folder / "nav_any.md").read_text()
-    assert "every target" in card and "--target any" in card and "randomization**: off" in card
+    assert "every target" in card and "task.target: any" in card and "randomization**: off" in card
     assert (
         "Demonstrations**: none" in card
         and "Success**: the tip within delta of the target point" in card
     )
-    section = _with_config(tiny_run, tmp_path / "s", env={"success_region": "section"})
+    section = _with_config(tiny_run, tmp_path / "s", success_region="section")
     assert main(["export-policy", str(section), "--out", str(tmp_path / "section.pt")]) == 0
-    assert "--success-region section" in (tmp_path / "section.md").read_text()
+    assert "task.success_region: section" in (tmp_path / "section.md").read_text()
     assert "cross-section of the lumen" in (tmp_path / "section.md").read_text()
     assert policy_paths(folder, ["LSA", "BCA"]) == {
         t: folder / "nav_any.pt" for t in ("LSA", "BCA")
@@ -93,10 +96,10 @@ def test_policy_sets(tiny_run, tmp_path):
 
 
 def test_eval_refuses_the_training_phantoms(tiny_run, tmp_path, capsys):
+    from kvd.agents.loading import load_policy
     from kvd.cli.main import main
-    from kvd.evaluation.rollout import load_policy
 
-    trained = _with_config(tiny_run, tmp_path, env={"phantom_seeds": [0, 3]})
+    trained = _with_config(tiny_run, tmp_path, phantom_seeds=(0, 3))
     with pytest.raises(ValueError, match="trained on phantoms random:0-3"):
         check_unseen({"p": load_policy(trained)}, [2, 3, 4])
     check_unseen({"p": load_policy(trained)}, [3, 4])  # outside: fine

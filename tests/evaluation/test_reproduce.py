@@ -6,6 +6,7 @@ import json
 
 import pytest
 
+from kvd.agents.run_folder import RunFolder
 from kvd.cli.main import main
 from kvd.envs.testing import FakePlatform
 from kvd.evaluation.reproduce import ReproduceConfig, SpeedProbe, reproduce, training_state
@@ -19,7 +20,7 @@ def test_tiny_reproduce_writes_table_and_figures_then_skips(tmp_path, capsys):
         steps=200,
         episodes=2,
         train_overrides=TINY,
-        baseline_overrides={"batch_size": 16},
+        baseline_overrides={"sac.batch_size": 16},  # a dotted path; TINY: flat names
         probe_steps=20,
         progress=False,
     )
@@ -119,10 +120,39 @@ def test_speed_probe_estimate_and_config_validation():
         ReproduceConfig(variants=("pc+xx",))
     with pytest.raises(ValueError, match="ReproduceConfig.steps_scale"):
         ReproduceConfig(steps_scale=0.0)
+    for plan_sets in ({"seed": 1}, {"run.steps": 10}, {"env": {"target": "BCA"}}):
+        with pytest.raises(ValueError, match="must not set"):
+            ReproduceConfig(train_overrides=plan_sets)
+    with pytest.raises(ValueError, match="unknown setting 'bogus'"):
+        ReproduceConfig(baseline_overrides={"bogus": 1})
+    with pytest.raises(ValueError, match="`sac`: The fields `bogus` are not valid"):
+        ReproduceConfig(train_overrides={"sac.bogus": 1})
+
+
+def test_overrides_by_flat_name_and_by_dotted_path_give_the_same_runs():
+    flat = ReproduceConfig(
+        train_overrides={**TINY, "gamma": 0.9}, baseline_overrides={"obs_size_px": 64}
+    )
+    dotted = ReproduceConfig(
+        train_overrides={
+            **{k: v for k, v in TINY.items() if k not in ("obs_size_px", "env")},
+            "env.observation.width_px": 40,
+            "env.observation.height_px": 40,
+            "env": {"task": {"max_episode_steps": 20}},
+            "sac": {"gamma": 0.9},
+        },
+        baseline_overrides={"env.observation.width_px": 64, "env.observation.height_px": 64},
+    )
+    for variant in ("baseline", "kvd"):
+        a, b = flat.train_config("BCA", variant, 3), dotted.train_config("BCA", variant, 3)
+        assert a == b
+        assert (a.target, a.variant.name, a.run.seed, a.run.steps) == ("BCA", variant, 3, 300_000)
+        assert a.sac.gamma == 0.9 and a.env.task.max_episode_steps == 20
+        assert a.env.observation.size_px == ((64, 64) if variant == "baseline" else (40, 40))
 
 
 def test_training_state_done_resume_fresh(tmp_path, capsys):
-    from kvd.agents.sac import train
+    from kvd.agents.train import train
 
     cfg = ReproduceConfig(
         targets=("LSA",),
@@ -143,7 +173,7 @@ def test_training_state_done_resume_fresh(tmp_path, capsys):
     assert res.trained == [("LSA", "kvd", 0)] and res.tested == [("LSA", "kvd", 0)]
     assert "resuming from 200" in capsys.readouterr().out
     assert (run / "checkpoints" / "sac_300_steps.zip").is_file()
-    assert json.loads((run / "config.json").read_text())["total_steps"] == 300
+    assert RunFolder(run).read_config().run.steps == 300
 
 
 def test_two_seeds_one_folder_each_and_a_table_over_seeds(two_seed_local):
@@ -151,7 +181,7 @@ def test_two_seeds_one_folder_each_and_a_table_over_seeds(two_seed_local):
     assert res.trained == [("LSA", "kvd", 0), ("LSA", "kvd", 1)] and not res.failed
     for seed in (0, 1):
         run = out / "LSA" / "kvd" / f"seed_{seed}"
-        assert json.loads((run / "config.json").read_text())["seed"] == seed
+        assert RunFolder(run).read_config().run.seed == seed
         assert (run / "test" / "metrics.json").is_file()
         assert (run / "checkpoints" / "sac_240_steps.zip").is_file()
         starts = [json.loads(line) for line in (run / "attempts.jsonl").read_text().splitlines()]
@@ -171,7 +201,7 @@ def test_legacy_run_folder_is_kept_for_its_seed(tmp_path):
     cell = tmp_path / "LSA" / "kvd"
     assert run_folder(tmp_path, "LSA", "kvd", 0) == cell / "seed_0"
     cell.mkdir(parents=True)
-    (cell / "config.json").write_text(json.dumps({"seed": 0}))
+    (cell / "config.json").write_text(json.dumps({"seed": 0}))  # the schema-1 layout
     assert run_folder(tmp_path, "LSA", "kvd", 0) == cell  # a run from before seeds
     assert run_folder(tmp_path, "LSA", "kvd", 1) == cell / "seed_1"
 

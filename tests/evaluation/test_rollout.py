@@ -10,19 +10,14 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
+from kvd.agents.loading import load_policy, make_run_env, resolve_policy_files
+from kvd.agents.run_folder import RunFolder
+from kvd.config import EnvConfig
 from kvd.envs import GuidewireNavEnv
 from kvd.envs.testing import FakePlatform
-from kvd.evaluation import (
-    PlatformTap,
-    Trajectory,
-    load_policy,
-    make_run_env,
-    resolve_policy_files,
-    retract,
-    run_episode,
-)
+from kvd.evaluation import PlatformTap, Trajectory, retract, run_episode
 from kvd.robot import ActionLimits, MotorConfig, translation_time_ms
-from tests.helpers import train_tiny_policy
+from tests.helpers import make_legacy_run, train_tiny_policy
 
 
 class LineEnv(gym.Env):
@@ -111,7 +106,8 @@ def test_tap_forwards_records_frames_and_splits_platform_time():
     tap = PlatformTap(inner)
     assert tap.phantom is inner.phantom and tap.calibration == inner.calibration
     assert callable(tap.ground_truth)  # the oracle tip detector needs it
-    env = GuidewireNavEnv(platform=tap, obs_width_px=32, obs_height_px=32, max_episode_steps=3)
+    cfg = EnvConfig(task={"max_episode_steps": 3}, observation={"width_px": 32, "height_px": 32})
+    env = GuidewireNavEnv(cfg, platform=tap)
     frames = []
     traj = run_episode(
         env,
@@ -198,41 +194,57 @@ def run_dir(tmp_path_factory):
 
 def test_load_policy_from_a_run_folder_or_zip(run_dir, tmp_path):
     pol = load_policy(run_dir)
-    assert pol.model_path == run_dir / "final_model.zip" and pol.config.encoder == "test-cnn"
-    assert pol.config.env["max_episode_steps"] == 10
+    assert pol.model_path == run_dir / "final_model.zip"
+    assert pol.config.env.observation.encoder == "test-cnn"
+    assert pol.config.env.task.max_episode_steps == 10
     ckpt = run_dir / "checkpoints"
     ckpt.mkdir(exist_ok=True)
     (ckpt / "sac_20_steps.zip").write_bytes((run_dir / "final_model.zip").read_bytes())
-    assert resolve_policy_files(ckpt / "sac_20_steps.zip") == (
-        ckpt / "sac_20_steps.zip",
-        run_dir / "config.json",
-    )  # config.json one folder up
+    zip_path, folder = resolve_policy_files(ckpt / "sac_20_steps.zip")
+    assert zip_path == ckpt / "sac_20_steps.zip" and folder.root == run_dir  # config one up
     env = make_run_env(pol, FakePlatform(), max_episode_steps=2)
     traj = run_episode(env, pol, seed=0)
     assert traj.n_steps <= 2 and env.observation_space.shape == (16,)
     assert all(-1.0 <= a <= 1.0 for s in traj.steps for a in s["action"])
 
 
+def test_a_run_folder_of_the_old_layout_loads_and_runs(run_dir, tmp_path):
+    legacy = make_legacy_run(run_dir, tmp_path / "legacy")
+    folder = RunFolder(legacy)
+    assert folder.legacy_config_file.is_file() and not folder.config_file.is_file()
+    pol = load_policy(legacy)
+    assert pol.config == load_policy(run_dir).config  # schema 1 upgraded to the same config
+    traj = run_episode(make_run_env(pol, FakePlatform(), max_episode_steps=2), pol, seed=0)
+    assert 1 <= traj.n_steps <= 2
+
+
 def test_policy_errors_say_what_is_missing(run_dir, tmp_path):
+    config_text = RunFolder(run_dir).config_file.read_text()
     with pytest.raises(FileNotFoundError, match="policy not found"):
         load_policy(tmp_path / "nope")
-    with pytest.raises(FileNotFoundError, match="no config.json"):
+    with pytest.raises(FileNotFoundError, match="no config.yaml"):
         load_policy(tmp_path)
-    (tmp_path / "config.json").write_text((run_dir / "config.json").read_text())
+    (tmp_path / "config.yaml").write_text(config_text)
     with pytest.raises(FileNotFoundError, match="has no model"):
         load_policy(tmp_path)
     lonely = tmp_path / "sub" / "m.zip"
     lonely.parent.mkdir()
     lonely.write_bytes((run_dir / "final_model.zip").read_bytes())
-    (tmp_path / "config.json").unlink()
-    with pytest.raises(FileNotFoundError, match="no config.json next to"):
+    (tmp_path / "config.yaml").unlink()
+    with pytest.raises(FileNotFoundError, match=r"no config.yaml \(or config.json\) next to"):
         load_policy(lonely)
     with pytest.raises(ValueError, match="not an SB3 .zip"):
-        load_policy(run_dir / "config.json")
+        load_policy(run_dir / "config.yaml")
     (lonely.parent / "config.json").write_text('{"variant": "kvd", "bogus": 1}')
     with pytest.raises(ValueError, match="not a valid `kvd train` config"):
         load_policy(lonely)
-    (lonely.parent / "config.json").write_text((run_dir / "config.json").read_text())
+    (lonely.parent / "config.json").unlink()
+    (lonely.parent / "config.yaml").write_text(
+        "env:\n  task:\n    target: XYZ\nschema_version: 2\n"
+    )
+    with pytest.raises(ValueError, match="not a valid `kvd train` config"):
+        load_policy(lonely)
+    (lonely.parent / "config.yaml").write_text(config_text)
     lonely.write_bytes(b"not a zip")
     with pytest.raises(ValueError, match="not a loadable SB3 SAC model"):
         load_policy(lonely)
@@ -240,7 +252,10 @@ def test_policy_errors_say_what_is_missing(run_dir, tmp_path):
 
 def test_run_env_must_match_the_policy_observation(run_dir):
     pol = load_policy(run_dir)
-    pol.config = dataclasses.replace(pol.config, variant="baseline")  # raw 80x80 frames
+    baseline = pol.config.env.replace(
+        observation={"variant": "baseline", "width_px": None, "height_px": None}
+    )
+    pol.config = dataclasses.replace(pol.config, env=baseline)  # raw 80x80 frames
     with pytest.raises(ValueError, match="does not match the policy"):
         make_run_env(pol, FakePlatform())
 

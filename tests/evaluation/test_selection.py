@@ -48,19 +48,19 @@ def test_validates_the_top_checkpoints_and_records_the_choice(run):
 def test_finished_validations_are_reused_and_other_seeds_rerun(run, monkeypatch):
     import os
 
-    import kvd.evaluation.reproduce as reproduce
+    import kvd.evaluation.policy_eval as policy_eval
 
     kw = dict(top=1, episodes=2, platform_factory=FakePlatform, progress=False)
     select_checkpoint(run, first_seed=700, **kw)
     f = run / "validation" / "sac_10_steps" / "metrics.json"
-    real = reproduce.evaluate_policy
+    real = policy_eval.evaluate_policy
     calls = []
 
     def counting(*args, **kwargs):
         calls.append(kwargs["first_seed"])
         return real(*args, **kwargs)
 
-    monkeypatch.setattr(reproduce, "evaluate_policy", counting)
+    monkeypatch.setattr(policy_eval, "evaluate_policy", counting)
     select_checkpoint(run, first_seed=700, **kw)
     assert calls == []  # reused
     select_checkpoint(run, first_seed=800, episodes=1, top=1, platform_factory=FakePlatform)

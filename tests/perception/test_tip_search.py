@@ -109,6 +109,7 @@ def test_evaluation_gives_each_frame_its_sheath():
 
 
 def test_sim_platform_knows_its_sheath_and_the_env_passes_it_on():
+    from kvd.config.migrate import legacy_env_config
     from kvd.envs import GuidewireNavEnv
     from kvd.evaluation.rollout import PlatformTap
     from kvd.phantom import Phantom
@@ -119,7 +120,8 @@ def test_sim_platform_knows_its_sheath_and_the_env_passes_it_on():
     gt = plat.ground_truth()
     assert np.allclose(plat.sheath_px, gt.wire_px[0], atol=1e-6)
     assert np.allclose(PlatformTap(plat).sheath_px, plat.sheath_px)
-    env = GuidewireNavEnv(platform=plat, observation="raw", obs_width_px=40, obs_height_px=32)
+    cfg = legacy_env_config(observation="raw", obs_width_px=40, obs_height_px=32)
+    env = GuidewireNavEnv(cfg, platform=plat)
     try:
         env.reset(seed=0)
         det = env.knowledge.tracker.detector

@@ -74,32 +74,23 @@ def test_parallel_build_in_worker_processes(tmp_path):
 
 
 def test_env_draws_from_the_pool_with_a_bounded_cache(phantom_pool):
-    from kvd.envs import GuidewireNavEnv
+    from kvd.config import EnvConfig
+    from kvd.envs import make
 
-    env = GuidewireNavEnv(
-        phantom_seeds=(0, 3),
-        phantom_pool=str(phantom_pool.folder),
-        platform_cache_size=2,
-        render_width_px=306,
-        render_height_px=256,
-    )
+    base = EnvConfig(camera={"render_width_px": 306, "render_height_px": 256})
+    pool = str(phantom_pool.folder)
+    env = make(base.replace(phantoms={"seeds": (0, 3), "pool": pool, "cache_size": 2}))
     seen = set()
     for s in range(6):
         obs, info = env.reset(seed=s)
         names = phantom_pool.manifest()["phantoms"]
         assert info["phantom"] == names[str(info["phantom_seed"])]["name"]
-        assert env.platform.phantom.name == info["phantom"]
+        assert env.unwrapped.platform.phantom.name == info["phantom"]
         seen.add(info["phantom_seed"])
         assert len(env._worlds) <= 2 and np.isfinite(info["path_length_mm"])
     assert len(seen) >= 2
     # phantom_repeat: a drawn phantom serves that many episodes; a reset with a seed draws.
-    env = GuidewireNavEnv(
-        phantom_seeds=(0, 3),
-        phantom_pool=str(phantom_pool.folder),
-        phantom_repeat=3,
-        render_width_px=306,
-        render_height_px=256,
-    )
+    env = make(base.replace(phantoms={"seeds": (0, 3), "pool": pool, "repeat": 3}))
     env.reset(seed=1)
     drawn = [env.phantom_seed] + [env.reset()[1]["phantom_seed"] for _ in range(5)]
     assert drawn[0] == drawn[1] == drawn[2] and drawn[3] == drawn[4] == drawn[5]
@@ -110,10 +101,12 @@ def test_training_seed_rules_and_specs(tmp_path):
     check_training_seeds(100_000, 100_010)
     with pytest.raises(ValueError, match="10000-10004.*reserved"):
         check_training_seeds(9_000, 10_005)
-    from kvd.agents.sac import TrainConfig
+    from kvd.config import ConfigError, PhantomsConfig, TrainConfig, from_dict
 
-    with pytest.raises(ValueError, match="phantom_seeds.*reserved"):
-        TrainConfig(env={"phantom_seeds": (20_000, 20_100)})
+    with pytest.raises(ValueError, match="20000-20099.*reserved"):
+        PhantomsConfig(seeds=(20_000, 20_100))
+    with pytest.raises(ConfigError, match="reserved"):  # also in a run's config file
+        from_dict(TrainConfig, {"target": "LSA", "env": {"phantom_seeds": [20_000, 20_100]}})
     s = parse_phantoms("random:0-1000")
     assert s.seeds == (0, 1000) and s.seed_list[-1] == 999 and s.folder is None
     assert parse_phantoms("random:7").seeds == (7, 8)

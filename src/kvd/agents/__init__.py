@@ -1,4 +1,12 @@
-"""Agents: frozen pre-trained encoders, the SAC ablation variants, training with resume.
+"""Agents: frozen pre-trained encoders, SAC policies and their training, loading and export.
+
+- :mod:`~kvd.agents.encoders`: the frozen pre-trained CNNs (the paper's PC).
+- :mod:`~kvd.agents.policies`: SB3 policy keywords and features extractors.
+- :mod:`~kvd.agents.envs`: the env a policy trains and runs in.
+- :mod:`~kvd.agents.run_folder`: every file name of a run.
+- :mod:`~kvd.agents.train`: the training loop, starting weights, resume.
+- :mod:`~kvd.agents.loading`, :mod:`~kvd.agents.export`: trained policies in and out.
+- :mod:`~kvd.agents.demos`: scripted demonstrations for the replay buffer.
 
 Import-light: torch and stable-baselines3 load when a name is first used.
 """
@@ -8,27 +16,25 @@ from __future__ import annotations
 import importlib
 from typing import Any
 
-from kvd.agents.variants import VARIANT_NAMES
-
 _LAZY = {
     "ENCODERS": "encoders",
     "DEFAULT_ENCODER": "encoders",
     "EncoderSpec": "encoders",
     "EncoderWrapper": "encoders",
     "FrozenEncoder": "encoders",
-    "VARIANTS": "sac",
-    "Variant": "sac",
-    "TrainConfig": "sac",
-    "TrainResult": "sac",
-    "latest_checkpoint": "sac",
-    "make_env": "sac",
-    "make_model": "sac",
-    "train": "sac",
+    "RunFolder": "run_folder",
+    "TrainResult": "train",
+    "make_env": "envs",
+    "make_model": "train",
+    "train": "train",
+    "load_policy": "loading",
+    "make_run_env": "loading",
+    "LoadedPolicy": "loading",
     "ProgressCallback": "callbacks",
     "ReplayCheckpointCallback": "callbacks",
 }
 
-__all__ = ["VARIANT_NAMES", *_LAZY]
+__all__ = list(_LAZY)
 
 
 def __getattr__(name: str) -> Any:

@@ -8,6 +8,8 @@ from pathlib import Path
 
 from stable_baselines3.common.callbacks import BaseCallback, EvalCallback
 
+from kvd.agents.policies import ProjectedFeatures, fit_projections
+from kvd.agents.run_folder import RunFolder
 from kvd.atomic import atomic_write, commit_temp_file
 
 
@@ -71,21 +73,21 @@ class ReplayCheckpointCallback(BaseCallback):
 
     Every model zip is kept (a few MB: ``export-policy --best`` chooses among them), but only
     the newest ``keep_buffers`` replay buffers: SB3 pickles the whole allocated buffer
-    (~1 GB for 100k 1280-d feature vectors) and resuming needs only the newest. Keeping all
-    of them filled this machine's disk in one 80k-step run (16 GB).
+    (about 1 GB for 100k 1280-d feature vectors) and resuming needs only the newest; keeping
+    all of them fills a disk within one run.
 
     Args:
         save_every: Steps between checkpoints.
-        folder: Where ``sac_<steps>_steps.zip`` and ``sac_replay_buffer_<steps>_steps.pkl`` go.
+        folder: The run (its checkpoint files: :class:`kvd.agents.run_folder.RunFolder`).
         keep_buffers: Replay buffers kept (>= 1).
     """
 
-    def __init__(self, save_every: int, folder: str | Path, keep_buffers: int = 1) -> None:
+    def __init__(self, save_every: int, folder: RunFolder, keep_buffers: int = 1) -> None:
         super().__init__()
         if keep_buffers < 1:
             raise ValueError(f"keep_buffers must be >= 1, got {keep_buffers}")
         self.save_every = int(save_every)
-        self.folder = Path(folder)
+        self.run = folder
         self.keep_buffers = int(keep_buffers)
         self._next = 0
 
@@ -98,19 +100,19 @@ class ReplayCheckpointCallback(BaseCallback):
     def _on_rollout_end(self) -> None:
         if self.num_timesteps < self._next:
             return
-        self.folder.mkdir(parents=True, exist_ok=True)
+        self.run.checkpoint_dir.mkdir(parents=True, exist_ok=True)
         n = self.num_timesteps
         # Buffer first: a checkpoint counts as complete only once its model zip exists. Both
         # are written under a temporary name and renamed, so a run killed while saving never
         # leaves a truncated file under a checkpoint's name (kvd.atomic).
-        with atomic_write(self.folder / f"sac_replay_buffer_{n}_steps.pkl") as handle:
+        with atomic_write(self.run.checkpoint_buffer(n)) as handle:
             self.model.save_replay_buffer(handle)  # type: ignore[attr-defined]
-        with atomic_write(self.folder / f"sac_{n}_steps.zip") as handle:
+        with atomic_write(self.run.checkpoint_model(n)) as handle:
             self.model.save(handle)
         self._next = (n // self.save_every + 1) * self.save_every
         # Older buffers go only once the new checkpoint is complete (zip written).
         buffers = sorted(
-            self.folder.glob("sac_replay_buffer_*_steps.pkl"),
+            self.run.checkpoint_dir.glob("sac_replay_buffer_*_steps.pkl"),
             key=lambda p: int(p.name.split("_")[-2]),
         )
         for old in buffers[: -self.keep_buffers]:
@@ -118,7 +120,7 @@ class ReplayCheckpointCallback(BaseCallback):
 
 
 class FitProjectionCallback(BaseCallback):
-    """Fit the policy's :class:`~kvd.agents.sac.ProjectedFeatures` once, when learning starts.
+    """Fit the policy's :class:`~kvd.agents.policies.ProjectedFeatures` once, when learning starts.
 
     It runs at the end of the rollout in which the step count reaches SAC's
     ``learning_starts`` (the buffer then holds the random-action observations and no
@@ -134,16 +136,12 @@ class FitProjectionCallback(BaseCallback):
         return True
 
     def _projections(self) -> list:
-        from kvd.agents.sac import ProjectedFeatures
-
         return [m for m in self.model.policy.modules() if isinstance(m, ProjectedFeatures)]
 
     def _on_rollout_end(self) -> None:
         todo = [m for m in self._projections() if not m.fitted]
         if not todo or self.num_timesteps < max(self.model.learning_starts, 2):  # type: ignore[attr-defined]
             return
-        from kvd.agents.sac import fit_projections
-
         self.fitted_on = fit_projections(self.model)
 
 

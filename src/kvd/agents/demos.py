@@ -25,6 +25,8 @@ from typing import Any
 import numpy as np
 
 from kvd.atomic import atomic_write
+from kvd.experts.scripted import RelayedWire, ScriptedConfig, StopDriving, drive_to_target
+from kvd.seeds import DEMO_EPISODE_SEED
 
 __all__ = [
     "DEMO_SEED_OFFSET",
@@ -34,9 +36,8 @@ __all__ = [
     "load_or_collect",
 ]
 
-#: Reset seeds of demonstration episodes: ``seed + DEMO_SEED_OFFSET + i`` (apart from the
-#: run's training draws, ``seed + step``, and its evaluations, ``10000 + seed``).
-DEMO_SEED_OFFSET = 1_000_000
+#: Reset seeds of demonstration episodes: ``seed + DEMO_SEED_OFFSET + i`` (``kvd.seeds``).
+DEMO_SEED_OFFSET = DEMO_EPISODE_SEED
 
 #: What each move records, then the per-transition episode index.
 _STEP_FIELDS = ("observations", "next_observations", "actions", "rewards", "terminated")
@@ -151,8 +152,6 @@ def _one_episode(env: Any, seed: int, scripted_config: Any) -> Demonstrations:
     """One scripted episode through ``env``: its moves are the env's steps."""
     import gymnasium as gym
 
-    from kvd.experts.scripted import RelayedWire, StopDriving, drive_to_target
-
     nav = _nav_env(env)
     space = env.observation_space
     if not isinstance(space, gym.spaces.Box):
@@ -161,8 +160,8 @@ def _one_episode(env: Any, seed: int, scripted_config: Any) -> Demonstrations:
         )
     obs, info = env.reset(seed=int(seed))
     target = str(info["target"])
-    max_t = nav.config.max_translation_mm
-    max_r = nav.config.max_rotation_deg
+    max_t = nav.config.task.max_translation_mm
+    max_r = nav.config.task.max_rotation_deg
     rows: dict[str, list[Any]] = {k: [] for k in _STEP_FIELDS}
     end = {"success": False, "over": False}
 
@@ -190,11 +189,9 @@ def _one_episode(env: Any, seed: int, scripted_config: Any) -> Demonstrations:
         if end["over"]:
             raise StopDriving
 
-    if scripted_config is None and nav.config.success_region != "point":
-        from kvd.experts.scripted import ScriptedConfig
-
+    if scripted_config is None and nav.config.task.success_region != "point":
         # the teacher counts arrival as the env does
-        scripted_config = ScriptedConfig(success_region=nav.config.success_region)
+        scripted_config = ScriptedConfig(success_region=nav.config.task.success_region)
     try:
         drive_to_target(RelayedWire(nav.platform, send), target, scripted_config, on_step=on_step)
     except StopDriving:
@@ -227,7 +224,7 @@ def collect_scripted(
     """Run the scripted controller for ``episodes`` episodes of ``env`` and keep every move.
 
     Args:
-        env: A run's env (:func:`kvd.agents.sac.make_env`) on the sim platform; a Box
+        env: A run's env (:func:`kvd.agents.envs.make_env`) on the sim platform; a Box
             observation space (the state vector, or an encoder's features).
         episodes: How many episodes in all (``start``'s included).
         seed: Run seed; episode ``i`` resets with ``seed + DEMO_SEED_OFFSET + i``.

@@ -3,19 +3,23 @@
 A ``kvd train`` run leaves SB3 zips with both critics, their targets and the Adam states:
 ~5x the actor, and float32. Test mode needs only the actor's deterministic action, so the
 exported file holds the actor's weights (float16 by default: ~0.8 MB for the 1295-d
-``kvd+state`` input), the run's ``config.json`` and where it came from. That is what kvd
+``kvd+state`` input), the run's config and where it came from. That is what kvd
 ships for ``kvd demo`` and what ``kvd run --policy FILE.pt`` accepts.
 """
 
 from __future__ import annotations
 
 import json
-import shlex
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from kvd.agents.policies import policy_kwargs
+from kvd.atomic import check_zip, torch_save
+from kvd.config import TrainConfig, from_dict, to_dict
+from kvd.envs.observables import entry_names
 
 FORMAT = "kvd-policy-v1"
 
@@ -93,8 +97,6 @@ def export_policy(
         "source": source,
         "evaluation": evaluation or {},
     }
-    from kvd.atomic import torch_save
-
     return torch_save(payload, Path(path))  # temp name + rename: never a truncated .pt
 
 
@@ -122,8 +124,6 @@ def load_exported(path: str | Path, device: str = "cpu") -> tuple[ExportedPolicy
     p = Path(path)
     if not p.is_file():
         raise FileNotFoundError(f"policy file not found: {p}")
-    from kvd.atomic import check_zip
-
     check_zip(p, "kvd policy file")  # torch.load alone takes flipped bits as weights
     try:
         payload = torch.load(p, map_location="cpu", weights_only=True)
@@ -132,8 +132,6 @@ def load_exported(path: str | Path, device: str = "cpu") -> tuple[ExportedPolicy
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:
         found = payload.get("format") if isinstance(payload, dict) else type(payload).__name__
         raise ValueError(f"{p} is not a {FORMAT} policy file (format: {found!r})")
-    from kvd.agents.sac import TrainConfig, policy_kwargs
-
     try:  # a damaged or hand-edited file: missing keys, wrong shapes, another config
         obs_space = gym.spaces.Box(
             -np.inf, np.inf, tuple(int(n) for n in payload["observation_shape"]), np.float32
@@ -143,7 +141,7 @@ def load_exported(path: str | Path, device: str = "cpu") -> tuple[ExportedPolicy
             np.asarray(payload["action_high"], np.float32),
             dtype=np.float32,
         )
-        config = TrainConfig.from_json(json.dumps(payload["config"]))
+        config = from_dict(TrainConfig, payload["config"])  # any schema
         policy = SACPolicy(obs_space, act_space, lambda _: 0.0, **policy_kwargs(config))
         weights = {
             k: v.float() if v.is_floating_point() else v for k, v in payload["actor"].items()
@@ -163,164 +161,112 @@ def load_exported(path: str | Path, device: str = "cpu") -> tuple[ExportedPolicy
     return exported, config_json
 
 
-def train_command(config: Any) -> str:
-    """The ``kvd train`` command line that makes a run of ``config`` (a ``TrainConfig``), as
-    far as the CLI can say it (tiny-net test settings are not CLI options)."""
-    from kvd.cli.train import DEFAULTS
-    from kvd.envs.randomization import GROUPS, RandomizationConfig
-
-    parts = ["kvd train", f"--target {config.target}", f"--variant {config.variant}"]
-    parts.append(f"--steps {config.total_steps}")
-    parts.append(f"--seed {config.seed}")
-    options = {
-        "batch_size": config.batch_size,
-        "buffer_size": config.buffer_size,
-        "learning_starts": config.learning_starts,
-        "train_freq": config.train_freq,
-        "gradient_steps": config.gradient_steps,
-        "checkpoint_every": config.checkpoint_every,
-        "eval_every": config.eval_every,
-        "eval_episodes": config.eval_episodes,
-        "n_envs": config.n_envs,
-        "demos": config.demo_episodes,
-    }
-    for k, v in options.items():
-        if v != DEFAULTS[k]:
-            parts.append(f"--{k.replace('_', '-')} {v}")
-    env = config.env
-    if env.get("tip_source", "oracle") != "oracle":
-        parts.append(f"--tip-source {env['tip_source']}")
-    if env.get("tip_noise_px"):
-        parts.append(f"--tip-noise-px {env['tip_noise_px']:g}")
-    if env.get("phantom_seeds") is not None:
-        lo, hi = env["phantom_seeds"]
-        if env.get("phantom_pool"):
-            parts.append(f"--phantoms random:{lo}-{hi}")
-        else:
-            parts.append(f"--phantom-seeds {lo} {hi}")
-    elif env.get("phantom"):
-        parts.append(f"--phantoms {env['phantom']}")
-    if env.get("phantom_repeat", 1) != 1:
-        parts.append(f"--phantom-repeat {env['phantom_repeat']}")
-    rand = RandomizationConfig.from_any(env.get("randomization"))
-    if rand.enabled:
-        on = [g for g in GROUPS if rand._on(g)]
-        if rand == RandomizationConfig.groups(on):
-            parts.append("--randomize" + ("" if len(on) == len(GROUPS) else " " + " ".join(on)))
-        else:
-            parts.append("(randomization set in code: see below)")
-    if env.get("binned_noise"):
-        parts.append("--binned-noise")
-    if env.get("state_heading"):
-        parts.append("--state-heading")
-    if env.get("remaining", "path") != "path":
-        parts.append(f"--remaining {env['remaining']}")
-    if env.get("success_region", "point") != "point":
-        parts.append(f"--success-region {env['success_region']}")
-    if env.get("slack_margin_mm") is not None:
-        parts.append(f"--slack-margin {env['slack_margin_mm']:g}")
-    if env.get("state_slack"):
-        parts.append("--state-slack")
-    if env.get("state_near_target"):
-        parts.append("--state-near-target")
-    if env.get("state_path_ahead"):
-        parts.append("--state-path-ahead")
-    if env.get("target_weights") is not None:
-        parts.append("--target-weights " + " ".join(f"{w:g}" for w in env["target_weights"]))
-    if getattr(config, "timeout_terminal", False):
-        parts.append("--timeout-terminal")
-    if config.normalize_features:
-        parts.append("--normalize-features")
-    if getattr(config, "init_from", None):
-        parts.append(f"--init-from {shlex.quote(config.init_from)}")
-    return " ".join(parts)
+def config_json(config: Any) -> str:
+    """A :class:`kvd.config.TrainConfig` as the JSON an exported policy stores."""
+    return json.dumps(to_dict(config), indent=1)
 
 
 def model_card(
-    config: Any, path: str | Path, *, num_timesteps: int, source: str, evaluation: dict[str, Any]
+    config: Any,
+    path: str | Path,
+    *,
+    num_timesteps: int,
+    source: str,
+    evaluation: dict[str, Any],
+    config_file: str | Path | None = None,
 ) -> str:
-    """A markdown model card of an exported policy: what it is, how it was trained (command,
-    training targets and phantoms, domain randomization), where it came from, and the
-    metrics stored with it. Written by ``kvd export-policy`` next to the ``.pt``; add the
-    measured figures (``kvd eval``) by hand."""
-    from kvd.envs import state_feature_names
-    from kvd.envs.randomization import RandomizationConfig
+    """A markdown model card of an exported policy: what it is, its recipe (the config file that
+    trains it), training targets and phantoms, domain randomization, where it came from, and
+    the metrics stored with it. Written by ``kvd export-policy`` next to the ``.pt``; add the
+    measured figures (``kvd eval``) by hand.
 
+    Args:
+        config: The run's :class:`kvd.config.TrainConfig`.
+        path: The exported ``.pt``.
+        num_timesteps: Steps the policy was trained for.
+        source: Where it was exported from.
+        evaluation: Results stored with it.
+        config_file: The recipe's config file (``configs/models/NAME.yaml``); None: the
+            resolved config saved beside the ``.pt``.
+    """
     p = Path(path)
-    env = config.env
-    target = config.target
+    env, run, sac = config.env, config.run, config.sac
+    obs = env.observation
+    target = env.task.target
     what_target = (
-        "every target (LSA, LCA, BCA: drawn per training episode, `--target any`)"
+        "every target (LSA, LCA, BCA: drawn per training episode, `task.target: any`)"
         if target == "any"
         else f"the {target}"
     )
-    seeds = env.get("phantom_seeds")
+    seeds = env.phantoms.seeds
     if seeds is not None:
         lo, hi = seeds
         phantoms = (
             f"`Phantom.random` seeds {lo}-{hi - 1} ({hi - lo} anatomies, one drawn per episode"
-            + (f"; pool `{env['phantom_pool']}`" if env.get("phantom_pool") else "")
+            + (f"; pool `{env.phantoms.pool}`" if env.phantoms.pool else "")
             + f"). Evaluate on other seeds: `kvd eval --policy {p.name} --phantoms "
             f"random:A-B` refuses these."
         )
     else:
-        phantoms = f"the fixed phantom `{env.get('phantom', 'arch-I')}` only"
-    rand = RandomizationConfig.from_any(env.get("randomization")).describe()
-    extra_state = (
-        ("state_heading", "the tip heading", "STATE_HEADING_FEATURES"),
-        ("state_slack", "the slack", "STATE_SLACK_FEATURES"),
-        ("state_near_target", "the near target offset", "STATE_NEAR_FEATURES"),
-        ("state_path_ahead", "the path ahead", "STATE_AHEAD_FEATURES"),
-    )
-    n_state = len(state_feature_names(**{key: bool(env.get(key)) for key, _, _ in extra_state}))
-    extras = "".join(
-        f", {what} `kvd.envs.{name}`" for key, what, name in extra_state if env.get(key)
-    )
+        phantoms = f"the fixed phantom `{env.phantoms.name}` only"
+    rand = env.randomization.describe()
+    recipe = config_file if config_file is not None else p.with_suffix(".yaml").name
+    variant = obs.variant
     lines = [
-        f"# {p.name}: navigation policy to {what_target} (SAC actor, `{config.variant}` variant)",
+        f"# {p.name}: navigation policy to {what_target} (SAC actor, `{variant}` variant)",
         "",
-        f"- **What it is**: the actor of a SAC policy (stable-baselines3, {list(config.net_arch)} "
+        f"- **What it is**: the actor of a SAC policy (stable-baselines3, {list(sac.net_arch)} "
         "ReLU, deterministic mean in test mode), input "
         + (
-            f"the {n_state}-entry knowledge state vector (`kvd.envs.STATE_FEATURES`{extras})"
-            if config.variant == "state"
-            else f"the `{config.variant}` observation (encoder {config.encoder})"
+            f"the {len(entry_names(obs.state_features))}-entry knowledge state vector "
+            f"(observables {', '.join(obs.state_features)}: `kvd.envs.observables`)"
+            if not config.variant.image
+            else f"the `{variant}` observation (encoder {obs.encoder})"
+            + (
+                f" and the knowledge state vector ({', '.join(obs.state_features)})"
+                if config.variant.knowledge_state
+                else ""
+            )
         )
         + ", output (push/pull, rotation) in [-1, 1]^2.",
-        f"- **Command**: `{train_command(config)}`, then `kvd export-policy` of it.",
+        f"- **Recipe**: `kvd train --config {recipe}`, then `kvd export-policy` of the run.",
         f"- **Trained** for {num_timesteps} steps on {phantoms}",
-        f"- **Tip source in training**: {env.get('tip_source', 'oracle')}"
-        + (f", oracle noise {env['tip_noise_px']:g} full-res px" if env.get("tip_noise_px") else "")
-        + (", binned sensor noise" if env.get("binned_noise") else ""),
+        f"- **Tip source in training**: {env.knowledge.tip_source}"
+        + (
+            f", oracle noise {env.knowledge.tip_noise_px:g} full-res px"
+            if env.knowledge.tip_noise_px
+            else ""
+        )
+        + (", binned sensor noise" if env.camera.binned_noise else ""),
         "- **Domain randomization**: " + ("off" if not rand else "; ".join(rand)),
         "- **Success**: "
         + (
             "the tip within delta of the target's cross-section of the lumen "
-            "(`--success-region section`, not the paper's); it ends its episodes there, so "
+            "(`task.success_region: section`, not the paper's); it ends its episodes there, so "
             "evaluate it with `--success-region point` to measure the paper's target point too"
-            if env.get("success_region", "point") == "section"
+            if env.task.success_region == "section"
             else "the tip within delta of the target point (the paper's)"
         ),
         "- **Demonstrations**: "
         + (
-            f"{config.demo_episodes} episodes of the ground-truth scripted controller, run "
+            f"{run.demo_episodes} episodes of the ground-truth scripted controller, run "
             "through the training env, in the replay buffer before learning started "
-            "(`--demos`, `kvd.agents.demos`)"
-            if getattr(config, "demo_episodes", 0)
+            "(`run.demo_episodes`, `kvd.agents.demos`)"
+            if run.demo_episodes
             else "none (SAC from its own experience only)"
         ),
         "- **Initial weights**: "
         + (
-            f"`{config.init_from}` (`--init-from`: fine-tuned from it; the steps above are "
+            f"`{run.init_from}` (`run.init_from`: fine-tuned from it; the steps above are "
             "the fine-tuning's"
             + (
                 "; its training's Phantom.random seeds "
-                + ", ".join(f"{lo}-{hi - 1}" for lo, hi in config.init_phantom_seeds)
+                + ", ".join(f"{lo}-{hi - 1}" for lo, hi in run.init_phantom_seeds)
                 + " are refused by `kvd eval --phantoms` too)"
-                if config.init_phantom_seeds
+                if run.init_phantom_seeds
                 else ")"
             )
-            if getattr(config, "init_from", None)
+            if run.init_from
             else "fresh (trained from scratch)"
         ),
         f"- **Exported from**: `{source}`",

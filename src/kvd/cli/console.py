@@ -11,6 +11,12 @@ from pathlib import Path
 from typing import Any
 
 from kvd.cli.run import _SetupError
+from kvd.config import EnvConfig, RandomizationConfig
+from kvd.constants import TARGETS
+from kvd.seeds import TRAINING_EVAL_EPISODE_SEED
+
+#: Trials are test episodes: their reset seeds stay below the training evaluations'.
+TEST_EPISODE_SEEDS = TRAINING_EVAL_EPISODE_SEED
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -72,7 +78,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         default=0.0,
         help="draw each trial's start rotation in +-this (0: start as the wire lies)",
     )
-    p.add_argument("--seed", type=int, default=0, help="reset seed of the first trial (< 10000)")
+    p.add_argument(
+        "--seed",
+        type=int,
+        default=0,
+        help=f"reset seed of the first trial (< {TEST_EPISODE_SEEDS})",
+    )
     p.add_argument("--fps", type=float, default=10.0, help="live frames per second while idle")
     p.add_argument("--view-width-px", type=int, default=1224, help="width of the live view")
     p.add_argument("--jog-mm", type=float, default=4.0, help="push/pull per increment at 100 %%")
@@ -90,7 +101,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def _policy_choices(specs: list[str] | None) -> list[Any]:
     from kvd.cli.demo import POLICY_SETS, shipped_policy_path
     from kvd.console import PolicyChoice
-    from kvd.envs import TARGETS
 
     if specs is None:
         specs = [
@@ -118,20 +128,23 @@ def _policy_choices(specs: list[str] | None) -> list[Any]:
     return out
 
 
-def _manual_env(choices: list[Any]) -> Any:
+def _manual_env(choices: list[Any]) -> EnvConfig:
     """The env config of manual trials: that of the first policy given by path (so operator
-    and policy demonstrations share one observation space), else the default nav env."""
-    from kvd.envs import NavEnvConfig
-
+    and policy demonstrations share one observation space), in test mode as the policy's own
+    trials (the session's platform, no training phantoms, no domain randomization), else the
+    default nav env."""
     for c in choices:
         if "*" in c.paths:
-            from kvd.evaluation.rollout import load_policy
+            from kvd.agents.loading import load_policy  # torch and SB3
 
             try:
-                return load_policy(c.paths["*"]).config.env_config()
+                env = load_policy(c.paths["*"]).config.env
             except (FileNotFoundError, ValueError) as exc:
                 raise _SetupError(f"--policy {c.paths['*']}: {exc}") from exc
-    return NavEnvConfig()
+            return env.replace(
+                phantoms={"seeds": None, "pool": None}, randomization=RandomizationConfig()
+            )
+    return EnvConfig()
 
 
 def _check_host(host: str) -> None:
@@ -165,8 +178,6 @@ def _console(args: argparse.Namespace) -> int:
 
 
 def _console_checked(args: argparse.Namespace) -> int:
-    import dataclasses
-
     import numpy as np
 
     from kvd.cli.run import (
@@ -185,9 +196,10 @@ def _console_checked(args: argparse.Namespace) -> int:
         raise _SetupError("--tip oracle / --segmenter oracle need the simulator (--platform sim)")
     if args.platform == "bench" and args.config is None and not args.emulate:
         raise _SetupError("--platform bench needs --config bench.yaml (or --emulate)")
-    if not 0 <= args.seed < 10000:
+    if not 0 <= args.seed < TEST_EPISODE_SEEDS:
         raise _SetupError(
-            f"--seed must be in [0, 10000) (10000-99999 are reserved), got {args.seed}"
+            f"--seed must be in [0, {TEST_EPISODE_SEEDS}) (the test episodes' seeds; the "
+            f"others are the training evaluations' and validation's), got {args.seed}"
         )
     if not 0 <= args.port <= 65535:
         raise _SetupError(f"--port must be in [0, 65535], got {args.port}")
@@ -240,16 +252,17 @@ def _console_checked(args: argparse.Namespace) -> int:
             info["emulated"] = bool(args.emulate)
             targets_px = dict(bench_cfg.targets_px)
             limits = bench_cfg.limits
-            manual_env = dataclasses.replace(
-                manual_env,
-                forward_range_mm=limits.forward_range_mm,
-                backward_range_mm=limits.backward_range_mm,
+            manual_env = manual_env.replace(
+                task={
+                    "forward_range_mm": limits.forward_range_mm,
+                    "backward_range_mm": limits.backward_range_mm,
+                }
             )
 
             def start_check(reset_info: dict[str, Any]) -> None:
                 check_start_tip(reset_info, bench_cfg)
 
-            def env_overrides(target: str, env_cfg: Any) -> dict[str, Any]:
+            def env_overrides(target: str, env_cfg: EnvConfig) -> dict[str, Any]:
                 over = dict(base)
                 try:
                     bench_env_overrides(bench_cfg, env_cfg, target, over)
@@ -257,10 +270,12 @@ def _console_checked(args: argparse.Namespace) -> int:
                     raise ValueError(str(exc)) from exc
                 return over
 
-        manual_env = dataclasses.replace(
-            manual_env,
-            max_translation_mm=min(manual_env.max_translation_mm, limits.max_translation_mm),
-            max_rotation_deg=min(manual_env.max_rotation_deg, limits.max_rotation_deg),
+        task = manual_env.task
+        manual_env = manual_env.replace(
+            task={
+                "max_translation_mm": min(task.max_translation_mm, limits.max_translation_mm),
+                "max_rotation_deg": min(task.max_rotation_deg, limits.max_rotation_deg),
+            }
         )
         session = ConsoleSession(
             platform,

@@ -18,7 +18,8 @@ from typing import Any
 
 import numpy as np
 
-TARGETS = ("LSA", "LCA", "BCA")
+from kvd.constants import TARGETS
+
 MODELS_DIR = Path(__file__).resolve().parents[1] / "assets" / "models"
 #: The paper's 5 MP camera. The shipped detector was trained on crops of such frames: at
 #: 2448 px its error stays ~1 px, at 1224 px it jumps to other wire features now and then
@@ -162,11 +163,13 @@ def _log(cfg: DemoConfig, text: str) -> None:
 
 def run_demo(cfg: DemoConfig) -> DemoResult:
     """Run the demo; see the module docstring. Raises :class:`DemoError` on setup problems."""
+    from kvd.agents.loading import load_policy, make_run_env
     from kvd.cli.run import _progress_line
     from kvd.cli.sim import load_phantom
+    from kvd.envs import sim_camera
     from kvd.evaluation.metrics import episode_metrics, summarize
     from kvd.evaluation.plots import plot_trajectories
-    from kvd.evaluation.rollout import PlatformTap, load_policy, make_run_env, run_episode
+    from kvd.evaluation.rollout import PlatformTap, run_episode
     from kvd.evaluation.video import FrameRecorder, write_video
     from kvd.sim import SimPlatform
 
@@ -217,10 +220,11 @@ def run_demo(cfg: DemoConfig) -> DemoResult:
         phantom = load_phantom(cfg.phantom)
     except (KeyError, ValueError) as exc:
         raise DemoError(f"--phantom {cfg.phantom!r}: {exc}") from exc
-    first = policies[cfg.targets[0]].config.env_config()
+    first = policies[cfg.targets[0]].config.env
     for t, pol in policies.items():  # one sim bench for all targets: the first policy's
-        env_t = pol.config.env_config()
-        if (env_t.binned_noise, env_t.limits) != (first.binned_noise, first.limits):
+        env_t = pol.config.env
+        bench_t = (env_t.camera.binned_noise, env_t.task.limits)
+        if bench_t != (first.camera.binned_noise, first.task.limits):
             _log(
                 cfg,
                 f"warning: the {t} policy was trained with another camera noise or movement "
@@ -233,13 +237,15 @@ def run_demo(cfg: DemoConfig) -> DemoResult:
         weights = resolve_weights(cfg.seg_weights, cfg.tip_weights)
     except FileNotFoundError as exc:
         raise DemoError(str(exc)) from exc
-    camera = first.camera(cfg.width_px, cfg.height_px)  # the policy's noise model
+    camera = sim_camera(first, cfg.width_px, cfg.height_px)  # the policy's noise model
     look = None
     if cfg.appearance != "nominal":
         from kvd.sim import appearance_style
 
         look = appearance_style(cfg.appearance)
-    tap = PlatformTap(SimPlatform(phantom, camera=camera, limits=first.limits, appearance=look))
+    tap = PlatformTap(
+        SimPlatform(phantom, camera=camera, limits=first.task.limits, appearance=look)
+    )
     if cfg.tip == "yolo" or cfg.segmenter == "frunet":
         _log(cfg, weights.describe())
     _log(cfg, f"kvd demo: phantom {phantom.name}, camera {cfg.width_px}x{cfg.height_px} px")
@@ -251,7 +257,7 @@ def run_demo(cfg: DemoConfig) -> DemoResult:
     ends: list[int] = []  # index of each episode's last video frame
     for target in cfg.targets:
         policy = policies[target]
-        env_cfg = policy.config.env_config()
+        env_cfg = policy.config.env
         overrides: dict[str, Any] = {
             "target": target,
             "tip_source": "detector" if cfg.tip == "yolo" else "oracle",
@@ -263,12 +269,12 @@ def run_demo(cfg: DemoConfig) -> DemoResult:
         t0 = time.perf_counter()
         env = make_run_env(policy, tap, device=cfg.device, **overrides)
         sec["models"] += time.perf_counter() - t0
-        max_steps = cfg.max_steps or env_cfg.max_episode_steps
+        max_steps = cfg.max_steps or env_cfg.task.max_episode_steps
         rec.trail = []
         unwrapped = env.unwrapped
         _log(
             cfg,
-            f"{target}: policy {policy.model_path.name} ({policy.config.variant}, "
+            f"{target}: policy {policy.model_path.name} ({policy.config.variant.name}, "
             f"{policy.model.num_timesteps} training steps)",
         )
 
@@ -302,7 +308,7 @@ def run_demo(cfg: DemoConfig) -> DemoResult:
                 seed=cfg.seed,
                 meta={
                     "policy": str(policy.model_path),
-                    "variant": policy.config.variant,
+                    "variant": policy.config.variant.name,
                     "target": target,
                     "demo": True,
                 },
@@ -333,7 +339,7 @@ def run_demo(cfg: DemoConfig) -> DemoResult:
     t0 = time.perf_counter()
     tap.reset(seed=cfg.seed)
     background = tap.capture()
-    table = demo_table(res, summaries, {t: policies[t].config.variant for t in cfg.targets})
+    table = demo_table(res, summaries, {t: policies[t].config.variant.name for t in cfg.targets})
     from kvd.atomic import write_json, write_text
 
     write_text(

@@ -7,17 +7,21 @@ import json
 import sys
 from pathlib import Path
 
-_TARGETS = ("LSA", "LCA", "BCA")
-# The baseline's SB3 CnnPolicy costs ~0.4 s per gradient step at 80x80x3 and batch 64 on this
-# CPU (measured under load) against ~0.03 s for the MLP on encoder features: one update per
-# 4 env steps keeps the same env-step budget and CathSim's input within a few hours at 0.1x.
+from kvd.agents.run_folder import RunFolder
+from kvd.config import PAPER_VARIANTS, VARIANT_NAMES
+from kvd.constants import ANY_TARGET
+from kvd.constants import TARGETS as _TARGETS
+from kvd.seeds import RESERVED_PHANTOM_SEEDS, VALIDATION_EPISODE_SEED, reserved
+
+# The baseline's SB3 CnnPolicy on raw 80x80x3 frames costs an order of magnitude more per
+# gradient step than the MLP on encoder features: one update per 4 env steps keeps the same
+# env-step budget and CathSim's input affordable.
 _BASELINE_BATCH = 64
 _BASELINE_TRAIN_FREQ = 4
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add the top-level ``kvd eval``, ``kvd reproduce``, ``kvd table``, ``kvd plot-trajectories``."""
-    from kvd.agents.variants import ALL_VARIANT_NAMES, VARIANT_NAMES
     from kvd.cli.options import add_device_option
 
     p = subparsers.add_parser(
@@ -114,7 +118,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "(docs/cluster.md).",
     )
     p.add_argument("--targets", nargs="+", choices=_TARGETS, default=list(_TARGETS))
-    p.add_argument("--variants", nargs="+", choices=ALL_VARIANT_NAMES, default=list(VARIANT_NAMES))
+    p.add_argument("--variants", nargs="+", choices=VARIANT_NAMES, default=list(PAPER_VARIANTS))
     p.add_argument("--steps-scale", type=float, default=1.0)
     p.add_argument("--steps", type=int, default=None, help="steps of every run (overrides scale)")
     p.add_argument("--episodes", type=int, default=20, help="test episodes per run")
@@ -193,7 +197,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("run_dir", type=Path, help="`kvd train` run folder")
     p.add_argument("--top", type=int, default=5, help="candidates validated")
     p.add_argument("--episodes", type=int, default=100, help="validation episodes each")
-    p.add_argument("--first-seed", type=int, default=None, help="default: 20000")
+    p.add_argument(
+        "--first-seed", type=int, default=None, help=f"default: {VALIDATION_EPISODE_SEED}"
+    )
     p.add_argument("--target", choices=_TARGETS, default=None, help="default: the policy's")
     p.add_argument("--tip", choices=("oracle", "detector"), default="oracle")
     p.add_argument(
@@ -267,7 +273,7 @@ def _eval(args: argparse.Namespace) -> int:
             from kvd.evaluation.generalization import trained_target
 
             try:
-                any_target = trained_target(args.policy) == "any"
+                any_target = trained_target(args.policy) == ANY_TARGET
             except (FileNotFoundError, ValueError):
                 any_target = False  # not a policy: evaluate_policy says what is wrong
             targets = list(_TARGETS) if any_target else [None]
@@ -306,19 +312,18 @@ def _eval_phantoms(args: argparse.Namespace, base: Path) -> int:
         policy_paths,
         trained_target,
     )
-    from kvd.phantom.pool import RESERVED_SEEDS, reserved
 
     if args.episodes is not None:
         raise ValueError("--phantoms runs one episode per phantom and target; drop --episodes")
     seeds, folder = phantom_seeds_of(args, "run kvd eval without --phantoms")
     targets = args.targets or ([args.target] if args.target else None)
     if targets is None:
-        single = args.policy.is_file() or (args.policy / "config.json").is_file()
-        trained = trained_target(args.policy) if single else "any"
-        targets = list(_TARGETS) if trained == "any" else [trained]
+        single = args.policy.is_file() or RunFolder(args.policy).has_config()
+        trained = trained_target(args.policy) if single else ANY_TARGET
+        targets = list(_TARGETS) if trained == ANY_TARGET else [trained]
     paths = policy_paths(args.policy, targets)
     if reserved(seeds):
-        r0, r1 = RESERVED_SEEDS
+        r0, r1 = RESERVED_PHANTOM_SEEDS
         print(f"note: seeds {r0}-{r1 - 1} are for independent checks only", file=sys.stderr)
     out = args.out or base / "generalization"
     report = evaluate_on_phantoms(
@@ -418,11 +423,10 @@ def phantom_seeds_of(args: argparse.Namespace, named_hint: str) -> tuple[list[in
 def _validation_phantoms(args: argparse.Namespace) -> tuple[list[int], Path | None]:
     """The phantom seeds (and pool) of ``select-checkpoint --phantoms``, refusing the reserved
     seeds."""
-    from kvd.phantom.pool import RESERVED_SEEDS, reserved
 
     seeds, folder = phantom_seeds_of(args, "run kvd select-checkpoint without --phantoms")
     if reserved(seeds):
-        r0, r1 = RESERVED_SEEDS
+        r0, r1 = RESERVED_PHANTOM_SEEDS
         raise ValueError(
             f"seeds {r0}-{r1 - 1} are reserved for independent checks: choosing a checkpoint "
             "on them would tune on the check"

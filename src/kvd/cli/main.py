@@ -70,7 +70,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``kvd`` console script."""
     _set_threads()
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args, extra = parser.parse_known_args(argv)
+    if extra:
+        if not getattr(args, "accepts_settings", False):
+            parser.parse_args(argv)  # argparse's own error for the unknown arguments
+        args.settings = extra  # `kvd train --section.field VALUE`
     func = getattr(args, "func", None)
     if func is None:
         group_parser = getattr(args, "_group_parser", None)

@@ -9,12 +9,13 @@ from pathlib import Path
 from kvd.cli import perception_common as shared
 from kvd.cli.options import add_device_option
 from kvd.cli.perception_labels import add_tip_args
+from kvd.seeds import TIP_EVAL_PHANTOM_SEED
 
 # Phantom seeds of the detector's own data: training 8000 + 1000 * seed (below the range
 # 10000-99999 kept for independent checks), evaluation in the perception evaluation's set
 # (``kvd.perception.segmentation.dataset.EVAL_SEED_BASE`` = 9,000,000 and up).
 TRAIN_PHANTOM_SEED0 = 8_000
-EVAL_PHANTOM_SEED0 = 9_100_000
+EVAL_PHANTOM_SEED0 = TIP_EVAL_PHANTOM_SEED
 
 
 TRAIN_TIP_HELP = """\

@@ -35,7 +35,9 @@ def _folder(path: Path | None) -> Path:
 
 
 def _build(args: argparse.Namespace) -> int:
-    from kvd.phantom.pool import RESERVED_SEEDS, PhantomPool, reserved
+    from kvd.phantom.pool import PhantomPool
+    from kvd.seeds import RESERVED_PHANTOM_SEEDS as RESERVED_SEEDS
+    from kvd.seeds import reserved
 
     lo, hi = args.seeds
     if not 0 <= lo < hi:

@@ -11,6 +11,9 @@ from typing import Any
 
 import numpy as np
 
+from kvd.config import EnvConfig
+from kvd.constants import TARGETS
+
 # Emulated firmware runs the sim's physics when a motion ends, before it sends DONE (tens to
 # hundreds of ms on a loaded machine): give the host link more patience than a real robot needs.
 _EMULATED_ROBOT_TIMEOUTS_MS = {"reply_timeout_ms": 2000.0, "done_margin_ms": 10_000.0}
@@ -39,9 +42,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         type=Path,
         help="`kvd train` run folder, SB3 .zip, or exported .pt",
     )
-    p.add_argument(
-        "--target", choices=("LSA", "LCA", "BCA"), default=None, help="default: the policy's"
-    )
+    p.add_argument("--target", choices=TARGETS, default=None, help="default: the policy's")
     p.add_argument("--out", type=Path, default=Path("kvd_out/run"), help="output folder")
     p.add_argument("--config", type=Path, default=None, help="bench: bench.yaml")
     p.add_argument(
@@ -111,15 +112,16 @@ def _phantom(spec: str) -> Any:
         raise _SetupError(f"--phantom {spec!r}: {exc}") from exc
 
 
-def _sim_platform(args: argparse.Namespace, env_cfg: Any) -> Any:
+def _sim_platform(args: argparse.Namespace, env_cfg: EnvConfig) -> Any:
     """The sim bench at ``--width-px``, with the policy's env limits and camera noise model
-    (``NavEnvConfig.binned_noise``)."""
+    (``EnvConfig.camera.binned_noise``)."""
+    from kvd.envs import sim_camera
     from kvd.sim import SimPlatform
 
     phantom = _phantom(args.phantom)
     print(f"sim: phantom {phantom.name}, camera {args.width_px}x{args.height_px} px")
-    camera = env_cfg.camera(args.width_px, args.height_px)
-    return SimPlatform(phantom, camera=camera, limits=env_cfg.limits)
+    camera = sim_camera(env_cfg, args.width_px, args.height_px)
+    return SimPlatform(phantom, camera=camera, limits=env_cfg.task.limits)
 
 
 def _start_emulators(
@@ -220,7 +222,7 @@ def _bench_platform(
     args: argparse.Namespace,
     stack: contextlib.ExitStack,
     out: Path,
-    env_cfg: Any,
+    env_cfg: EnvConfig,
     target: str,
     overrides: dict[str, Any],
 ) -> tuple[Any, Any]:
@@ -257,18 +259,20 @@ def load_bench(args: argparse.Namespace, stack: contextlib.ExitStack, out: Path)
     return config, frame_source
 
 
-def bench_env_overrides(config: Any, env_cfg: Any, target: str, overrides: dict[str, Any]) -> None:
+def bench_env_overrides(
+    config: Any, env_cfg: EnvConfig, target: str, overrides: dict[str, Any]
+) -> None:
     """Check a policy's action scale against the bench's per-step limits and add the bench's
-    target pixel and movement range to the env ``overrides``."""
-    lim = config.limits
+    target pixel and movement range to the env ``overrides`` (flat env field names)."""
+    lim, task = config.limits, env_cfg.task
     if (
-        lim.max_translation_mm < env_cfg.max_translation_mm
-        or lim.max_rotation_deg < env_cfg.max_rotation_deg
+        lim.max_translation_mm < task.max_translation_mm
+        or lim.max_rotation_deg < task.max_rotation_deg
     ):
         raise _SetupError(
             f"the bench's per-step limits (S {lim.max_translation_mm:g} mm, R "
             f"{lim.max_rotation_deg:g} deg) are below the policy's action scale (S "
-            f"{env_cfg.max_translation_mm:g} mm, R {env_cfg.max_rotation_deg:g} deg)"
+            f"{task.max_translation_mm:g} mm, R {task.max_rotation_deg:g} deg)"
         )
     try:
         overrides["target_px"] = config.target_px(target)
@@ -358,7 +362,8 @@ def _env_overrides(
     bench_config: Any = None,
     log: bool = True,
 ) -> dict[str, Any]:
-    """``NavEnvConfig`` fields of the run: target, episode length, start, perception
+    """Env settings of the run by flat field name (:func:`kvd.config.migrate.flat_overrides`):
+    target, episode length, start, perception
     (``--seg-weights`` / ``--tip-weights``, else the bench config's, else the shipped)."""
     from kvd.perception.weights import resolve_weights
 
@@ -401,7 +406,8 @@ def _retract_at_end(platform: Any, odometry0_mm: float | None, step_mm: float) -
 
 
 def _run_checked(args: argparse.Namespace) -> int:
-    from kvd.evaluation.rollout import PlatformTap, load_policy, make_run_env, run_episode
+    from kvd.agents.loading import load_policy, make_run_env
+    from kvd.evaluation.rollout import PlatformTap, run_episode
     from kvd.evaluation.video import FrameRecorder
 
     if args.emulate and args.platform != "bench":
@@ -419,20 +425,21 @@ def _run_checked(args: argparse.Namespace) -> int:
     except (FileNotFoundError, ValueError) as exc:
         raise _SetupError(str(exc)) from exc
     tc = policy.config
-    target = args.target or (tc.target if tc.target in ("LSA", "LCA", "BCA") else None)
+    target = args.target or (tc.target if tc.target in TARGETS else None)
     if target is None:
         raise _SetupError(
             "the policy was trained on any target (one policy for all three): choose one with "
             "--target LSA|LCA|BCA"
         )
-    env_cfg = tc.env_config()
-    max_steps = args.max_steps or env_cfg.max_episode_steps
+    env_cfg = tc.env
+    max_steps = args.max_steps or env_cfg.task.max_episode_steps
     if not 1 <= max_steps <= 100_000:
         raise _SetupError(f"--max-steps must be in [1, 100000], got {max_steps}")
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
     print(
-        f"policy: {policy.model_path} (variant {tc.variant}, encoder {tc.encoder}, "
+        f"policy: {policy.model_path} (variant {tc.variant.name}, "
+        f"encoder {env_cfg.observation.encoder}, "
         f"trained on {tc.target}); target {target}; {args.platform}"
     )
     overrides = _env_overrides(args, target, max_steps, log=args.platform == "sim")
@@ -451,7 +458,7 @@ def _run_checked(args: argparse.Namespace) -> int:
         unwrapped = env.unwrapped
         rec = FrameRecorder(None if args.no_frames else out, args.video_width_px, args.show)
         state: dict[str, Any] = {"trajectory": None, "odometry0_mm": None}
-        s_mm = float(env_cfg.max_translation_mm)
+        s_mm = float(env_cfg.task.max_translation_mm)
 
         def on_reset(traj: Any, frame: np.ndarray | None) -> None:
             state["trajectory"] = traj

@@ -36,6 +36,7 @@ from urllib.parse import urlsplit
 
 from kvd.console.session import ConsoleError, ConsoleSession
 from kvd.console.view import OVERLAYS, encode_jpeg, render_view
+from kvd.evaluation.rollout import to_jsonable
 
 CONSOLE_HINT = 'pip install "kvd[console]"  (or: pip install fastapi uvicorn websockets)'
 try:  # at module level: FastAPI reads the endpoints' annotations from this module's names
@@ -279,8 +280,6 @@ async def _command(session: ConsoleSession, ws: Any, msg: dict[str, Any], link: 
         except Exception as exc:
             out = {"type": "result", "id": ref, "ok": False, "error": str(exc)}
         with contextlib.suppress(Exception):  # the page may be gone
-            from kvd.evaluation.rollout import to_jsonable
-
             await ws.send_text(json.dumps(to_jsonable(out)))
 
     try:

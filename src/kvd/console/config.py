@@ -7,6 +7,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from kvd.console.motion import ChunkConfig
+from kvd.seeds import TRAINING_EVAL_EPISODE_SEED
 
 
 class ConsoleError(Exception):
@@ -67,10 +68,11 @@ class ConsoleConfig:
             v = getattr(self, name)
             if not (isinstance(v, int) and lo <= v <= hi):
                 raise ValueError(f"ConsoleConfig.{name} must be an int in [{lo}, {hi}], got {v!r}")
-        if not (isinstance(self.first_seed, int) and 0 <= self.first_seed < 10000):
+        top = TRAINING_EVAL_EPISODE_SEED  # trials are test episodes (kvd.seeds)
+        if not (isinstance(self.first_seed, int) and 0 <= self.first_seed < top):
             raise ValueError(
-                "ConsoleConfig.first_seed must be in [0, 10000) (seeds 10000-99999 are kept "
-                f"for independent checks), got {self.first_seed!r}"
+                f"ConsoleConfig.first_seed must be in [0, {top}) (the test episodes' seeds; the "
+                f"others are the training evaluations' and validation's), got {self.first_seed!r}"
             )
 
 

@@ -39,10 +39,12 @@ from typing import Any
 
 import numpy as np
 
+from kvd.config import EnvConfig
+
 MINARI_HINT = 'pip install "kvd[console]"  (or: pip install "minari>=0.5" "h5py>=3.8")'
 
 # Environment names of the registered nav env ids, by (observation, reward); a knowledge
-# state vector adds "State" (kvd/GuidewireNavState-v0 is the explicit + PNR one).
+# state vector adds "State" (kvd/GuidewireNavState-v1 is the explicit + PNR one).
 _ENV_NAMES = {
     ("explicit", "pnr"): "GuidewireNav",
     ("raw", "euclidean"): "GuidewireNavRaw",
@@ -64,11 +66,12 @@ def require_minari() -> Any:
     return minari
 
 
-def env_name(env_config: Any) -> str:
-    """The env name of a nav env config: its registered id's (``GuidewireNav``,
+def env_name(env_config: EnvConfig) -> str:
+    """The env name of a nav env config's variant: its registered id's (``GuidewireNav``,
     ``GuidewireNavState`` ...), or one built the same way for the other combinations."""
-    base = _ENV_NAMES.get((env_config.observation, env_config.reward), "GuidewireNavCustom")
-    return base + ("State" if env_config.knowledge_state else "")
+    v = env_config.variant
+    base = _ENV_NAMES.get((v.observation, v.reward), "GuidewireNavCustom")
+    return base + ("State" if v.knowledge_state else "")
 
 
 def _missing(value: Any) -> Any:

@@ -29,6 +29,7 @@ import threading
 from collections.abc import Callable
 from dataclasses import dataclass
 
+from kvd.evaluation.rollout import retract
 from kvd.platform import MotionReport, Platform, PlatformWrapper
 from kvd.robot import ActionLimits
 
@@ -153,8 +154,6 @@ class StoppablePlatform(PlatformWrapper):
         Raises:
             MotionStopped: A STOP came before or during the retraction.
         """
-        from kvd.evaluation.rollout import retract
-
         if self.interrupt.is_set():
             raise MotionStopped("STOP: the reset did not start")
         if abs(self.inner.accumulated_translation_mm) > 1e-6:

@@ -14,7 +14,7 @@ from collections.abc import Callable
 from typing import Any
 
 from kvd.experts.scripted import RelayedWire as ConsoleWire
-from kvd.experts.scripted import Send, StopDriving
+from kvd.experts.scripted import Send, StopDriving, drive_to_target
 from kvd.platform import MotionReport
 
 __all__ = ["ConsoleWire", "Send", "StopDriving", "drive"]
@@ -41,8 +41,6 @@ def drive(
     Returns:
         ``(ScriptedResult or None when stopped early, moves sent)``.
     """
-    from kvd.experts.scripted import drive_to_target
-
     wire = ConsoleWire(sim, send)
     try:
         return drive_to_target(wire, target, config, on_step=on_step), wire.moves

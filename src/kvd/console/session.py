@@ -40,11 +40,15 @@ import gymnasium as gym
 import numpy as np
 
 from kvd import atomic
+from kvd.config import EnvConfig, to_dict
+from kvd.config.migrate import flat_overrides
 from kvd.console.config import ConsoleConfig, ConsoleError, PolicyChoice
+from kvd.console.demos import env_name
 from kvd.console.motion import StoppablePlatform
 from kvd.console.trials import trial_path
 from kvd.console.view import ViewFrame, mask_contours
-from kvd.envs import TARGETS, GuidewireNavEnv, NavEnvConfig
+from kvd.constants import TARGETS
+from kvd.envs import GuidewireNavEnv
 from kvd.evaluation.rollout import (
     PlatformTap,
     Trajectory,
@@ -121,7 +125,9 @@ class _Trial:
     last_info: dict[str, Any] = field(default_factory=dict)
 
 
-EnvOverrides = Callable[[str, NavEnvConfig], dict[str, Any]]
+#: ``(target, env config) -> env settings`` of a trial: flat field names (``tip_source=...``) or
+#: sections (``task={...}``), as :func:`kvd.config.migrate.flat_overrides` reads them.
+EnvOverrides = Callable[[str, EnvConfig], dict[str, Any]]
 
 
 @dataclass(frozen=True)
@@ -143,9 +149,9 @@ class ConsoleSession:
         out_dir: The session folder (trials, demonstrations).
         manual_env: The nav env config of manual trials (its target and step limit are set
             per trial).
-        env_overrides: ``(target, env config) -> NavEnvConfig overrides`` of a trial's env
-            (tip source, segmenter weights, the bench's target pixel and range); may raise
-            ``ValueError`` to refuse the target.
+        env_overrides: ``(target, env config) -> env settings`` of a trial's env
+            (:data:`EnvOverrides`: tip source, segmenter weights, the bench's target pixel and
+            range); may raise ``ValueError`` to refuse the target.
         policies: The policies the page offers.
         config: Console behaviour.
         demos: A :class:`kvd.console.demos.DemonstrationWriter`, or None to record none.
@@ -162,7 +168,7 @@ class ConsoleSession:
         platform: Platform,
         out_dir: str | Path,
         *,
-        manual_env: NavEnvConfig | None = None,
+        manual_env: EnvConfig | None = None,
         env_overrides: EnvOverrides | None = None,
         policies: list[PolicyChoice] | None = None,
         config: ConsoleConfig | None = None,
@@ -175,7 +181,7 @@ class ConsoleSession:
         self.config = config or ConsoleConfig()
         self.out_dir = Path(out_dir)
         self.out_dir.mkdir(parents=True, exist_ok=True)
-        self.manual_env = manual_env or NavEnvConfig()
+        self.manual_env = manual_env or EnvConfig()
         self.env_overrides = env_overrides or (lambda target, cfg: {})
         self.policies = {p.name: p for p in (policies or [])}
         self.demos = demos
@@ -186,7 +192,7 @@ class ConsoleSession:
         self.inner = platform
         self.platform = StoppablePlatform(
             platform,
-            limits or self.manual_env.limits,
+            limits or self.manual_env.task.limits,
             self.config.chunk,
             interrupt=self.interrupt,
             on_chunk=self._on_chunk,
@@ -511,7 +517,7 @@ class ConsoleSession:
             "started_at": _dt.datetime.now().isoformat(timespec="seconds"),
             "info": self.info,
             "config": dataclasses.asdict(self.config),
-            "manual_env": dataclasses.asdict(self.manual_env),
+            "manual_env": to_dict(self.manual_env),
             "policies": {
                 n: {k: str(v) for k, v in p.paths.items()} for n, p in self.policies.items()
             },
@@ -638,13 +644,13 @@ class ConsoleSession:
         if policy is None:
             cfg = self.manual_env
             over = self.env_overrides(target, cfg)
-            cfg = dataclasses.replace(
-                cfg, **over, target=target, max_episode_steps=self.config.manual_max_steps
+            cfg = cfg.replace(**flat_overrides(over)).replace(
+                task={"target": target, "max_episode_steps": self.config.manual_max_steps}
             )
             env: Any = _NavRecorder(GuidewireNavEnv(cfg, platform=self.tap))
             loaded = None
         else:
-            from kvd.evaluation.rollout import load_policy, make_run_env
+            from kvd.agents.loading import load_policy, make_run_env  # torch and SB3
 
             path = self.policies[policy].path_for(target)
             if policy not in self._loaded or self._loaded[policy][0] != path:
@@ -655,7 +661,7 @@ class ConsoleSession:
                 except (FileNotFoundError, ValueError) as exc:
                     raise ConsoleError(f"policy {policy}: {exc}") from exc
             loaded = self._loaded[policy]
-            env_cfg = loaded[1].config.env_config()
+            env_cfg = loaded[1].config.env
             over = self.env_overrides(target, env_cfg)
             try:
                 env = make_run_env(
@@ -773,7 +779,7 @@ class ConsoleSession:
                 raise ConsoleError(msg)
             self._event("warning", msg)
             return None
-        cfg = t.env.unwrapped.config
+        cfg = t.env.unwrapped.config.task
         s_mm, r_deg = cfg.max_translation_mm, cfg.max_rotation_deg
         if abs(translation_mm) > s_mm + 1e-9 or abs(rotation_deg) > r_deg + 1e-9:
             raise ConsoleError(
@@ -885,8 +891,9 @@ class ConsoleSession:
             # The operator's increments are small steps: give the rest of the trial the
             # manual step limit (the env reads its config at every step).
             nav = t.env.unwrapped
-            limit = max(nav.config.max_episode_steps, t.traj.n_steps + self.config.manual_max_steps)
-            nav.config = dataclasses.replace(nav.config, max_episode_steps=limit)
+            steps = nav.config.task.max_episode_steps
+            limit = max(steps, t.traj.n_steps + self.config.manual_max_steps)
+            nav.config = nav.config.replace(task={"max_episode_steps": limit})
             self._changed()
         self._event("info", f"trial {t.number}: the operator took over at step {t.takeover_step}")
 
@@ -918,8 +925,6 @@ class ConsoleSession:
             self._jog.pending = None
         minari_ref = None
         if t.episode is not None and t.episode.n_steps > 0:
-            from kvd.console.demos import env_name
-
             nav = t.env.unwrapped
             try:
                 did, index = self.demos.write(
@@ -972,7 +977,7 @@ class ConsoleSession:
             raise ConsoleError(f"trial {t.number} is running: STOP it before retracting")
         if self._odometry0 is not None and hasattr(self.inner, "resync_translation"):
             self.inner.resync_translation(self._odometry0)
-        step = self.manual_env.max_translation_mm
+        step = self.manual_env.task.max_translation_mm
         with self._lock:
             self._busy = "retracting"
             self._changed()
@@ -1066,13 +1071,19 @@ def _fail(fut: Future, text: str) -> int:
     return 1
 
 
-def _env_kwargs(cfg: NavEnvConfig) -> dict[str, Any]:
-    """The scalar fields of a nav env config (the dataset's description names them)."""
+def _env_kwargs(cfg: EnvConfig) -> dict[str, Any]:
+    """The scalar settings of a nav env config by dotted path (``task.target`` ...; the
+    dataset's description names them)."""
     out: dict[str, Any] = {}
-    for f in dataclasses.fields(cfg):
-        v = getattr(cfg, f.name)
-        if isinstance(v, (int, float, str, bool)) or v is None:
-            out[f.name] = v
-        elif isinstance(v, tuple) and all(isinstance(x, (int, float)) for x in v):
-            out[f.name] = list(v)
+
+    def walk(data: dict[str, Any], prefix: str) -> None:
+        for k, v in data.items():
+            if isinstance(v, dict):
+                walk(v, f"{prefix}{k}.")
+            elif isinstance(v, (int, float, str, bool)) or v is None:
+                out[prefix + k] = v
+            elif isinstance(v, list) and all(isinstance(x, (int, float)) for x in v):
+                out[prefix + k] = list(v)
+
+    walk(to_dict(cfg), "")
     return out

@@ -16,12 +16,8 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from kvd.envs.observations import (
-    ExplicitMarks,
-    disc_mask,
-    explicit_observation,
-    resize_gray_to_rgb,
-)
+from kvd.config import ExplicitMarks
+from kvd.envs.observations import disc_mask, explicit_observation, resize_gray_to_rgb
 from kvd.evaluation.video import PATH_RADIUS_PX, TARGET_RADIUS_PX, TIP_RADIUS_PX
 
 #: Overlay names the page can switch.
@@ -75,7 +71,7 @@ def mask_contours(mask: np.ndarray, tolerance_px: float = 1.0) -> tuple[np.ndarr
 
 
 # Path and target discs of the current trial at the current view size: drawn once, blended
-# into every frame (the path has ~1000 points; drawing its discs per frame cost ~100 ms).
+# into every frame (the path has ~1000 points: drawing its discs per frame is slow).
 _LAYER_CACHE: OrderedDict[tuple, tuple[np.ndarray, np.ndarray]] = OrderedDict()
 
 

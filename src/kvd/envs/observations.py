@@ -3,56 +3,13 @@
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
+from kvd.config.env import ExplicitMarks
+
 OBSERVATION_MODELS = ("raw", "explicit")
-
-
-@dataclass(frozen=True)
-class ExplicitMarks:
-    """Colours, radii and blending factors of the explicit observation (paper eq. for I').
-
-    Radii are in pixels of the observation image (the encoder's input), chosen so the marks
-    stay visible after the frame is shrunk: at 128 px a 3 px disc is ~1.5 mm of phantom.
-
-    Attributes:
-        tip_radius_px: R1 around the tip.
-        target_radius_px: R2 around the target.
-        path_radius_px: R3 around every path point.
-        tip_rgb: C1.
-        target_rgb: C2.
-        path_rgb: C3.
-        tip_alpha: alpha1 in [0, 1].
-        target_alpha: alpha2 in [0, 1].
-        path_alpha: alpha3 in [0, 1].
-    """
-
-    tip_radius_px: float = 3.0
-    target_radius_px: float = 3.0
-    path_radius_px: float = 1.5
-    tip_rgb: tuple[int, int, int] = (255, 0, 0)
-    target_rgb: tuple[int, int, int] = (0, 255, 0)
-    path_rgb: tuple[int, int, int] = (0, 96, 255)
-    tip_alpha: float = 0.8
-    target_alpha: float = 0.8
-    path_alpha: float = 0.6
-
-    def __post_init__(self) -> None:
-        for name in ("tip_radius_px", "target_radius_px", "path_radius_px"):
-            v = getattr(self, name)
-            if not (math.isfinite(v) and 0 < v <= 64):
-                raise ValueError(f"ExplicitMarks.{name} must be in (0, 64], got {v!r}")
-        for name in ("tip_alpha", "target_alpha", "path_alpha"):
-            v = getattr(self, name)
-            if not (math.isfinite(v) and 0 <= v <= 1):
-                raise ValueError(f"ExplicitMarks.{name} must be in [0, 1], got {v!r}")
-        for name in ("tip_rgb", "target_rgb", "path_rgb"):
-            v = getattr(self, name)
-            if len(v) != 3 or not all(0 <= int(c) <= 255 for c in v):
-                raise ValueError(f"ExplicitMarks.{name} must be 3 values in [0, 255], got {v!r}")
 
 
 def resize_gray_to_rgb(frame: np.ndarray, width_px: int, height_px: int) -> np.ndarray:

@@ -17,17 +17,13 @@ from kvd.evaluation.metrics import (
     summarize,
 )
 from kvd.evaluation.rollout import (
-    LoadedPolicy,
     PlatformTap,
     Retraction,
     StepEvent,
     Trajectory,
     find_tap,
-    load_policy,
-    make_run_env,
     policy_action,
     record_step,
-    resolve_policy_files,
     retract,
     run_episode,
     start_episode,
@@ -42,7 +38,8 @@ from kvd.evaluation.tables import (
 )
 
 # Plots and the reproduce driver import matplotlib / SB3: import them from their modules
-# (kvd.evaluation.plots, kvd.evaluation.reproduce).
+# (kvd.evaluation.plots, kvd.evaluation.reproduce). Loading a trained policy is
+# kvd.agents.loading's (load_policy, make_run_env).
 __all__ = [
     "METRIC_NAMES",
     "TABLE_COLUMNS",
@@ -63,17 +60,13 @@ __all__ = [
     "retracement_distance_mm",
     "success",
     "summarize",
-    "LoadedPolicy",
     "PlatformTap",
     "Retraction",
     "StepEvent",
     "Trajectory",
     "find_tap",
-    "load_policy",
-    "make_run_env",
     "policy_action",
     "record_step",
-    "resolve_policy_files",
     "retract",
     "run_episode",
     "start_episode",

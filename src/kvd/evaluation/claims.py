@@ -24,8 +24,10 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
-PC_VARIANTS = ("pc", "pc+eo", "pc+pnr", "kvd")
-PAPER_VARIANTS = ("baseline", *PC_VARIANTS)
+from kvd.config import PAPER_VARIANTS, VARIANTS
+
+#: The paper's variants with the pre-trained CNN (all but the baseline).
+PC_VARIANTS = tuple(v for v in PAPER_VARIANTS if VARIANTS[v].pretrained_cnn)
 CLAIMS: dict[str, str] = {
     "baseline_lowest_sr": "Baseline has the lowest SR",
     "pc_all_100": "Every PC variant at 100% SR",

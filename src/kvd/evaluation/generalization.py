@@ -3,7 +3,7 @@ movement over the BDA-star path length, retraction, and a picture of every faile
 
 One deterministic test episode per (phantom, target), phantoms ``Phantom.random(seed)``.
 The protocol cannot leak: the phantom seeds a policy trained on are in its config
-(``TrainConfig.env["phantom_seeds"]``, also inside an exported ``.pt``), and
+(``TrainConfig.env.phantoms.seeds``, also inside an exported ``.pt``), and
 :func:`check_unseen` refuses any overlap. ``kvd eval --phantoms`` and
 ``python -m benchmarks.generalization`` both run :func:`evaluate_on_phantoms`.
 """
@@ -19,12 +19,21 @@ from typing import Any
 
 import numpy as np
 
-from kvd.evaluation.rollout import to_jsonable
+from kvd.agents.run_folder import RunFolder, training_seed_ranges
+from kvd.config import TrainConfig, from_dict
+from kvd.constants import ANY_TARGET, ARCH_TYPES, SUCCESS_REGIONS, TARGETS
+from kvd.envs import sim_camera
+from kvd.evaluation.metrics import episode_metrics
+from kvd.evaluation.plots import plot_trajectories
+from kvd.evaluation.rollout import PlatformTap, run_episode, to_jsonable
+from kvd.phantom import Phantom
+from kvd.phantom.geometry import build_vessels
+from kvd.phantom.phantom import classify_arch, draw_params, read_meta
+from kvd.phantom.pool import PhantomPool, _arch_type_of
+from kvd.sim import SimPlatform
 
-TARGETS = ("LSA", "LCA", "BCA")
-#: ``NavEnvConfig.success_region`` values, each reported as ``sr_REGION_T``.
-REGIONS = ("point", "section")
-ARCH_TYPES = ("I", "II", "III", "bovine")
+#: ``EnvConfig.task.success_region`` values, each reported as ``sr_REGION_T``.
+REGIONS = SUCCESS_REGIONS
 #: z of a two-sided 95% interval.
 Z95 = 1.959963984540054
 #: Frame size the shipped YOLOv8 detector needs (``kvd.evaluation.reproduce``).
@@ -68,7 +77,7 @@ def policy_paths(source: str | Path, targets: Sequence[str]) -> dict[str, Path]:
     src = Path(source)
     if not src.exists():
         raise FileNotFoundError(f"policy not found: {src}")
-    if src.is_dir() and not (src / "config.json").is_file():
+    if src.is_dir() and not RunFolder(src).has_config():
         any_file = src / "nav_any.pt"
         out = {}
         for t in targets:
@@ -81,7 +90,7 @@ def policy_paths(source: str | Path, targets: Sequence[str]) -> dict[str, Path]:
             out[t] = p
         return out
     trained = trained_target(src)
-    wrong = [t for t in targets if trained != "any" and t != trained]
+    wrong = [t for t in targets if trained != ANY_TARGET and t != trained]
     if wrong:
         raise ValueError(
             f"{src} was trained on {trained} only, not {', '.join(wrong)}: give a policy trained "
@@ -90,31 +99,28 @@ def policy_paths(source: str | Path, targets: Sequence[str]) -> dict[str, Path]:
     return {t: src for t in targets}
 
 
-def _config_json(source: Path) -> dict[str, Any]:
+def _train_config(source: Path) -> TrainConfig:
+    """The training config of a policy file or run folder, without loading its weights."""
     if source.suffix == ".pt":
         import torch
 
         payload = torch.load(source, map_location="cpu", weights_only=True)
-        return dict(payload.get("config", {})) if isinstance(payload, dict) else {}
-    from kvd.evaluation.rollout import resolve_policy_files
-
-    _, cfg = resolve_policy_files(source)
-    return json.loads(cfg.read_text(encoding="utf-8"))
+        data = dict(payload.get("config", {})) if isinstance(payload, dict) else {}
+        return from_dict(TrainConfig, data)
+    folder = RunFolder(source) if source.is_dir() else RunFolder.of_model(source)
+    return folder.read_config()
 
 
 def trained_target(source: str | Path) -> str:
     """The target a policy trained on (``any`` for ``--target any``/``random``)."""
-    t = str(_config_json(Path(source)).get("target", "LSA"))
-    return "any" if t == "random" else t
+    return _train_config(Path(source)).target
 
 
-def training_phantoms(config: Any) -> tuple[tuple[int, int] | None, str]:
+def training_phantoms(config: TrainConfig) -> tuple[tuple[int, int] | None, str]:
     """``(random seeds [low, high) or None, named phantom)`` a ``TrainConfig`` trained on."""
-    env = config.env if hasattr(config, "env") else dict(config.get("env", {}))
-    seeds = env.get("phantom_seeds")
-    return (None if seeds is None else (int(seeds[0]), int(seeds[1]))), str(
-        env.get("phantom", "arch-I")
-    )
+    phantoms = config.env.phantoms
+    seeds = phantoms.seeds
+    return (None if seeds is None else (int(seeds[0]), int(seeds[1]))), phantoms.name
 
 
 def check_unseen(policies: Mapping[str, Any], seeds: Iterable[int]) -> None:
@@ -128,8 +134,6 @@ def check_unseen(policies: Mapping[str, Any], seeds: Iterable[int]) -> None:
         ValueError: Names the policy, its training seeds (its own and those of the run
             its weights were started from, ``init_from``) and the overlap.
     """
-    from kvd.agents.sac import training_seed_ranges
-
     wanted = sorted(set(int(s) for s in seeds))
     for name, policy in policies.items():
         own, _ = training_phantoms(policy.config)
@@ -151,13 +155,7 @@ def check_unseen(policies: Mapping[str, Any], seeds: Iterable[int]) -> None:
 def arch_type_of_seed(seed: int, pool: Any = None) -> str:
     """Arch type of ``Phantom.random(seed)`` without building its SDF (or from a pool)."""
     if pool is not None and pool.has(seed):
-        from kvd.phantom.phantom import read_meta
-        from kvd.phantom.pool import _arch_type_of
-
         return _arch_type_of(read_meta(pool.path(seed)))
-    from kvd.phantom.geometry import build_vessels
-    from kvd.phantom.phantom import classify_arch, draw_params
-
     params = draw_params(seed)
     if params.bovine:
         return "bovine"
@@ -215,7 +213,7 @@ class EpisodeRecord:
             stuck in a wrong branch), ``pulled_out`` (a pull past its backward end) or
             ``timed_out`` (the step limit).
         reached_point: The tip came within delta of the target point at some step (the
-            paper's criterion, ``NavEnvConfig.success_region='point'``); None for a trajectory
+            paper's criterion, ``EnvConfig.task.success_region='point'``); None for a trajectory
             recorded before both were measured.
         reached_section: The same for the target's cross-section of the lumen
             (``success_region='section'``). Whichever one the policy's env ends episodes on is
@@ -465,7 +463,7 @@ def evaluate_on_phantoms(
         episode_seed: Reset seed of every episode (start rotation, jitter, sensor noise).
         pool_dir: Load the phantoms from this pool (built there when missing); None builds
             them in memory.
-        success_region: What ends an episode (``NavEnvConfig.success_region``): None (the
+        success_region: What ends an episode (``EnvConfig.task.success_region``): None (the
             policy's own), ``'point'`` or ``'section'``. Both are reported either way;
             ``'point'`` gives both exactly for any policy (the section contains the point, so
             a ``'point'`` episode is the ``'section'`` one up to its first step there).
@@ -477,11 +475,7 @@ def evaluate_on_phantoms(
     """
     from tqdm import tqdm
 
-    from kvd.evaluation.metrics import episode_metrics
-    from kvd.evaluation.plots import plot_trajectories
-    from kvd.evaluation.rollout import PlatformTap, load_policy, make_run_env, run_episode
-    from kvd.phantom import Phantom
-    from kvd.sim import SimPlatform
+    from kvd.agents.loading import load_policy, make_run_env  # torch and SB3
 
     if tip not in ("oracle", "detector"):
         raise ValueError(f"tip must be 'oracle' or 'detector', got {tip!r}")
@@ -507,8 +501,6 @@ def evaluate_on_phantoms(
         seg_weights = str(DEFAULT_WEIGHTS)
     pool = None
     if pool_dir is not None:
-        from kvd.phantom.pool import PhantomPool
-
         pool = PhantomPool(pool_dir)
     report = GeneralizationReport(
         meta={
@@ -533,12 +525,12 @@ def evaluate_on_phantoms(
         arch = phantom.arch_type
         for path, targets in by_policy.items():
             policy = loaded[path]
-            env_cfg = policy.config.env_config()
-            w, h = env_cfg.render_width_px, env_cfg.render_height_px
+            env_cfg = policy.config.env
+            w, h = env_cfg.camera.render_width_px, env_cfg.camera.render_height_px
             if tip == "detector" and w < DETECTOR_FRAME_PX[0]:
                 w, h = DETECTOR_FRAME_PX
             tap = PlatformTap(
-                SimPlatform(phantom, camera=env_cfg.camera(w, h), limits=env_cfg.limits)
+                SimPlatform(phantom, camera=sim_camera(env_cfg, w, h), limits=env_cfg.task.limits)
             )
             region: dict[str, Any] = (
                 {} if success_region is None else {"success_region": success_region}

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -10,11 +9,15 @@ from typing import Any
 import numpy as np
 
 from kvd.atomic import write_json, write_text
+from kvd.config import EnvConfig
+from kvd.constants import TARGETS
+from kvd.envs import sim_camera
 from kvd.evaluation.metrics import episode_metrics, summarize
-from kvd.evaluation.rollout import PlatformTap, Trajectory, to_jsonable
+from kvd.evaluation.rollout import PlatformTap, Trajectory, run_episode, to_jsonable
 from kvd.evaluation.tables import metrics_table
+from kvd.phantom import Phantom
+from kvd.sim import SimPlatform
 
-TARGETS = ("LSA", "LCA", "BCA")
 PlatformFactory = Callable[[], Any]
 
 
@@ -23,17 +26,16 @@ PlatformFactory = Callable[[], Any]
 DETECTOR_FRAME_PX = (2448, 2048)
 
 
-def sim_platform(env_cfg: Any, tip: str = "oracle") -> Any:
+def sim_platform(env_cfg: EnvConfig, tip: str = "oracle") -> SimPlatform:
     """The sim platform a policy trained on: the env config's phantom, camera and range
     (rendered at least at the detector's frame size when the detector finds the tip)."""
-    from kvd.phantom import Phantom
-    from kvd.sim import SimPlatform
-
-    w, h = env_cfg.render_width_px, env_cfg.render_height_px
+    w, h = env_cfg.camera.render_width_px, env_cfg.camera.render_height_px
     if tip == "detector" and w < DETECTOR_FRAME_PX[0]:
         w, h = DETECTOR_FRAME_PX
-    camera = env_cfg.camera(w, h)
-    return SimPlatform(Phantom.named(env_cfg.phantom), camera=camera, limits=env_cfg.limits)
+    camera = sim_camera(env_cfg, w, h)
+    return SimPlatform(
+        Phantom.named(env_cfg.phantoms.name), camera=camera, limits=env_cfg.task.limits
+    )
 
 
 def evaluate_policy(
@@ -69,11 +71,11 @@ def evaluate_policy(
             env config (phantom, camera size, movement range).
         progress: Show a tqdm bar over the episodes.
         binned_noise: Sim camera noise binned from the full-resolution sensor
-            (``NavEnvConfig.binned_noise``) or not; None: as the policy trained.
+            (``EnvConfig.camera.binned_noise``) or not; None: as the policy trained.
         device: Torch device of the policy, encoder and perception networks (resolved,
             :func:`kvd.device.resolve_device`).
         segmenter: ``"oracle"`` (the sim's lumen mask) or ``"frunet"`` (the shipped FR-UNet).
-        success_region: What ends an episode (``NavEnvConfig.success_region``); None: the
+        success_region: What ends an episode (``EnvConfig.task.success_region``); None: the
             policy's own.
 
     Returns:
@@ -85,7 +87,7 @@ def evaluate_policy(
     """
     from tqdm import tqdm
 
-    from kvd.evaluation.rollout import load_policy, make_run_env, run_episode
+    from kvd.agents.loading import load_policy, make_run_env  # torch and SB3
 
     if tip not in ("oracle", "detector"):
         raise ValueError(f"evaluate_policy: tip must be 'oracle' or 'detector', got {tip!r}")
@@ -103,9 +105,9 @@ def evaluate_policy(
             f"evaluate_policy: target must be one of {TARGETS}, got {target!r} (an any-target "
             "policy needs a target)"
         )
-    env_cfg = tc.env_config()
+    env_cfg = tc.env
     if binned_noise is not None:
-        env_cfg = dataclasses.replace(env_cfg, binned_noise=binned_noise)
+        env_cfg = env_cfg.replace(camera={"binned_noise": binned_noise})
     platform = platform_factory() if platform_factory is not None else sim_platform(env_cfg, tip)
     tap = PlatformTap(platform)
     seg_weights = None
@@ -129,13 +131,13 @@ def evaluate_policy(
         "policy": str(policy_path),
         "model_path": str(policy.model_path),
         "num_timesteps": int(policy.model.num_timesteps),
-        "variant": tc.variant,
+        "variant": tc.variant.name,
         "trained_target": tc.target,
         "target": target,
         "tip": tip,
         "segmenter": segmenter,
-        "binned_noise": env_cfg.binned_noise,
-        "success_region": getattr(env.unwrapped, "config", env_cfg).success_region,
+        "binned_noise": env_cfg.camera.binned_noise,
+        "success_region": env.unwrapped.config.task.success_region,
         "seeds": [first_seed, first_seed + episodes - 1],
     }
 
@@ -146,7 +148,7 @@ def evaluate_policy(
             cv2.imwrite(str(out / "background.png"), frame)
 
     trajs: list[Trajectory] = []
-    bar = tqdm(range(episodes), desc=f"test {tc.variant} {target}", disable=not progress)
+    bar = tqdm(range(episodes), desc=f"test {tc.variant.name} {target}", disable=not progress)
     try:
         for i in bar:
             seed = first_seed + i
@@ -161,7 +163,7 @@ def evaluate_policy(
     summary = summarize([episode_metrics(t) for t in trajs])
     summary["meta"] = meta
     write_json(out / "metrics.json", to_jsonable(summary), indent=1)
-    title = f"# {tc.variant} on {target} ({tip} tip, {episodes} episodes)\n\n"
+    title = f"# {tc.variant.name} on {target} ({tip} tip, {episodes} episodes)\n\n"
     write_text(out / "metrics.md", title + metrics_table(summary))
     return summary
 

@@ -7,6 +7,8 @@ from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
+from kvd.evaluation.metrics import METRIC_NAMES
+
 #: Metrics bounded to a range: their interval is clipped to it.
 BOUNDS = {"sr_pct": (0.0, 100.0)}
 
@@ -73,8 +75,6 @@ def aggregate_seeds(
     A cell's sample is the test mean of each seed that has the cell; targets and variants keep
     the order they first appear in.
     """
-    from kvd.evaluation.metrics import METRIC_NAMES
-
     names = tuple(keys) if keys is not None else tuple(METRIC_NAMES)
     cells: dict[str, dict[str, list[tuple[int, Mapping[str, Any]]]]] = {}
     for seed in sorted(per_seed):

@@ -3,7 +3,7 @@
 The periodic evaluations during training use few episodes (5-20), so several checkpoints of
 a good run tie at 100% and the tie-break (mean reward) is noise: on LSA the checkpoint it chose
 tested at 90% where a later one tested at 100%. Choosing among the top checkpoints on many more
-episodes, seeded apart from the training evaluations (10000+) and the test (0..N-1), takes
+episodes, seeded apart from the training evaluations and the test (:mod:`kvd.seeds`), takes
 the choice off that noise without looking at the test.
 """
 
@@ -16,11 +16,14 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
+from kvd.agents.run_folder import RunFolder
 from kvd.atomic import write_json
+from kvd.constants import ANY_TARGET, TARGETS
+from kvd.evaluation import generalization, policy_eval
+from kvd.seeds import VALIDATION_EPISODE_SEED
 
-#: First reset seed of the validation episodes: apart from the test (0..) and the periodic
-#: training evaluations (10000..).
-VALIDATION_FIRST_SEED = 20_000
+#: First reset seed of the validation episodes (:data:`kvd.seeds.VALIDATION_EPISODE_SEED`).
+VALIDATION_FIRST_SEED = VALIDATION_EPISODE_SEED
 
 
 @dataclass(frozen=True)
@@ -38,7 +41,7 @@ class CheckpointScore:
         val_sr_point: On unseen phantoms, the share whose tip came within delta of the target
             point (the paper's success); nan where not measured.
         val_sr_section: The same for the target's cross-section of the lumen
-            (``NavEnvConfig.success_region``); nan where not measured.
+            (``EnvConfig.task.success_region``); nan where not measured.
     """
 
     steps: int
@@ -63,8 +66,6 @@ def _validate(zip_path: Path, out: Path, **eval_kw: Any) -> dict[str, Any]:
     """The validation summary of one checkpoint (``eval_kw``: :func:`evaluate_policy`'s
     keywords), reusing a finished one with the same seeds, tip and target that is newer than
     the checkpoint (a run trained again into the same folder rewrites its checkpoints)."""
-    from kvd.evaluation.reproduce import evaluate_policy
-
     done = out / "metrics.json"
     if done.is_file() and done.stat().st_mtime >= zip_path.stat().st_mtime:
         summary: dict[str, Any] = json.loads(done.read_text("utf-8"))
@@ -79,7 +80,7 @@ def _validate(zip_path: Path, out: Path, **eval_kw: Any) -> dict[str, Any]:
             return summary
     if out.exists():
         shutil.rmtree(out)  # no episode files of an earlier validation left beside the new ones
-    return evaluate_policy(zip_path, out, **eval_kw)
+    return policy_eval.evaluate_policy(zip_path, out, **eval_kw)
 
 
 def select_checkpoint(
@@ -105,7 +106,7 @@ def select_checkpoint(
     these seeds apart from the ones the policy is tested on.
 
     Candidates are the checkpoints with a periodic evaluation, ranked by its success rate, then
-    mean reward, then step (:func:`kvd.agents.sac.evaluated_checkpoints`). Each runs
+    mean reward, then step (:meth:`kvd.agents.run_folder.RunFolder.evaluated_checkpoints`). Each runs
     ``episodes`` deterministic episodes with reset seeds ``first_seed ..`` (as ``kvd eval``),
     written to ``RUN/validation/sac_N_steps/``; a finished validation with the same seeds is
     reused, so an interrupted selection loses only the checkpoint it was on. The choice is
@@ -135,22 +136,20 @@ def select_checkpoint(
         ValueError: Bad ``top``/``episodes``, a run without evaluated checkpoints, or a run
             trained on random targets validated without ``target``.
     """
-    from kvd.agents.sac import TrainConfig, evaluated_checkpoints
-    from kvd.envs import TARGETS
-
     if not (isinstance(top, int) and top >= 1):
         raise ValueError(f"select_checkpoint: top must be an int >= 1, got {top!r}")
     if not (isinstance(episodes, int) and episodes >= 1):
         raise ValueError(f"select_checkpoint: episodes must be an int >= 1, got {episodes!r}")
     run = Path(run_dir)
-    rows = evaluated_checkpoints(run)
+    folder = RunFolder(run)
+    rows = folder.evaluated_checkpoints()
     if not rows:
         raise ValueError(
             f"select_checkpoint: {run} has no checkpoint with a periodic evaluation "
             "(checkpoints/sac_N_steps.zip and eval/evaluations.npz; train with --eval-every "
             "a multiple of --checkpoint-every)"
         )
-    trained = TrainConfig.from_json((run / "config.json").read_text("utf-8")).target
+    trained = folder.read_config().target
     ranked = sorted(rows, key=lambda t: (t[2], t[3], t[0]), reverse=True)[:top]
     if phantom_seeds is not None:
         return _select_on_phantoms(
@@ -164,7 +163,7 @@ def select_checkpoint(
         )
     # A run trained on one target keeps its validation in RUN/validation; other targets
     # (a run trained on random targets) get a folder each.
-    folder = run / "validation" if target == trained else run / "validation" / target
+    out_dir = folder.validation_dir if target == trained else folder.validation_dir / target
     eval_kw = dict(
         target=target,
         episodes=episodes,
@@ -175,7 +174,7 @@ def select_checkpoint(
     )
     scores = []
     for steps, zip_path, sr, reward in ranked:
-        summary = _validate(zip_path, folder / zip_path.stem, **eval_kw)
+        summary = _validate(zip_path, out_dir / zip_path.stem, **eval_kw)
         m = summary["metrics"]
         validation = (
             m["sr_pct"]["mean"] / 100.0,
@@ -193,7 +192,7 @@ def select_checkpoint(
         "chosen": chosen.to_dict(),
         "candidates": [c.to_dict() for c in scores],
     }
-    write_json(folder / "selection.json", record, indent=1)
+    write_json(out_dir / "selection.json", record, indent=1)
     return chosen, scores
 
 
@@ -208,9 +207,6 @@ def _select_on_phantoms(
     progress: bool,
 ) -> tuple[CheckpointScore, list[CheckpointScore]]:
     """:func:`select_checkpoint` on unseen phantoms (``phantom_seeds``)."""
-    from kvd.envs import TARGETS
-    from kvd.evaluation.generalization import evaluate_on_phantoms
-
     if not seeds:
         raise ValueError("select_checkpoint: phantom_seeds is empty")
     if target is not None:
@@ -234,7 +230,7 @@ def _select_on_phantoms(
         if report is None:
             if out.exists():
                 shutil.rmtree(out)
-            rep = evaluate_on_phantoms(
+            rep = generalization.evaluate_on_phantoms(
                 {t: zip_path for t in targets}, seeds, out, tip=tip, pool_dir=pool_dir,
                 progress=progress,
             )  # fmt: skip
@@ -261,13 +257,13 @@ def _select_on_phantoms(
         "seeds": [min(seeds), max(seeds)],
         "phantom_seeds": list(seeds),
         "tip": tip,
-        "target": targets[0] if len(targets) == 1 else "any",
+        "target": targets[0] if len(targets) == 1 else ANY_TARGET,
         "chosen": chosen.to_dict(),
         "candidates": [c.to_dict() for c in scores],
     }
     write_json(folder / "selection.json", record, indent=1)
     # `kvd export-policy --validated` reads RUN/validation/selection.json.
-    write_json(run / "validation" / "selection.json", record, indent=1)
+    write_json(RunFolder(run).selection, record, indent=1)
     return chosen, scores
 
 

@@ -7,6 +7,8 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
+from kvd.config import VARIANTS
+
 
 @dataclass(frozen=True)
 class Column:
@@ -44,15 +46,9 @@ EXTRA_COLUMNS: tuple[Column, ...] = (
 )
 TABLE_COLUMNS: tuple[Column, ...] = PAPER_COLUMNS + EXTRA_COLUMNS
 
-# Paper's method names and which of PC / EO / PNR each variant has on.
+# Which of PC / EO / PNR each variant has on (kvd+state and state are not in the paper).
 VARIANT_FLAGS: dict[str, tuple[bool, bool, bool]] = {
-    "baseline": (False, False, False),
-    "pc": (True, False, False),
-    "pc+eo": (True, True, False),
-    "pc+pnr": (True, False, True),
-    "kvd": (True, True, True),
-    "kvd+state": (True, True, True),  # kvd plus the knowledge state vector (not in the paper)
-    "state": (False, False, True),  # the knowledge state vector alone (not in the paper)
+    name: (v.pretrained_cnn, v.explicit_observation, v.path_reward) for name, v in VARIANTS.items()
 }
 
 

@@ -9,6 +9,9 @@ from typing import Any
 
 import numpy as np
 
+from kvd.config import ExplicitMarks
+from kvd.envs.observations import explicit_observation, resize_gray_to_rgb
+
 # Mark radii (px of the viewing frames, ~612 px wide): the encoder's 3 px are too small to see.
 TIP_RADIUS_PX, TARGET_RADIUS_PX, PATH_RADIUS_PX = 6.0, 8.0, 2.0
 FPS = 2.0
@@ -82,8 +85,6 @@ class FrameRecorder:
         keep: bool = False,
         frame_prefix: str = "step_",
     ) -> None:
-        from kvd.envs.observations import ExplicitMarks
-
         self.out = out
         self.width_px = width_px
         self.keep = keep
@@ -106,8 +107,6 @@ class FrameRecorder:
         if frame is None or (self.out is None and not self.show and not self.keep):
             return
         import cv2
-
-        from kvd.envs.observations import explicit_observation, resize_gray_to_rgb
 
         h, w = frame.shape[:2]
         s = min(1.0, self.width_px / w)

@@ -26,6 +26,7 @@ from typing import Any
 
 import numpy as np
 
+from kvd.envs.task import SECTION_AXIS_BACK, TargetSection
 from kvd.experts.steering import Steering, rotate, unit
 from kvd.phantom.navigation import (
     WALL_MARGIN_SAMPLES,
@@ -443,29 +444,24 @@ class _Driver:
         return self.section_distance(tip) <= self.tol
 
     @functools.cached_property
-    def _section(self) -> tuple[np.ndarray, float]:
-        """The target's cross-section: the unit axis of the branch there (in the image plane
-        unless ``in_plane`` is False) and the chord's half-length, mm."""
+    def section(self) -> TargetSection:
+        """The target's cross-section of the lumen (:class:`kvd.envs.task.TargetSection`, mm):
+        across the branch at the target, in the image plane unless ``in_plane`` is False."""
         target = self.locator.target
         v = self.locator.vessels[target]
         s = self.locator.arclength[target]
         i = int(np.argmin(np.abs(s - self.locator.target_s)))
-        j = int(np.argmin(np.abs(s - (self.locator.target_s - 2.0 * self.tol))))
+        j = int(np.argmin(np.abs(s - (self.locator.target_s - SECTION_AXIS_BACK * self.tol))))
         axis = v.centerline_mm[i] - v.centerline_mm[min(j, i - 1) if i > 0 else 0]
+        goal = self.goal
         if self.cfg.in_plane:
-            axis = axis[:2]
-        norm = float(np.linalg.norm(axis))
-        axis = axis / norm if norm > 0 else np.eye(len(axis))[0]
-        return axis, min(float(v.radius_mm[i]), 1.5 * self.tol)
+            axis, goal = axis[:2], goal[:2]
+        return TargetSection.through(goal, axis, float(v.radius_mm[i]), self.tol)
 
     def section_distance(self, tip_mm: np.ndarray) -> float:
         """Tip to the target's cross-section of the lumen (a chord in the image plane, or a
         disc in 3D), mm."""
-        axis, half = self._section
-        d = (np.asarray(tip_mm, dtype=np.float64) - self.goal)[: len(axis)]
-        along = float(d @ axis)
-        across = float(np.linalg.norm(d - along * axis))
-        return float(np.hypot(along, max(0.0, across - half)))
+        return self.section.distance_mm(tip_mm)
 
     def distance(self, tip_mm: np.ndarray) -> float:
         """Tip-to-target distance: in the image plane (as the paper measures it) or in 3D."""

@@ -11,8 +11,8 @@ name and moved into place with ``os.replace``, so an interrupted build leaves on
 files and resumes where it stopped; concurrent builders of the same seed write the same
 content.
 
-Seeds 10000-99999 are reserved for independent checks (:data:`RESERVED_SEEDS`): nothing may
-train, tune or choose on them (:func:`check_training_seeds`).
+Seeds 10000-99999 are reserved for independent checks (:data:`kvd.seeds.RESERVED_PHANTOM_SEEDS`): nothing may
+train, tune or choose on them (:func:`kvd.seeds.check_training_seeds`).
 """
 
 from __future__ import annotations
@@ -36,7 +36,6 @@ from kvd import atomic
 from kvd.phantom.phantom import _FORMAT_VERSION, GENERATOR_VERSION, Phantom, read_meta
 
 #: ``[low, high)`` of the ``Phantom.random`` seeds kept for independent checks.
-RESERVED_SEEDS = (10_000, 100_000)
 MANIFEST = "manifest.json"
 POOL_FORMAT = "kvd-phantom-pool-v1"
 #: The modules whose code makes a phantom (geometry, validation, random draws, lumen SDF,
@@ -97,27 +96,6 @@ def default_pool_dir() -> Path:
         return Path(env)
     cache = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
     return Path(cache) / "kvd" / "phantoms"
-
-
-def reserved(seeds: Iterable[int]) -> list[int]:
-    """The seeds among ``seeds`` that are reserved for independent checks."""
-    lo, hi = RESERVED_SEEDS
-    return [s for s in seeds if lo <= s < hi]
-
-
-def check_training_seeds(low: int, high: int, what: str = "training") -> None:
-    """Refuse ``[low, high)`` for ``what`` when it overlaps :data:`RESERVED_SEEDS`.
-
-    Raises:
-        ValueError: Says which seeds and what to use instead.
-    """
-    lo, hi = RESERVED_SEEDS
-    if low < hi and high > lo:
-        a, b = max(low, lo), min(high, hi) - 1
-        raise ValueError(
-            f"phantom seeds {low}-{high - 1} include {a}-{b}: seeds {lo}-{hi - 1} are reserved "
-            f"for independent checks and must not be used for {what}; use seeds below {lo}"
-        )
 
 
 def check_phantom(phantom: Phantom) -> list[str]:

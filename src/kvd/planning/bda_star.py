@@ -4,13 +4,14 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import cast
 
 import numba
 import numpy as np
 
+from kvd.config.env import PlannerConfig
 from kvd.planning.mask import PlanningError, as_vessel_mask
 from kvd.planning.ndt import (
-    NDT_METHODS,
     NDTMethod,
     boundary_distance,
     normalized_distance_transform,
@@ -20,45 +21,6 @@ from kvd.planning.ndt import (
 _DX = np.array([1, 1, 0, -1, -1, -1, 0, 1], dtype=np.int64)
 _DY = np.array([0, 1, 1, 1, 0, -1, -1, -1], dtype=np.int64)
 _LEN = np.array([1.0, math.sqrt(2.0)] * 4, dtype=np.float64)
-
-
-@dataclass(frozen=True)
-class PlannerConfig:
-    """Settings of the BDA-star planner.
-
-    Attributes:
-        boundary_weight: ``w`` of paper eq. 2 (paper: 2); 0 gives plain A*.
-        snap_tolerance_px: A start/goal outside the vessel moves to the nearest vessel pixel
-            if that is at most this far, else planning fails.
-        resample_spacing_px: Spacing of :attr:`PlannedPath.resampled_px`.
-        ndt_method: NDT normalization, ``"local"`` or ``"paper"`` (see
-            :func:`kvd.planning.ndt.normalized_distance_transform`).
-    """
-
-    boundary_weight: float = 2.0
-    snap_tolerance_px: float = 20.0
-    resample_spacing_px: float = 10.0
-    ndt_method: NDTMethod = "local"
-
-    def __post_init__(self) -> None:
-        if not (math.isfinite(self.boundary_weight) and 0.0 <= self.boundary_weight <= 1e3):
-            raise ValueError(
-                f"PlannerConfig.boundary_weight must be in [0, 1000], got {self.boundary_weight}"
-            )
-        if not (math.isfinite(self.snap_tolerance_px) and self.snap_tolerance_px >= 0.0):
-            raise ValueError(
-                f"PlannerConfig.snap_tolerance_px must be finite and >= 0, "
-                f"got {self.snap_tolerance_px}"
-            )
-        if not (math.isfinite(self.resample_spacing_px) and self.resample_spacing_px > 0.0):
-            raise ValueError(
-                f"PlannerConfig.resample_spacing_px must be finite and > 0, "
-                f"got {self.resample_spacing_px}"
-            )
-        if self.ndt_method not in NDT_METHODS:
-            raise ValueError(
-                f"PlannerConfig.ndt_method must be one of {NDT_METHODS}, got {self.ndt_method!r}"
-            )
 
 
 @dataclass(frozen=True, eq=False)  # eq on array fields would raise; compare fields instead
@@ -309,7 +271,9 @@ class BDAStarPlanner:
             boundary_distance(self.mask) if boundary_px is None else boundary_px.astype(np.float32)
         )
         self.ndt = (
-            normalized_distance_transform(self.mask, self.config.ndt_method, dist=self.boundary_px)
+            normalized_distance_transform(
+                self.mask, cast(NDTMethod, self.config.ndt_method), dist=self.boundary_px
+            )
             if ndt is None
             else ndt.astype(np.float32)
         )

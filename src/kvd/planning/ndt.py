@@ -8,10 +8,10 @@ import cv2
 import numba
 import numpy as np
 
+from kvd.config.env import NDT_METHODS
 from kvd.planning.mask import PlanningError, as_vessel_mask
 
 NDTMethod = Literal["local", "paper"]
-NDT_METHODS: tuple[str, ...] = ("local", "paper")
 
 # A pixel is a medial-axis candidate when no 8-neighbour's inscribed disc swallows its own,
 # i.e. D rises towards every neighbour by less than this fraction of the step length. EDT is

@@ -5,12 +5,13 @@ from __future__ import annotations
 import hashlib
 import math
 from collections import OrderedDict
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import dataclass
 from typing import Any, Protocol
 
 import cv2
 import numpy as np
 
+from kvd.config.appearance import Appearance, AppearanceConfig
 from kvd.platform import Calibration
 
 
@@ -99,144 +100,6 @@ class CameraConfig:
     def binning(self) -> float:
         """Sensor pixels per frame pixel along a row (1.0 without ``sensor_width_px``)."""
         return 1.0 if self.sensor_width_px is None else self.sensor_width_px / self.width_px
-
-
-@dataclass(frozen=True)
-class Appearance:
-    """One concrete look of the bench (what ``AppearanceConfig.sample`` draws).
-
-    Gray levels are fractions of full scale before the global brightness/contrast.
-
-    Attributes:
-        brightness: Added to every level (fraction of full scale).
-        contrast: Levels are scaled about mid-gray by this factor.
-        noise_sigma: Standard deviation of the sensor noise (gray levels of 255).
-        blur_sigma_mm: Lens/focus blur (Gaussian sigma on the phantom plane).
-        vignetting: Fractional darkening at the image corners from the ring light.
-        shift_mm: Phantom offset (x, y) from the nominal pose on the plane.
-        scale: Magnification relative to the nominal view (camera height jitter).
-        background_level: Light table behind the phantom.
-        silicone_level: The silicone block.
-        lumen_level: Lumen (fluid-filled, slightly darker).
-        wall_level: Bright rim of the vessel wall just outside the lumen.
-        outline_level: Thin dark line at the lumen boundary.
-        wire_level: Wire shaft.
-        tip_level: Distal tip (darker than the shaft).
-        light_gradient: Side light: relative brightness change across the image along
-            ``light_angle_deg`` (0: the ring light alone; 0.4: one side 40% brighter than the
-            other). Not randomized in training (see :func:`foreign_style`).
-        light_angle_deg: Direction the side light comes from (0: from the right, 90: from
-            the top), degrees.
-    """
-
-    brightness: float = 0.0
-    contrast: float = 1.0
-    noise_sigma: float = 3.0
-    blur_sigma_mm: float = 0.08
-    vignetting: float = 0.25
-    shift_mm: tuple[float, float] = (0.0, 0.0)
-    scale: float = 1.0
-    background_level: float = 0.86
-    silicone_level: float = 0.80
-    lumen_level: float = 0.68
-    wall_level: float = 0.93
-    outline_level: float = 0.50
-    wire_level: float = 0.16
-    tip_level: float = 0.06
-    light_gradient: float = 0.0
-    light_angle_deg: float = 0.0
-
-    def __post_init__(self) -> None:
-        if not (0 <= self.light_gradient <= 1.5):
-            raise ValueError(
-                f"Appearance.light_gradient must be in [0, 1.5], got {self.light_gradient!r}"
-            )
-        if not math.isfinite(self.light_angle_deg):
-            raise ValueError(
-                f"Appearance.light_angle_deg must be finite, got {self.light_angle_deg!r}"
-            )
-        if not (0.2 <= self.contrast <= 5):
-            raise ValueError(f"Appearance.contrast must be in [0.2, 5], got {self.contrast!r}")
-        if not (-0.5 <= self.brightness <= 0.5):
-            raise ValueError(
-                f"Appearance.brightness must be in [-0.5, 0.5], got {self.brightness!r}"
-            )
-        if not (0 <= self.noise_sigma <= 40):
-            raise ValueError(f"Appearance.noise_sigma must be in [0, 40], got {self.noise_sigma!r}")
-        if not (0 <= self.blur_sigma_mm <= 2):
-            raise ValueError(
-                f"Appearance.blur_sigma_mm must be in [0, 2], got {self.blur_sigma_mm!r}"
-            )
-        if not (0 <= self.vignetting < 1):
-            raise ValueError(f"Appearance.vignetting must be in [0, 1), got {self.vignetting!r}")
-        if not (0.5 <= self.scale <= 2):
-            raise ValueError(f"Appearance.scale must be in [0.5, 2], got {self.scale!r}")
-        for f in fields(self):
-            if f.name.endswith("_level") and not (0 <= getattr(self, f.name) <= 1):
-                raise ValueError(
-                    f"Appearance.{f.name} must be in [0, 1], got {getattr(self, f.name)!r}"
-                )
-
-
-@dataclass(frozen=True)
-class AppearanceConfig:
-    """Ranges for appearance randomization (perception training); each is (low, high).
-
-    Attributes:
-        brightness: Range of ``Appearance.brightness``.
-        contrast: Range of ``Appearance.contrast``.
-        noise_sigma: Range of ``Appearance.noise_sigma``.
-        blur_sigma_mm: Range of ``Appearance.blur_sigma_mm``.
-        vignetting: Range of ``Appearance.vignetting``.
-        shift_mm: Largest |offset| of the phantom on each plane axis.
-        scale: Range of ``Appearance.scale``.
-        base: The appearance the sampled fields are drawn into (gray levels, side light);
-            the default is the nominal look, whose levels training never changes.
-    """
-
-    brightness: tuple[float, float] = (-0.08, 0.08)
-    contrast: tuple[float, float] = (0.8, 1.2)
-    noise_sigma: tuple[float, float] = (1.0, 7.0)
-    blur_sigma_mm: tuple[float, float] = (0.0, 0.2)
-    vignetting: tuple[float, float] = (0.1, 0.4)
-    shift_mm: float = 3.0
-    scale: tuple[float, float] = (0.97, 1.03)
-    base: Appearance = field(default_factory=Appearance)
-
-    def __post_init__(self) -> None:
-        for name in (
-            "brightness",
-            "contrast",
-            "noise_sigma",
-            "blur_sigma_mm",
-            "vignetting",
-            "scale",
-        ):
-            lo, hi = getattr(self, name)
-            if not (math.isfinite(lo) and math.isfinite(hi) and lo <= hi):
-                raise ValueError(
-                    f"AppearanceConfig.{name} must be a (low, high) pair with low <= high"
-                )
-        if not (0 <= self.shift_mm <= 50):
-            raise ValueError(f"AppearanceConfig.shift_mm must be in [0, 50], got {self.shift_mm!r}")
-
-    def sample(self, rng: np.random.Generator) -> Appearance:
-        """Draw one appearance; the same rng state gives the same appearance."""
-
-        def u(pair: tuple[float, float]) -> float:
-            return float(rng.uniform(pair[0], pair[1]))
-
-        shift = rng.uniform(-self.shift_mm, self.shift_mm, size=2)
-        return replace(
-            self.base,
-            brightness=u(self.brightness),
-            contrast=u(self.contrast),
-            noise_sigma=u(self.noise_sigma),
-            blur_sigma_mm=u(self.blur_sigma_mm),
-            vignetting=u(self.vignetting),
-            shift_mm=(float(shift[0]), float(shift[1])),
-            scale=u(self.scale),
-        )
 
 
 #: A bench look that appearance randomization never produces (``AppearanceConfig()`` keeps

@@ -166,7 +166,7 @@ class _Monitor:
             # A worker that died (and waits for Ray's retry) stops writing its progress.
             age = time.time() - float(prog.get("time", time.time()))
             stale = f", no news for {fmt_s(age)}" if age > max(60.0, 6 * self.every_s) else ""
-            steps = f"{prog.get('steps', 0)}/{spec.config.total_steps}"
+            steps = f"{prog.get('steps', 0)}/{spec.config.run.steps}"
             detail.append(f"{spec.name} {steps}{speed}{stale}")
         where = f" ({'; '.join(detail)})" if detail else ""
         _log(f"[{fmt_s(time.perf_counter() - self.t0)}] {self.counts()}{where}")

@@ -10,9 +10,12 @@ import tempfile
 import time
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
+from kvd.agents.envs import make_env
+from kvd.agents.run_folder import RunFolder
+from kvd.agents.train import make_model
+from kvd.config import TrainConfig
 from kvd.evaluation.reproduce.plan import RunSpec
 
 PlatformFactory = Callable[[], Any]
@@ -33,7 +36,7 @@ class SpeedProbe:
 
 
 def probe_speed(
-    config: Any,
+    config: TrainConfig,
     steps: int,
     platform_factory: PlatformFactory | None = None,
     device: str = "cpu",
@@ -42,23 +45,20 @@ def probe_speed(
     update schedule (batch, train_freq, gradient_steps), on a throw-away model."""
     from stable_baselines3.common.vec_env import DummyVecEnv
 
-    from kvd.agents.sac import make_env, make_model
-
     half = max(steps // 2, 1)
-    n_learn = max(half, 3 * config.train_freq)  # at least a few updates
+    n_learn = max(half, 3 * config.sac.train_freq)  # at least a few updates
     probe = dataclasses.replace(
         config,
-        learning_starts=half,
-        buffer_size=max(half + n_learn + 1, 64),
-        checkpoint_every=0,
-        eval_every=0,
-        progress=False,
+        sac=dataclasses.replace(
+            config.sac, learning_starts=half, buffer_size=max(half + n_learn + 1, 64)
+        ),
+        run=dataclasses.replace(config.run, checkpoint_every=0, eval_every=0, progress=False),
     )
     make = functools.partial(make_env, probe, platform_factory=platform_factory, device=device)
     env = DummyVecEnv([make])
     try:
         with tempfile.TemporaryDirectory() as tmp:
-            model = make_model(probe, env, Path(tmp), device)
+            model = make_model(probe, env, RunFolder(tmp), device)
             model.tensorboard_log = None
             t0 = time.perf_counter()
             model.learn(half)
@@ -118,7 +118,7 @@ class Estimator:
         p = self.probes.get(spec.variant)
         if p is None:
             return 0.0
-        return self.episodes * spec.config.env_config().max_episode_steps * p.env_step_s
+        return self.episodes * spec.config.env.task.max_episode_steps * p.env_step_s
 
     def _learn_s(self, variant: str) -> float | None:
         got = [s for s in self.measured.get(variant, []) if math.isfinite(s) and s > 0]
@@ -136,13 +136,13 @@ class Estimator:
             self.tests.setdefault(spec.variant, []).append(test_s)
         cfg = spec.config
         prior = self.probes.get(spec.variant)
-        steps = cfg.total_steps - done_before
+        steps = cfg.run.steps - done_before
         if steps <= 0 or train_s <= 0:
             return
         env_s = prior.env_step_s if prior else train_s / steps
-        ls = cfg.learning_starts
-        collect = max(min(ls, cfg.total_steps) - done_before, 0)
-        learn = max(cfg.total_steps - max(done_before, ls), 0)
+        ls = cfg.sac.learning_starts
+        collect = max(min(ls, cfg.run.steps) - done_before, 0)
+        learn = max(cfg.run.steps - max(done_before, ls), 0)
         if learn:  # a run that never learned says nothing about the learning speed
             learn_s = max((train_s - collect * env_s) / learn, env_s)
             self.probes[spec.variant] = SpeedProbe(env_s, learn_s)
@@ -167,8 +167,8 @@ class Estimator:
             rate = prog.get("learn_steps_per_s")
             left = 0.0
             if prog.get("phase") == "training":
-                if rate and steps >= cfg.learning_starts:
-                    left = (cfg.total_steps - steps) / rate
+                if rate and steps >= cfg.sac.learning_starts:
+                    left = (cfg.run.steps - steps) / rate
                 else:
                     est = self._estimate(spec, steps, live)
                     if est is None:
@@ -197,14 +197,12 @@ class Estimator:
             return None
         cfg = spec.config
         return SpeedProbe(p.env_step_s, learn_s).estimate_s(
-            done, cfg.total_steps, cfg.learning_starts
+            done, cfg.run.steps, cfg.sac.learning_starts
         )
 
     @staticmethod
     def _checkpoint_steps(spec: RunSpec) -> int:
-        from kvd.agents.sac import latest_checkpoint
-
-        ck = latest_checkpoint(spec.run_dir) if spec.state != "done" else None
+        ck = RunFolder(spec.run_dir).latest_checkpoint() if spec.state != "done" else None
         return ck[0] if ck else 0
 
     def text(self, waiting: Iterable[RunSpec], running: Mapping[RunSpec, dict[str, Any]]) -> str:

@@ -8,16 +8,22 @@ of seed S itself, is still used for seed S (resumed, skipped, tabled).
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import json
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from kvd.agents.variants import ALL_VARIANT_NAMES, VARIANT_NAMES
+from kvd.agents.run_folder import RunFolder
+from kvd.config import SCHEMA_VERSION, ConfigError, TrainConfig, from_dict
+from kvd.config.migrate import LEGACY_TRAIN_KEYS, legacy_env
+from kvd.config.variants import PAPER_VARIANTS, VARIANT_NAMES
+from kvd.constants import TARGETS
+from kvd.envs.observables import entry_names
 
-TARGETS = ("LSA", "LCA", "BCA")
 # Training budgets of the paper ("Experiments"): env steps per target.
 PAPER_STEPS = {"LSA": 150_000, "LCA": 300_000, "BCA": 300_000}
 TEST_DIR = "test"  # inside a run folder; "eval/" is the training-time EvalCallback's
@@ -30,22 +36,24 @@ class ReproduceConfig:
 
     Attributes:
         targets: Targets (rows of Table I are grouped by target).
-        variants: Ablation variants (``kvd.agents.VARIANT_NAMES``).
+        variants: Ablation variants (``kvd.config.VARIANT_NAMES``; default the paper's five).
         steps_scale: Training budget as a fraction of the paper's (150k LSA, 300k LCA/BCA).
         steps: Training steps of every run (overrides ``steps_scale``); None: scaled budget.
         episodes: Test episodes per run (paper: 20).
         seeds: Training seeds: one run per (target, variant, seed).
         tip: Tip source of the test episodes: ``"oracle"`` or ``"detector"``.
-        train_overrides: ``TrainConfig`` fields for every run (e.g. tiny nets in tests).
-        baseline_overrides: ``TrainConfig`` fields for the baseline only (its CnnPolicy on raw
-            frames costs far more per gradient step: batch, train_freq, obs size ...).
+        train_overrides: ``TrainConfig`` settings for every run (e.g. tiny nets in tests), by
+            dotted path (``"sac.batch_size"``, ``"env.task.max_episode_steps"``) or by the
+            flat names of schema 1 (``"batch_size"``, ``"obs_size_px"``, ``"env": {flat env
+            fields or sections}``): :func:`nested_overrides`.
+        baseline_overrides: The same for the baseline only (its CnnPolicy on raw frames costs
+            far more per gradient step: batch, train_freq, obs size ...).
         probe_steps: Env steps of the speed probe per variant before the up-front estimate
             (half without, half with gradient updates); 0 skips the probe. The first steps
-            carry one-off costs (segmentation, encoder tracing): 40 steps estimated 5h40m
-            for what 200 put at 2h34m.
+            carry one-off costs (segmentation, encoder tracing), so a short probe overestimates.
         progress: Show tqdm bars while training and testing (one local run at a time only).
         jobs: Local backend: runs trained and tested at once, each in its own process with
-            one thread (on this 2-core machine: 2).
+            one thread (at most the CPU cores).
         poll_s: Seconds between the status lines (running / done / failed, remaining time).
         device: ``auto``, ``cpu``, ``cuda`` or ``cuda:N`` for every run; resolved where the run
             executes (a Ray worker's GPU, not the driver's).
@@ -61,7 +69,7 @@ class ReproduceConfig:
     """
 
     targets: tuple[str, ...] = TARGETS
-    variants: tuple[str, ...] = VARIANT_NAMES
+    variants: tuple[str, ...] = PAPER_VARIANTS
     steps_scale: float = 1.0
     steps: int | None = None
     episodes: int = 20
@@ -86,11 +94,9 @@ class ReproduceConfig:
         bad = [t for t in self.targets if t not in TARGETS]
         if not self.targets or bad:
             raise ValueError(f"ReproduceConfig.targets must be some of {TARGETS}, got {bad}")
-        bad = [v for v in self.variants if v not in ALL_VARIANT_NAMES]
+        bad = [v for v in self.variants if v not in VARIANT_NAMES]
         if not self.variants or bad:
-            raise ValueError(
-                f"ReproduceConfig.variants must be some of {ALL_VARIANT_NAMES}, got {bad}"
-            )
+            raise ValueError(f"ReproduceConfig.variants must be some of {VARIANT_NAMES}, got {bad}")
         if not (math.isfinite(self.steps_scale) and 0 < self.steps_scale <= 10):
             raise ValueError(
                 f"ReproduceConfig.steps_scale must be in (0, 10], got {self.steps_scale!r}"
@@ -154,9 +160,23 @@ class ReproduceConfig:
             raise ValueError(
                 f"ReproduceConfig.max_retries must be an int in [0, 100], got {self.max_retries!r}"
             )
-        for name in ("target", "variant", "total_steps", "seed"):
-            if name in self.train_overrides or name in self.baseline_overrides:
-                raise ValueError(f"ReproduceConfig overrides must not set {name!r}")
+        for what, overrides in (
+            ("train_overrides", self.train_overrides),
+            ("baseline_overrides", self.baseline_overrides),
+        ):
+            try:
+                nested = nested_overrides(overrides)
+            except ValueError as exc:
+                raise ValueError(f"ReproduceConfig.{what}: {exc}") from None
+            for path in _PLAN_SETS:
+                if _get(nested, path) is not _MISSING:
+                    name = ".".join(path)
+                    raise ValueError(
+                        f"ReproduceConfig.{what} must not set {name!r} (the plan does)"
+                    )
+        for variant in dict.fromkeys((self.variants[0], *self.variants)):
+            if variant == "baseline" or variant == self.variants[0]:
+                self.train_config(self.targets[0], variant)  # overrides that do not validate
 
     def total_steps(self, target: str) -> int:
         """Training steps of a run on ``target``."""
@@ -164,33 +184,119 @@ class ReproduceConfig:
             return self.steps
         return max(int(round(PAPER_STEPS[target] * self.steps_scale)), 1)
 
-    def train_config(self, target: str, variant: str, seed: int | None = None) -> Any:
-        """The ``TrainConfig`` of one (target, variant, seed) run (seed None: the first)."""
-        from kvd.agents.sac import TrainConfig
+    def train_config(self, target: str, variant: str, seed: int | None = None) -> TrainConfig:
+        """The ``TrainConfig`` of one (target, variant, seed) run (seed None: the first).
 
-        extra = self.baseline_overrides if variant == "baseline" else {}
-        return TrainConfig(
-            target=target,
-            variant=variant,
-            total_steps=self.total_steps(target),
-            seed=self.seeds[0] if seed is None else seed,
-            progress=self.progress and self.jobs == 1 and self.backend == "local",
-            **{**self.train_overrides, **extra},
+        Raises:
+            ValueError: The overrides do not make a valid config (the message names the setting).
+        """
+        data: dict[str, Any] = {"schema_version": SCHEMA_VERSION}
+        merge(data, nested_overrides(self.train_overrides))
+        if variant == "baseline":
+            merge(data, nested_overrides(self.baseline_overrides))
+        merge(
+            data,
+            {
+                "env": {"task": {"target": target}, "observation": {"variant": variant}},
+                "run": {
+                    "steps": self.total_steps(target),
+                    "seed": self.seeds[0] if seed is None else seed,
+                    "progress": self.progress and self.jobs == 1 and self.backend == "local",
+                },
+            },
         )
+        try:
+            return from_dict(TrainConfig, data)
+        except ConfigError as exc:
+            raise ValueError(f"ReproduceConfig: {target} {variant}: {exc}") from None
 
 
-def saved_config(run_dir: Path) -> Any:
-    """The ``TrainConfig`` in ``run_dir/config.json``, or None."""
-    from kvd.agents.sac import TrainConfig
+# The settings the plan gives every run itself (overrides may not).
+_PLAN_SETS = (
+    ("env", "task", "target"),
+    ("env", "observation", "variant"),
+    ("run", "steps"),
+    ("run", "seed"),
+)
+_MISSING = object()
 
-    f = run_dir / "config.json"
-    return TrainConfig.from_json(f.read_text(encoding="utf-8")) if f.is_file() else None
+
+def _get(data: Mapping[str, Any], path: tuple[str, ...]) -> Any:
+    node: Any = data
+    for part in path:
+        if not isinstance(node, Mapping) or part not in node:
+            return _MISSING
+        node = node[part]
+    return node
+
+
+def merge(into: dict[str, Any], more: Mapping[str, Any]) -> dict[str, Any]:
+    """Merge the nested dict ``more`` into ``into`` (in place, ``more`` wins; returns ``into``)."""
+    for key, value in more.items():
+        if isinstance(value, Mapping) and isinstance(into.get(key), dict):
+            merge(into[key], value)
+        else:
+            into[key] = copy.deepcopy(dict(value) if isinstance(value, Mapping) else value)
+    return into
+
+
+def nested_overrides(overrides: Mapping[str, Any]) -> dict[str, Any]:
+    """``TrainConfig`` settings as the nested dict of the config's plain data.
+
+    A key is a dotted path (``"sac.batch_size"``, ``"env.task.max_episode_steps"``), a section
+    (``"sac": {...}``), or a flat name of schema 1 (``"batch_size"``, ``"total_steps"``:
+    :data:`kvd.config.migrate.LEGACY_TRAIN_KEYS`; ``"obs_size_px"``: the observation's width
+    and height; ``"env"``: a dict of flat env fields of schema 1 or of env sections).
+
+    Raises:
+        ValueError: A key that is none of these.
+    """
+    out: dict[str, Any] = {}
+    for key, value in overrides.items():
+        if key == "env" and isinstance(value, Mapping):
+            merge(out, {"env": _env_overrides(value)})
+        elif key in ("sac", "run") and isinstance(value, Mapping):
+            merge(out, {key: dict(value)})
+        elif key == "obs_size_px":
+            merge(out, {"env": {"observation": {"width_px": value, "height_px": value}}})
+        elif key in LEGACY_TRAIN_KEYS or "." in key:
+            path = LEGACY_TRAIN_KEYS[key] if key in LEGACY_TRAIN_KEYS else tuple(key.split("."))
+            node = out
+            for part in path[:-1]:
+                node = node.setdefault(part, {})
+            node[path[-1]] = copy.deepcopy(value)
+        else:
+            raise ValueError(
+                f"unknown setting {key!r}: give a dotted path (sac.batch_size, "
+                "env.task.target ...) or a schema-1 TrainConfig field"
+            )
+    return out
+
+
+def _env_overrides(env: Mapping[str, Any]) -> dict[str, Any]:
+    """Env settings, flat schema-1 fields (``max_episode_steps``, ``state_heading`` ...) or
+    sections (``task: {...}``), as env sections."""
+    sections = {"phantoms", "task", "observation", "knowledge", "camera", "randomization"}
+    nested = {k: v for k, v in env.items() if k in sections}
+    flat = {k: v for k, v in env.items() if k not in sections}
+    out = legacy_env(flat, "kvd") if flat else {}  # raises on an unknown field
+    out.get("observation", {}).pop("variant", None)  # the run's own variant decides
+    if not out.get("observation"):
+        out.pop("observation", None)
+    return merge(out, {k: dict(v) if isinstance(v, Mapping) else v for k, v in nested.items()})
+
+
+def saved_config(run_dir: Path) -> TrainConfig | None:
+    """The ``TrainConfig`` of the run in ``run_dir`` (``config.yaml``, or an older
+    ``config.json``), or None."""
+    folder = RunFolder(run_dir)
+    return folder.read_config() if folder.has_config() else None
 
 
 def _saved_seed(run_dir: Path) -> int | None:
     try:
-        return int(json.loads((run_dir / "config.json").read_text(encoding="utf-8"))["seed"])
-    except (OSError, ValueError, KeyError, TypeError):
+        return RunFolder(run_dir).read_config().run.seed
+    except (OSError, ValueError):  # no config, or one that does not read (ConfigError)
         return None
 
 
@@ -209,14 +315,15 @@ def training_state(run_dir: Path, config: Any) -> str:
         ValueError: The folder holds a finished run of another config and no checkpoint to
             extend it from (choose another output folder).
     """
-    from kvd.agents.sac import latest_checkpoint
-
+    folder = RunFolder(run_dir)
     saved = saved_config(run_dir)
-    final = run_dir / "final_model.zip"
+    final = folder.final_model
     if saved is not None and final.is_file():
-        if dataclasses.replace(saved, progress=config.progress) == config:
+        # How the run was shown and where it ran do not change what it trained.
+        keep = {"progress": config.run.progress, "device": config.run.device}
+        if dataclasses.replace(saved, run=dataclasses.replace(saved.run, **keep)) == config:
             return "done"
-    if latest_checkpoint(run_dir) is not None:
+    if folder.latest_checkpoint() is not None:
         return "resume"
     if final.is_file():
         raise ValueError(
@@ -228,7 +335,7 @@ def training_state(run_dir: Path, config: Any) -> str:
 
 def is_tested(test_dir: Path, run_dir: Path, episodes: int, tip: str) -> bool:
     """Whether ``test_dir`` holds a test of the run's current final model with these settings."""
-    f, model = test_dir / "metrics.json", run_dir / "final_model.zip"
+    f, model = test_dir / "metrics.json", RunFolder(run_dir).final_model
     if not (f.is_file() and model.is_file()) or f.stat().st_mtime < model.stat().st_mtime:
         return False
     saved = json.loads(f.read_text(encoding="utf-8"))
@@ -242,7 +349,7 @@ def is_tested(test_dir: Path, run_dir: Path, episodes: int, tip: str) -> bool:
     )
 
 
-@dataclass(frozen=True, eq=False)  # hashed by identity: its TrainConfig holds a dict
+@dataclass(frozen=True, eq=False)  # hashed by identity: its TrainConfig holds dicts
 class RunSpec:
     """One run of the plan, as the driver sees it before anything starts.
 
@@ -263,7 +370,7 @@ class RunSpec:
     target: str
     variant: str
     seed: int
-    config: Any
+    config: TrainConfig
     run_dir: Path
     state: str
     tested: bool
@@ -306,28 +413,25 @@ def make_plan(config: ReproduceConfig, out: Path) -> list[RunSpec]:
     return plan
 
 
-def describe_training(config: Any) -> str:
+def describe_training(config: TrainConfig) -> str:
     """One line saying how a run was sized (policy, input, batch, update ratio, buffer)."""
-    from kvd.agents.sac import VARIANTS
-    from kvd.envs import STATE_OPTIONS, state_feature_names
-
-    v = VARIANTS[config.variant]
-    n_state = len(state_feature_names(**{k: bool(config.env.get(k)) for k in STATE_OPTIONS}))
-    side = config.obs_size_px or v.obs_size_px
+    v, obs, sac = config.variant, config.env.observation, config.sac
+    n_state = len(entry_names(obs.state_features))
+    w, h = obs.size_px
     state = f" + {n_state}-entry knowledge state" if v.knowledge_state else ""
     if not v.image:
         net, inputs = "knowledge state vector, no image", f"{n_state} entries"
     elif v.pretrained_cnn:
-        norm = ", inputs standardized" if config.normalize_features else ""
-        if config.feature_projection:
-            norm = f", first {config.feature_projection} principal components"
-        net, inputs = f"frozen {config.encoder}{norm}", f"{side}x{side}x3{state}"
+        norm = ", inputs standardized" if sac.normalize_features else ""
+        if sac.feature_projection:
+            norm = f", first {sac.feature_projection} principal components"
+        net, inputs = f"frozen {obs.encoder}{norm}", f"{w}x{h}x3{state}"
     else:
-        net, inputs = "NatureCNN on raw frames", f"{side}x{side}x3"
+        net, inputs = "NatureCNN on raw frames", f"{w}x{h}x3"
     return (
-        f"{config.variant}: SB3 {v.policy} ({net}), {config.total_steps} steps on "
-        f"{config.target}, input {inputs}, batch {config.batch_size}, "
-        f"{config.gradient_steps} gradient step(s) per {config.train_freq} env step(s), "
-        f"buffer {config.buffer_size}, learning starts {config.learning_starts}, "
-        f"net {list(config.net_arch)}"
+        f"{v.name}: SB3 {v.policy} ({net}), {config.run.steps} steps on "
+        f"{config.target}, input {inputs}, batch {sac.batch_size}, "
+        f"{sac.gradient_steps} gradient step(s) per {sac.train_freq} env step(s), "
+        f"buffer {sac.buffer_size}, learning starts {sac.learning_starts}, "
+        f"net {list(sac.net_arch)}"
     )

@@ -10,8 +10,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from kvd.agents.variants import ALL_VARIANT_NAMES
+from kvd.agents.run_folder import RunFolder
 from kvd.atomic import write_json, write_text
+from kvd.config.variants import VARIANT_NAMES
 from kvd.evaluation.reproduce.plan import TARGETS, TEST_DIR, describe_training, saved_config
 from kvd.evaluation.reproduce.task import ATTEMPTS_FILE
 
@@ -42,8 +43,8 @@ def _seed_of(run_dir: Path, cell: Path) -> int | None:
         except ValueError:
             return None
     try:  # a run folder from before seeds: its config says
-        return int(json.loads((run_dir / "config.json").read_text(encoding="utf-8"))["seed"])
-    except (OSError, ValueError, KeyError, TypeError):
+        return RunFolder(run_dir).read_config().run.seed
+    except (OSError, ValueError):  # no config, or one that does not read (ConfigError)
         return 0
 
 
@@ -68,7 +69,7 @@ def collect_runs(out_dir: str | Path, seeds: Iterable[int] | None = None) -> lis
             (target, variant, seed), RunResult(target, variant, seed, run_dir, summary)
         )
     targets = _order({k[0] for k in found}, TARGETS)
-    variants = _order({k[1] for k in found}, ALL_VARIANT_NAMES)
+    variants = _order({k[1] for k in found}, VARIANT_NAMES)
     return [
         found[k]
         for t in targets

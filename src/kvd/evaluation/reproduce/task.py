@@ -22,7 +22,11 @@ from typing import Any
 
 from stable_baselines3.common.callbacks import BaseCallback
 
+from kvd.agents.run_folder import RunFolder
+from kvd.agents.train import train
 from kvd.atomic import write_json
+from kvd.device import resolve_device
+from kvd.evaluation.policy_eval import evaluate_policy
 from kvd.evaluation.reproduce.plan import TEST_DIR, is_tested, training_state
 
 PROGRESS_FILE = "progress.json"
@@ -213,19 +217,17 @@ def run_task(task: RunTask) -> RunOutcome:
 
 
 def _run(task: RunTask, run_dir: Path) -> RunOutcome:
-    from kvd.agents.sac import latest_checkpoint, train
-    from kvd.device import resolve_device
-    from kvd.evaluation.policy_eval import evaluate_policy
-
     cfg = task.config
+    steps = cfg.run.steps
     node = node_info()
     device = resolve_device(task.device)
     state = training_state(run_dir, cfg)  # now, not at plan time: a retry resumes
-    ck = latest_checkpoint(run_dir) if state == "resume" else None
-    done = ck[0] if ck else (cfg.total_steps if state == "done" else 0)
+    folder = RunFolder(run_dir)
+    ck = folder.latest_checkpoint() if state == "resume" else None
+    done = ck[0] if ck else (steps if state == "done" else 0)
     entry = {"time": time.time(), **node, "device": device, "state": state, "steps": done}
     attempt = _attempt(run_dir, task.session, entry)
-    base = {"session": task.session, "attempt": attempt, "total_steps": cfg.total_steps, **node}
+    base = {"session": task.session, "attempt": attempt, "total_steps": steps, **node}
     progress_path = run_dir / PROGRESS_FILE
 
     def phase(name: str, **extra: Any) -> None:
@@ -233,17 +235,17 @@ def _run(task: RunTask, run_dir: Path) -> RunOutcome:
 
     trained, dt, rate = False, 0.0, 0.0
     if state == "done":
-        _log(f"{task.tag}: trained ({cfg.total_steps} steps), skipping training")
+        _log(f"{task.tag}: trained ({steps} steps), skipping training")
     else:
         phase("training", steps=done, learn_steps_per_s=None)
         where = f" on {device}" + (f", attempt {attempt}" if attempt > 1 else "")
         _log(
-            f"{task.tag}: training {cfg.total_steps} steps"
+            f"{task.tag}: training {steps} steps"
             + (f" (resuming from {done})" if ck else "")
             + f"{where} -> {run_dir}"
         )
         callback = ProgressFileCallback(
-            progress_path, base, cfg.learning_starts, task.progress_every_s
+            progress_path, base, cfg.sac.learning_starts, task.progress_every_s
         )
         t0 = time.perf_counter()
         train(
@@ -255,16 +257,16 @@ def _run(task: RunTask, run_dir: Path) -> RunOutcome:
             extra_callbacks=[callback],
         )
         dt = time.perf_counter() - t0
-        trained, rate = True, (cfg.total_steps - done) / max(dt, 1e-9)
+        trained, rate = True, (steps - done) / max(dt, 1e-9)
     summary, t_test = None, time.perf_counter()
     test_dir = run_dir / TEST_DIR
     if is_tested(test_dir, run_dir, task.episodes, task.tip):
         _log(f"{task.tag}: tested ({task.episodes} episodes), skipping testing")
     else:
-        phase("testing", steps=cfg.total_steps)
+        phase("testing", steps=steps)
         _log(f"{task.tag}: testing {task.episodes} episodes ({task.tip} tip) -> {test_dir}")
         summary = evaluate_policy(
-            run_dir / "final_model.zip",
+            folder.final_model,
             test_dir,
             target=task.target,
             episodes=task.episodes,
@@ -274,10 +276,10 @@ def _run(task: RunTask, run_dir: Path) -> RunOutcome:
             device=device,
         )
     test_s = time.perf_counter() - t_test
-    phase("done", steps=cfg.total_steps)
+    phase("done", steps=steps)
     return RunOutcome(
         task.target,
-        cfg.variant,
+        cfg.variant.name,
         task.seed,
         trained,
         ck[0] if ck else None,

@@ -9,9 +9,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from kvd.seeds import SEGMENTATION_EVAL_PHANTOM_SEED
+
 # Held-out phantoms: fixed seeds, so every model is scored on the same 20 frames, and far
 # from any training seed (training uses seed * 1000 + i, see `training_seeds`).
-EVAL_SEED_BASE = 9_000_000
+EVAL_SEED_BASE = SEGMENTATION_EVAL_PHANTOM_SEED
 REFERENCE_WIDTH_PX = 2448  # the paper's 5 MP camera; working sizes are fractions of it
 
 

@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from kvd.envs.rewards import (
+from kvd.envs.task import (
     nearest_path_point,
     path_deviation_term,
     remaining_path_length,

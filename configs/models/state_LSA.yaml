@@ -1,0 +1,14 @@
+# The recipe of the shipped policy src/kvd/assets/models/nav_LSA.pt: its training config
+# (read from the file, schema 1 migrated), only what differs from the defaults.
+# kvd train --config configs/models/state_LSA.yaml --out runs/state_LSA
+schema_version: 2
+env:
+  observation:
+    variant: state
+sac:
+  normalize_features: true
+  feature_projection: 0
+run:
+  steps: 50000
+  eval_every: 5000
+  eval_episodes: 20

@@ -1,0 +1,11 @@
+# The paper's Table I: variant baseline to the BCA on the arch-I phantom (300000 steps, as in the
+# paper's training of the BCA), success at the paper's target point (delta = 40 px).
+# kvd train --config configs/paper/baseline-BCA.yaml --out runs/paper/baseline-BCA
+schema_version: 2
+env:
+  task:
+    target: BCA
+  observation:
+    variant: baseline
+run:
+  steps: 300000

@@ -1,0 +1,11 @@
+# The paper's Table I: variant kvd to the LCA on the arch-I phantom (300000 steps, as in the
+# paper's training of the LCA), success at the paper's target point (delta = 40 px).
+# kvd train --config configs/paper/kvd-LCA.yaml --out runs/paper/kvd-LCA
+schema_version: 2
+env:
+  task:
+    target: LCA
+  observation:
+    variant: kvd
+run:
+  steps: 300000

@@ -1,0 +1,11 @@
+# The paper's Table I: variant pc to the LCA on the arch-I phantom (300000 steps, as in the
+# paper's training of the LCA), success at the paper's target point (delta = 40 px).
+# kvd train --config configs/paper/pc-LCA.yaml --out runs/paper/pc-LCA
+schema_version: 2
+env:
+  task:
+    target: LCA
+  observation:
+    variant: pc
+run:
+  steps: 300000
