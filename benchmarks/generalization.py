@@ -45,7 +45,8 @@ def main() -> None:
         "--success-region",
         choices=("point", "section"),
         default=None,
-        help="what ends an episode (default: the policy's own); point measures both exactly",
+        help="what ends an episode (default: section, the count away from the training "
+        "phantom); point measures both exactly",
     )
     parser.add_argument("--out", type=Path, default=Path("kvd_out/generalization"))
     args = parser.parse_args()
@@ -72,7 +73,7 @@ def main() -> None:
         segmenter=args.segmenter,
         episode_seed=args.episode_seed,
         pool_dir=args.pool,
-        success_region=args.success_region,
+        success_region=args.success_region or "section",
     )
     print(f"policy: {', '.join(dict.fromkeys(str(p) for p in paths.values()))}")
     print(

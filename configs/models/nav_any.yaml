@@ -12,6 +12,7 @@ env:
     repeat: 4
   task:
     target: any
+    success_region: point  # what it was trained with (the default for any-target runs is section)
     remaining: geodesic
   observation:
     variant: state

@@ -62,7 +62,7 @@ def test_yaml_and_json_round_trip(tmp_path):
 def test_overrides_are_typed_and_errors_name_the_setting():
     with pytest.raises(ConfigError, match="did you mean --sac.batch_size"):
         parse(TrainConfig, None, ["--sac.batchsize", "32"])
-    with pytest.raises(ConfigError, match="TaskConfig.success_region must be one of"):
+    with pytest.raises(ConfigError, match="TaskConfig.success_region must be None or one of"):
         parse(TrainConfig, None, ["--env.task.success_region", "disc"])
     with pytest.raises(ConfigError, match="SACConfig.gamma"):
         parse(TrainConfig, None, ["--sac.gamma", "1.5"])
@@ -173,3 +173,16 @@ def test_old_flat_env_keywords_still_build_an_env_config():
     }
     with pytest.raises(ValueError, match="unknown env setting 'bogus'"):
         flat_overrides({"bogus": 1})
+
+
+def test_section_is_the_default_away_from_the_paper_phantom_and_point_stays_on_it():
+    assert EnvConfig().task.success_region == "point"  # the paper's Table I setting
+    assert EnvConfig(task={"target": "LCA"}).task.success_region == "point"
+    assert EnvConfig(task={"target": "any"}).task.success_region == "section"
+    assert EnvConfig(phantoms={"seeds": (0, 10)}).task.success_region == "section"
+    chosen = EnvConfig(task={"target": "any", "success_region": "point"})
+    assert chosen.task.success_region == "point"  # a setting given stays
+    old = from_dict(TrainConfig, {"target": "any", "env": {"phantom_seeds": [0, 10]}})
+    assert old.env.task.success_region == "point"  # runs before schema 2 ended at the point
+    for name in ("paper/kvd-BCA", "paper/baseline-LSA"):
+        assert load(ROOT / "configs" / f"{name}.yaml").env.task.success_region == "point"

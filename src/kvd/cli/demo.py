@@ -266,6 +266,8 @@ def run_demo(cfg: DemoConfig) -> DemoResult:
         }
         if cfg.max_steps is not None:
             overrides["max_episode_steps"] = cfg.max_steps
+        if str(cfg.phantom).startswith("random:"):
+            overrides["success_region"] = "section"  # the count away from the training phantom
         t0 = time.perf_counter()
         env = make_run_env(policy, tap, device=cfg.device, **overrides)
         sec["models"] += time.perf_counter() - t0

@@ -80,8 +80,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         choices=("point", "section"),
         default=None,
         help="what ends an episode: the tip within delta of the target point or of its "
-        "cross-section of the lumen (default: the policy's own; with --phantoms both are "
-        "reported, exactly with point)",
+        "cross-section of the lumen (default: the policy's own; with --phantoms: section, "
+        "the count away from the training phantom; both are reported, exactly with point)",
     )
     p.add_argument(
         "--arch-types",
@@ -334,7 +334,7 @@ def _eval_phantoms(args: argparse.Namespace, base: Path) -> int:
         segmenter=args.segmenter,
         episode_seed=args.first_seed,
         pool_dir=folder,
-        success_region=args.success_region,
+        success_region=args.success_region or "section",
         progress=not args.no_progress,
         log=lambda line: print(line, file=sys.stderr),
     )

@@ -108,7 +108,9 @@ class TaskConfig:
             (the paper: the target point on the branch's centre line) or ``section`` (the
             target's cross-section of the lumen inside the branch: a wire riding the wall of a
             branch wider than delta still counts; ``kvd.envs.task``). Both are measured every
-            step; this says which one ends the episode.
+            step; this says which one ends the episode. None: ``section`` for ``target: any``
+            or anatomies drawn per episode (a fifth of the BCAs are wider than delta), else
+            ``point`` (the paper's, on its phantom).
         success_distance_px: delta, full-res px.
         success_reward: R_s.
         boundary_penalty: R_bp for leaving the movement range; None: the continuous reward of
@@ -132,7 +134,7 @@ class TaskConfig:
     target: str = spec("LSA", choices=(*TARGETS, ANY_TARGET))
     target_weights: tuple[float, float, float] | None = spec(None, ge=0, length=3, optional=True)
     target_px: tuple[float, float] | None = spec(None, length=2, optional=True)
-    success_region: str = spec("point", choices=SUCCESS_REGIONS)
+    success_region: str | None = spec(None, choices=SUCCESS_REGIONS, optional=True)
     success_distance_px: float = spec(PAPER_DELTA_PX, gt=0)
     success_reward: float = spec(PAPER_SUCCESS_REWARD)
     boundary_penalty: float | None = spec(None, optional=True)
@@ -367,6 +369,12 @@ class EnvConfig:
                 object.__setattr__(self, name, cls())
             elif not isinstance(value, cls):
                 raise ValueError(f"EnvConfig.{name} must be a {cls.__name__}, got {value!r}")
+        if self.task.success_region is None:
+            generalist = self.task.target == ANY_TARGET or self.phantoms.seeds is not None
+            region = "section" if generalist else "point"
+            object.__setattr__(
+                self, "task", dataclasses.replace(self.task, success_region=region)
+            )
         if self.task.remaining != "geodesic" and "slack" in self.observation.state_features:
             raise ValueError(
                 "observation.state_features 'slack' needs task.remaining: geodesic (the slack is "

@@ -149,6 +149,8 @@ def legacy_env(flat: dict[str, Any], variant: str) -> dict[str, Any]:
             out.setdefault(section, {})[name] = copy.deepcopy(value)
         else:
             raise ValueError(f"schema-1 env field {key!r} is not known")
+    # Schema 1 ended every episode at the point unless told otherwise.
+    out.setdefault("task", {}).setdefault("success_region", "point")
     if extra:
         order = list(LEGACY_STATE_FLAGS)
         names = [LEGACY_STATE_FLAGS[k] for k in sorted(extra, key=order.index)]

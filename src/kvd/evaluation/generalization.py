@@ -443,7 +443,7 @@ def evaluate_on_phantoms(
     segmenter: str = "oracle",
     episode_seed: int = 0,
     pool_dir: str | Path | None = None,
-    success_region: str | None = None,
+    success_region: str | None = "section",
     progress: bool = True,
     log: Callable[[str], None] | None = None,
 ) -> GeneralizationReport:
@@ -463,10 +463,11 @@ def evaluate_on_phantoms(
         episode_seed: Reset seed of every episode (start rotation, jitter, sensor noise).
         pool_dir: Load the phantoms from this pool (built there when missing); None builds
             them in memory.
-        success_region: What ends an episode (``EnvConfig.task.success_region``): None (the
-            policy's own), ``'point'`` or ``'section'``. Both are reported either way;
-            ``'point'`` gives both exactly for any policy (the section contains the point, so
-            a ``'point'`` episode is the ``'section'`` one up to its first step there).
+        success_region: What ends an episode (``EnvConfig.task.success_region``): ``'section'``
+            (default: the count away from the training phantom, issue 32's decision),
+            ``'point'`` or None (the policy's own). Both are reported either way; ``'point'``
+            gives both exactly for any policy (the section contains the point, so a ``'point'``
+            episode is the ``'section'`` one up to its first step there).
         progress: A tqdm bar over the phantoms.
         log: Called with a line per failed episode (None: quiet).
 
