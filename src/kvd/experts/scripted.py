@@ -47,6 +47,7 @@ __all__ = [
     "ScriptedResult",
     "Send",
     "StopDriving",
+    "TargetRegion",
     "drive_to_target",
     "target_path_mm",
     "tolerance_mm",
@@ -397,47 +398,52 @@ class _Goal:
     score: Callable[[np.ndarray, float], float]
 
 
-class _Driver:
-    """The decisions of one scripted run and the state they carry from move to move."""
+class TargetRegion:
+    """Whether a tip is at the target, from the ground truth: the paper's point (the tip within
+    delta of the target point) or the target's cross-section of the lumen inside the target
+    branch (``ScriptedConfig.success_region``).
 
-    def __init__(self, platform: Any, target: str, cfg: ScriptedConfig) -> None:
-        phantom = platform.phantom
-        self.platform = platform
-        # Where moves are rehearsed: the platform itself, or the simulator behind it when the
-        # real moves go elsewhere (``rehearsal_platform``: the console sends them through the
-        # page). Without ``state`` / ``set_state`` there is nothing to rehearse on.
-        self.bench = getattr(platform, "rehearsal_platform", platform)
-        if cfg.rehearse and not (hasattr(self.bench, "state") and hasattr(self.bench, "set_state")):
-            cfg = dataclasses.replace(cfg, rehearse=False)
-        self.cfg = cfg
-        self.limits = platform.limits
+    Args:
+        phantom: The phantom (its vessel tree and targets).
+        target: The target branch.
+        calibration: The camera's, for delta in mm (:func:`tolerance_mm`).
+        config: delta, the reference width, ``in_plane`` and ``commit_mm`` are used.
+        locator: The phantom's :class:`~kvd.phantom.navigation.Locator` for ``target``, when
+            the caller has one (else one is built with ``config.commit_mm``).
+    """
+
+    def __init__(
+        self,
+        phantom: Any,
+        target: str,
+        calibration: Any,
+        config: ScriptedConfig | None = None,
+        locator: Locator | None = None,
+    ) -> None:
+        self.cfg = config or ScriptedConfig()
+        self.locator = locator or Locator(phantom, target, self.cfg.commit_mm)
+        if self.locator.target != target:
+            raise ValueError(f"locator is for {self.locator.target!r}, not {target!r}")
         self.goal = np.asarray(phantom.targets_mm[target], dtype=np.float64)
-        self.path, _ = target_path_mm(phantom, target)
-        self.s_path = np.concatenate(
-            [[0.0], np.cumsum(np.linalg.norm(np.diff(self.path, axis=0), axis=1))]
-        )
-        self.locator = Locator(phantom, target, cfg.commit_mm)
-        self.tol = tolerance_mm(platform.calibration, cfg)
-        self.steering = Steering()
-        self.plan: list[tuple[float, float]] = []  # rehearsed moves still to make
-        self.recovering: tuple[str, float] | None = None  # (vessel, arclength) to pull back to
-        self.retries: dict[str, int] = {}  # wrong turns per branch
-        self.retractions = 0
-        self.rehearsed_moves = 0
-        self.unfold_pulls = 0  # pulls left to straighten a wire that folds while pushed
-        self.stuck_pulls = 0  # pulls in a row that did not move the wire
-        self.unlooping = False  # pulling slack out of a loop
-        self.spins = 0  # rotate-only moves in a row
+        #: delta in mm.
+        self.tol = tolerance_mm(calibration, self.cfg)
 
-    # ------------------------------------------------------------------ measures
-    def arrived(self, tip_mm: np.ndarray, dist: float, where: Where | None = None) -> bool:
-        """Whether the tip is at the target by ``ScriptedConfig.success_region`` (``where``:
-        the tip's, when the caller has it)."""
-        if dist <= self.tol:
-            return True
-        if self.cfg.success_region != "section":
-            return False
+    def arrived(
+        self,
+        tip_mm: np.ndarray,
+        region: str = "point",
+        where: Where | None = None,
+        dist: float | None = None,
+    ) -> bool:
+        """Whether the tip is at the target by ``region`` ('point' or 'section'); ``where`` and
+        ``dist``: the tip's :class:`Where` and :meth:`distance`, when the caller has them."""
+        if region not in ("point", "section"):
+            raise ValueError(f"region must be 'point' or 'section', got {region!r}")
         tip = np.asarray(tip_mm, dtype=np.float64)
+        if (self.distance(tip) if dist is None else dist) <= self.tol:
+            return True
+        if region != "section":
+            return False
         if (where or self.locator.where(tip)).vessel != self.locator.target:
             return False
         return self.section_distance(tip) <= self.tol
@@ -471,6 +477,54 @@ class _Driver:
         """Tip-to-target distance: in the image plane (as the paper measures it) or in 3D."""
         d = np.asarray(tip_mm, dtype=np.float64) - self.goal
         return float(np.linalg.norm(d[:2] if self.cfg.in_plane else d))
+
+
+class _Driver:
+    """The decisions of one scripted run and the state they carry from move to move."""
+
+    def __init__(self, platform: Any, target: str, cfg: ScriptedConfig) -> None:
+        phantom = platform.phantom
+        self.platform = platform
+        # Where moves are rehearsed: the platform itself, or the simulator behind it when the
+        # real moves go elsewhere (``rehearsal_platform``: the console sends them through the
+        # page). Without ``state`` / ``set_state`` there is nothing to rehearse on.
+        self.bench = getattr(platform, "rehearsal_platform", platform)
+        if cfg.rehearse and not (hasattr(self.bench, "state") and hasattr(self.bench, "set_state")):
+            cfg = dataclasses.replace(cfg, rehearse=False)
+        self.cfg = cfg
+        self.limits = platform.limits
+        self.goal = np.asarray(phantom.targets_mm[target], dtype=np.float64)
+        self.path, _ = target_path_mm(phantom, target)
+        self.s_path = np.concatenate(
+            [[0.0], np.cumsum(np.linalg.norm(np.diff(self.path, axis=0), axis=1))]
+        )
+        self.locator = Locator(phantom, target, cfg.commit_mm)
+        self.region = TargetRegion(phantom, target, platform.calibration, cfg, self.locator)
+        self.tol = self.region.tol
+        self.steering = Steering()
+        self.plan: list[tuple[float, float]] = []  # rehearsed moves still to make
+        self.recovering: tuple[str, float] | None = None  # (vessel, arclength) to pull back to
+        self.retries: dict[str, int] = {}  # wrong turns per branch
+        self.retractions = 0
+        self.rehearsed_moves = 0
+        self.unfold_pulls = 0  # pulls left to straighten a wire that folds while pushed
+        self.stuck_pulls = 0  # pulls in a row that did not move the wire
+        self.unlooping = False  # pulling slack out of a loop
+        self.spins = 0  # rotate-only moves in a row
+
+    # ------------------------------------------------------------------ measures
+    def arrived(self, tip_mm: np.ndarray, dist: float, where: Where | None = None) -> bool:
+        """Whether the tip is at the target by ``ScriptedConfig.success_region`` (``where``:
+        the tip's, when the caller has it)."""
+        return self.region.arrived(tip_mm, self.cfg.success_region, where, dist)
+
+    def section_distance(self, tip_mm: np.ndarray) -> float:
+        """Tip to the target's cross-section of the lumen, mm (:class:`TargetRegion`)."""
+        return self.region.section_distance(tip_mm)
+
+    def distance(self, tip_mm: np.ndarray) -> float:
+        """Tip-to-target distance: in the image plane (as the paper measures it) or in 3D."""
+        return self.region.distance(tip_mm)
 
     def slack_mm(self, gt: Any) -> float:
         """Inserted wire length minus the tip's progress along the path (loops show here)."""
