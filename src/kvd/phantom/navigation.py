@@ -237,3 +237,35 @@ class Locator:
                 v = self.vessels[v.parent]
             return v.name
         return self.child[where.vessel]
+
+    # ------------------------------------------------------------------ tree distances
+    def attachments(self, vessel: str, s_mm: float) -> list[tuple[str, float, float]]:
+        """The point ``(vessel, s_mm)`` and where its way out meets each ancestor vessel:
+        ``[(vessel, s_mm, 0), (parent, s of the ostium, s_mm), ...]``, each with the
+        centreline length from the point to there (a branch's centreline starts on its
+        parent's at ``ostium_index``)."""
+        out = [(vessel, float(s_mm), 0.0)]
+        cost, s, v = 0.0, float(s_mm), self.vessels[vessel]
+        while v.parent is not None:
+            cost += max(s, 0.0)
+            s = float(self.arclength[v.parent][v.ostium_index])
+            out.append((v.parent, s, cost))
+            v = self.vessels[v.parent]
+        return out
+
+    def tree_distance_mm(self, a: tuple[str, float], b: tuple[str, float]) -> float:
+        """Length of the way between two ``(vessel, arclength)`` points along the centreline
+        tree: out of a side branch to its ostium, along the common vessel, and in again."""
+        up_a = self.attachments(*a)
+        up_b = {v: (s, cost) for v, s, cost in self.attachments(*b)}
+        for v, s, cost in up_a:
+            if v in up_b:
+                s_b, cost_b = up_b[v]
+                return cost + abs(s - s_b) + cost_b
+        return math.inf  # not one tree
+
+    def geodesic_mm(self, tip_mm: np.ndarray) -> float:
+        """The tip's distance to the target along the centreline tree (mm): the way back out
+        of a wrong branch counts, and so does the way back from beyond the target or past the
+        path's ostium. The tip is placed by :meth:`locate` (its branch from where it counts)."""
+        return self.tree_distance_mm(self.locate(tip_mm), (self.target, self.target_s))
