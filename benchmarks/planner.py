@@ -10,8 +10,9 @@ in the image plane: the paper's criterion), ``median_steps_section_T`` / ``media
 (over the successes), ``movement_ratio_T`` (mean wire moved at the robot, pushes and pulls, over
 the tip's start distance to the target along the centreline tree, up to the section),
 ``retraction_mm_T`` (mean pulled back, up to the section), ``missed_T`` (seeds), and the
-planner's ``decisions_per_s`` and seconds per decision (mean, p90, max; on this machine's core,
-while other work may run). Every miss gets a picture ``SEED_TARGET.png`` under ``--out``
+planner's ``decisions_per_s`` and seconds per decision (the process's CPU time: mean, p90, max;
+and wall time, which other work on the machine inflates), overall and for the decisions aimed at
+the section and at the point (after the section). Every miss gets a picture ``SEED_TARGET.png`` under ``--out``
 (the tip's path, the wire at its closest approach and at the end, over the first frame) and a
 ``closest_T`` line (nearest approach to the section and to the point, mm).
 
@@ -76,6 +77,8 @@ def _episodes(job: tuple[int, tuple[str, ...], dict]) -> list[dict]:
             closest_step=res.closest_step,
             tolerance_mm=res.tolerance_mm,
             decision_s=res.decision_s,
+            decision_cpu_s=res.decision_cpu_s,
+            aims=res.aims,
             rehearsed=res.rehearsed,
             out_of_range=res.out_of_range,
             steps=len(res.translations_mm),
@@ -260,15 +263,26 @@ def main() -> None:
             )
             + " (section/point mm; oor: left the movement range)"
         )
-    dec = np.concatenate([x["decision_s"] for x in rows]) if rows else np.zeros(0)
-    reh = np.concatenate([x["rehearsed"] for x in rows]) if rows else np.zeros(0)
+    reh = np.concatenate([x["rehearsed"] for x in rows])
     print(
-        f"decisions: {len(dec)}, rehearsed moves per decision: {reh.mean():.1f} (max {reh.max():.0f})"
+        f"decisions: {len(reh)}, rehearsed moves per decision: {reh.mean():.1f} (max {reh.max():.0f})"
     )
-    print(
-        f"s_per_decision: mean {dec.mean():.3f} p90 {np.quantile(dec, 0.9):.3f} max {dec.max():.3f}"
-    )
-    print(f"decisions_per_s: {1.0 / dec.mean():.1f} (one core, workers {args.workers})")
+    for aim in ("section", "point", None):
+        sel = [
+            (w, c)
+            for x in rows
+            for w, c, a in zip(x["decision_s"], x["decision_cpu_s"], x["aims"], strict=True)
+            if aim is None or a == aim
+        ]
+        if not sel:
+            continue
+        wall_s, cpu_s = np.array(sel).T
+        name = "" if aim is None else f"_{aim}"
+        print(
+            f"s_per_decision{name}: cpu mean {cpu_s.mean():.3f} p90 {np.quantile(cpu_s, 0.9):.3f} "
+            f"max {cpu_s.max():.3f}; wall mean {wall_s.mean():.3f} ({len(sel)} decisions)"
+        )
+        print(f"decisions_per_s{name}: {1.0 / cpu_s.mean():.1f} (cpu, one core)")
     print(f"pictures: {args.out}")
     print(f"wall_s: {wall:.0f}")
 
