@@ -86,7 +86,7 @@ class LookaheadConfig:
             (:class:`kvd.phantom.navigation.Locator`).
     """
 
-    pushes_mm: tuple[float, ...] = (20.0, 10.0, 5.0)
+    pushes_mm: tuple[float, ...] = (20.0, 10.0)
     rotations_deg: tuple[float, ...] = (0.0, 45.0, -45.0, 90.0, -90.0, 135.0, -135.0, 180.0)
     pulls_mm: tuple[float, ...] = (10.0, 20.0)
     rollout_moves: int = 4
@@ -104,7 +104,7 @@ class LookaheadConfig:
     stuck_pulls_mm: tuple[float, ...] = (20.0, 40.0)
     stuck_rotations_deg: tuple[float, ...] = (90.0, -90.0, 180.0, 0.0)
     stuck_pushes_mm: tuple[float, ...] = (10.0, 5.0)
-    max_rehearsed: int = 120
+    max_rehearsed: int = 60
     commit_mm: float = 4.0
 
     def __post_init__(self) -> None:
