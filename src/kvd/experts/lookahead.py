@@ -392,19 +392,24 @@ class LookaheadPlanner:
         return out
 
     def _stuck(self, dec: _Decision) -> list[tuple[list[Move], float]]:
-        """Short pulls with each rotation; then pull-backs over several steps with a turn,
-        then small pushes."""
+        """Pull-backs over several steps with a turn, then small pushes, and short pulls with
+        each rotation: the shortest pull-backs and the longer pushes after them first."""
         cfg = self.config
         s_max = dec.limits.max_translation_mm
         r_max = dec.limits.max_rotation_deg
         rotations = _one_step(sorted(cfg.rotations_deg, key=lambda a: (abs(a), -a)), dec.limits)
-        out = [([(-p, r)], cfg.rollout_push_mm / 2) for p in cfg.pulls_mm for r in rotations]
-        for pull in cfg.stuck_pulls_mm:
-            for rot in cfg.stuck_rotations_deg:
-                n = max(math.ceil(pull / s_max - 1e-9), math.ceil(abs(rot) / r_max - 1e-9), 1)
-                for push in cfg.stuck_pushes_mm:
-                    out.append(([(-pull / n, rot / n)] * n, push))
-        return out
+        tries: list[tuple[tuple[float, int], list[Move], float]] = []
+        for i, push in enumerate(sorted(cfg.stuck_pushes_mm, reverse=True)):
+            for pull in cfg.stuck_pulls_mm:
+                for rot in cfg.stuck_rotations_deg:
+                    n = max(math.ceil(pull / s_max - 1e-9), math.ceil(abs(rot) / r_max - 1e-9), 1)
+                    tries.append(((pull, i), [(-pull / n, rot / n)] * n, push))
+        for pull in cfg.pulls_mm:
+            for rot in rotations:
+                tries.append(((pull, 0), [(-pull, rot)], cfg.rollout_push_mm / 2))
+        # stable: within one (pull, push) the listed order stays
+        tries.sort(key=lambda t: t[0])
+        return [(first, push) for _, first, push in tries]
 
     def _decide(self, dec: _Decision, saved: Any) -> Move:
         cfg = self.config
@@ -510,8 +515,9 @@ class LookaheadPlanner:
         return out
 
     def _gate(self, loc: Locator, where: Where) -> Ostium | None:
-        """The ostium ahead on the tip's vessel (at most ``lookahead_mm`` ahead, or as far
-        behind as the tip still counts as before it: ``Locator.where``'s 'passed')."""
+        """The ostium ahead on the tip's vessel: at most ``lookahead_mm`` ahead, or behind the
+        tip but not yet past (:meth:`Locator.past`; the path's branch until the tip is in it,
+        before ``Locator.where`` calls the tip 'passed')."""
         if where.status != "ok" or where.vessel == loc.target:
             return None
         ahead = [
@@ -519,6 +525,7 @@ class LookaheadPlanner:
             for o in loc.ostia
             if o.parent == where.vessel
             and -o.radius_mm - 3.0 <= o.s_mm - where.s_mm <= self.config.lookahead_mm
+            and not loc.past(where, o)
         ]
         return min(ahead, key=lambda o: o.s_mm, default=None)
 
