@@ -1,0 +1,87 @@
+"""DAgger: the planner's labels, the student's regression, the run folder, resume."""
+
+import json
+
+import numpy as np
+import pytest
+
+from kvd.agents.run_folder import RunFolder
+from kvd.config import TrainConfig, from_dict
+
+pytest.importorskip("stable_baselines3")
+
+
+def _config(**run):
+    return from_dict(
+        TrainConfig,
+        {
+            "schema_version": 2,
+            "algorithm": "dagger",
+            "env": {
+                "task": {"target": "LSA", "max_episode_steps": 4, "success_region": "section"},
+                "observation": {"variant": "state"},
+            },
+            "sac": {"net_arch": [16, 16], "buffer_size": 100, "learning_starts": 0},
+            "run": {"progress": False, "eval_every": 1, "eval_episodes": 1, **run},
+            "dagger": {"rounds": 2, "episodes": 1, "epochs": 3, "batch_size": 4, "workers": 1},
+        },
+    )
+
+
+def test_labels_are_the_planners_actions_and_the_student_regresses_on_them(tmp_path):
+    from kvd.agents.dagger import fit_actor, label_episodes
+    from kvd.agents.train import train
+
+    cfg = _config()
+    data = label_episodes(cfg, [7], beta=1.0, student_zip=None)
+    n = len(data["obs"])
+    assert 1 <= n <= 4 and data["actions"].shape == (n, 2) and data["executed"].all()
+    assert np.abs(data["actions"]).max() <= 1.0
+    res = train(cfg, tmp_path)
+    folder = RunFolder(tmp_path)
+    progress = json.loads((tmp_path / "dagger" / "progress.json").read_text())["rounds"]
+    assert [r["round"] for r in progress] == [0, 1] and progress[0]["beta"] == 1.0
+    assert res.num_timesteps == progress[-1]["labels"] == progress[-1]["timesteps"]
+    # Each round's student is a checkpoint with its evaluation: select-checkpoint can choose.
+    rows = folder.evaluated_checkpoints()
+    assert [r[0] for r in rows] == [p["timesteps"] for p in progress]
+    assert folder.read_config().algorithm == "dagger" and res.final_model.is_file()
+    # The regression moves the actor towards the labels.
+    from stable_baselines3 import SAC
+
+    model = SAC.load(res.final_model)
+    with np.load(tmp_path / "dagger" / "round_0.npz") as f:
+        obs, actions = f["obs"], f["actions"]
+    import torch
+
+    def err():
+        with torch.no_grad():
+            pred = model.policy.actor(torch.as_tensor(obs), deterministic=True).numpy()
+        return float(np.mean((pred - actions) ** 2))
+
+    before = err()
+    fit_actor(model, obs, actions, _more_epochs())
+    assert err() < before
+
+
+def _more_epochs():
+    import dataclasses
+
+    cfg = _config()
+    return dataclasses.replace(cfg, dagger=dataclasses.replace(cfg.dagger, epochs=100))
+
+
+def test_a_killed_run_resumes_after_its_last_round(tmp_path):
+    import dataclasses
+
+    from kvd.agents.train import ResumeError, train
+
+    one = _config()
+    one = dataclasses.replace(one, dagger=dataclasses.replace(one.dagger, rounds=1))
+    train(one, tmp_path)
+    res = train(_config(), tmp_path, resume=True)  # two rounds: continues with the second
+    progress = json.loads((tmp_path / "dagger" / "progress.json").read_text())["rounds"]
+    assert [r["round"] for r in progress] == [0, 1] and res.resumed_from == progress[0]["timesteps"]
+    other = dataclasses.replace(_config(), env=_config().env.replace(task={"target": "BCA"}))
+    with pytest.raises(ResumeError, match="another config"):
+        train(other, tmp_path, resume=True)
