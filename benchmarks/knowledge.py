@@ -116,11 +116,14 @@ def tip_section(runs: int = 5) -> dict[str, float | str]:
         return {}
     from kvd.perception.tip import YoloTipDetector, evaluate_tip_detector
     from kvd.perception.tip.dataset import SimDriveConfig, sim_episodes
+    from kvd.seeds import TIP_EVAL_PHANTOM_SEED
 
-    # The shipped detector with its tracker on phantoms disjoint from its training seeds
-    # (the same held-out set as `kvd perception eval-tip --seed 1`).
+    # The shipped detector with its tracker on phantoms disjoint from its training seeds, in
+    # the perception evaluation's held-out set (`kvd perception eval-tip --seed 1`), outside
+    # the seeds reserved for independent checks.
+    seed0 = TIP_EVAL_PHANTOM_SEED + 1000
     drive = SimDriveConfig(
-        phantom_seeds=tuple(range(91000, 91010)),
+        phantom_seeds=tuple(range(seed0, seed0 + 10)),
         episodes_per_phantom=2,
         moves_per_episode=10,
         seed=2,

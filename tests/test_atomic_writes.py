@@ -50,8 +50,6 @@ NOT_TRUSTED = {
 # (evaluation/ and perception/: other work in progress; cli/ and hardware/camera.py: not in
 # issue 33's list). Remove an entry when its module is fixed; the test then keeps it fixed.
 IN_PLACE_TO_FIX = {
-    # report.json is trusted by evaluation/selection.py as a done marker (issue 33, item 8).
-    ("evaluation/generalization.py", "GeneralizationReport.save", ".write_text"),
     ("perception/tip/finetune.py", "write_labelled_dataset", "cv2.imwrite"),
     ("perception/tip/finetune.py", "write_labelled_dataset", ".write_text"),
     ("perception/tip/finetune.py", "mine_hard_negatives", "cv2.imwrite"),
@@ -62,8 +60,6 @@ IN_PLACE_TO_FIX = {
     ("perception/labels/formats.py", "write_yolo", ".write_text"),
     ("perception/labels/formats.py", "write_coco", ".write_text"),
     ("perception/labels/formats.py", "write_labelme", ".write_text"),
-    # Frames a replay source reads back (kvd bench record --camera ...).
-    ("hardware/camera.py", "FrameRecorder.write", "cv2.imwrite"),
 }
 
 _MODULE_CALLS = {

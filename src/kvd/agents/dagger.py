@@ -30,6 +30,7 @@ from tqdm import tqdm
 from kvd.agents.envs import PlatformFactory, make_env
 from kvd.agents.policies import ProjectedFeatures
 from kvd.agents.run_folder import RunFolder
+from kvd.agents.safe_load import load_sac
 from kvd.atomic import atomic_write, write_json
 from kvd.config import TrainConfig, from_dict, to_dict
 from kvd.experts.lookahead import LookaheadConfig, LookaheadPlanner
@@ -74,11 +75,10 @@ def label_episodes(
         (N,) bool (the planner's action was the one executed), ``episode`` (N,) int, and
         ``episodes``: one summary dict per episode.
     """
-    from stable_baselines3 import SAC
 
     torch.set_num_threads(1)
     env = make_env(config, platform_factory=platform_factory)
-    student = None if student_zip is None else SAC.load(student_zip, device="cpu")
+    student = None if student_zip is None else load_sac(student_zip, device="cpu")
     planner = planner_of(config)
     obs_rows: list[np.ndarray] = []
     labels: list[np.ndarray] = []
@@ -265,10 +265,8 @@ def train_dagger(
     if resume and _progress_file(folder).is_file():
         done = json.loads(_progress_file(folder).read_text(encoding="utf-8"))["rounds"]
         if done:
-            from stable_baselines3 import SAC
-
             last = done[-1]
-            saved = SAC.load(folder.checkpoint_model(last["timesteps"]), device=model.device)
+            saved = load_sac(folder.checkpoint_model(last["timesteps"]), device=model.device)
             model.policy.load_state_dict(saved.policy.state_dict())
             model.num_timesteps = int(last["timesteps"])
             resumed_from = int(last["timesteps"])

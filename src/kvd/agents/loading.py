@@ -14,6 +14,7 @@ import numpy as np
 from kvd.agents.envs import policy_env
 from kvd.agents.export import is_exported_policy, load_exported
 from kvd.agents.run_folder import RunFolder
+from kvd.agents.safe_load import UntrustedFileError, load_sac
 from kvd.atomic import check_zip
 from kvd.config import ConfigError, TrainConfig, from_dict
 from kvd.config.migrate import flat_overrides
@@ -65,13 +66,20 @@ def resolve_policy_files(path: str | Path) -> tuple[Path, RunFolder]:
     return p, RunFolder.of_model(p)
 
 
-def load_policy(path: str | Path, device: str = "cpu") -> LoadedPolicy:
+def load_policy(
+    path: str | Path, device: str = "cpu", *, trust_pickle: bool = False
+) -> LoadedPolicy:
     """Load a trained policy onto ``device``: a run folder, an SB3 ``.zip`` with its run's
     config, or an exported policy file (``.pt``, :mod:`kvd.agents.export`). Files saved on a
     GPU load on the CPU and the other way round; configs of older layouts are upgraded.
+    Nothing in the file runs: a zip's pickled attributes are read by a restricted unpickler
+    (:mod:`kvd.agents.safe_load`) unless ``trust_pickle``; an exported ``.pt`` is read with
+    ``weights_only=True``.
 
     Raises:
         FileNotFoundError: See :func:`resolve_policy_files`.
+        UntrustedFileError: The zip's pickled attributes refer to something no kvd policy
+            holds (it would run code).
         ValueError: The config is not a valid training config, or the zip is no SAC model.
     """
     if is_exported_policy(path):
@@ -80,11 +88,12 @@ def load_policy(path: str | Path, device: str = "cpu") -> LoadedPolicy:
         return LoadedPolicy(exported, config_from_json(cfg_text, p), p, p.parent)
     model_path, folder = resolve_policy_files(path)
     config = folder.read_config()
-    from stable_baselines3 import SAC
 
     try:
         check_zip(model_path, "SB3 model")  # SB3 would load flipped bits as weights
-        model = SAC.load(model_path, device=device)
+        model = load_sac(model_path, device=device, trust_pickle=trust_pickle)
+    except UntrustedFileError:
+        raise
     except Exception as exc:  # SB3 raises a zoo of errors for a foreign or broken zip
         reason = str(exc).replace(f"{model_path} is ", "")  # the path said once, in front
         raise ValueError(f"{model_path} is not a loadable SB3 SAC model: {reason}") from exc

@@ -26,6 +26,7 @@ from kvd.agents.demos import add_to_replay_buffer, load_or_collect
 from kvd.agents.envs import PlatformFactory, make_env, vec_env
 from kvd.agents.policies import ProjectedFeatures, policy_kwargs
 from kvd.agents.run_folder import Checkpoint, RunFolder, checkpoint_damage, training_seed_ranges
+from kvd.agents.safe_load import custom_objects, load_sac
 from kvd.atomic import atomic_write, remove_stale_temp_files
 from kvd.config import ConfigError, TrainConfig, to_dict
 from kvd.config.train import RESUMABLE_RUN_FIELDS
@@ -181,7 +182,9 @@ def init_weights(model: Any, model_zip: str | Path, device: str = "cpu") -> None
     from stable_baselines3.common.utils import get_device
 
     try:
-        data, params, variables = load_from_zip_file(model_zip, device=get_device(device))
+        data, params, variables = load_from_zip_file(
+            model_zip, device=get_device(device), custom_objects=custom_objects(model_zip)
+        )
     except Exception as exc:  # SB3 / zipfile / torch raise a zoo of errors for broken files
         raise InitError(f"init_from: {model_zip} does not load: {exc!r}") from None
     for key in ("observation_space", "action_space"):
@@ -504,14 +507,13 @@ def _load_checkpoint(
     Raises:
         ResumeError: No checkpoint loads.
     """
-    from stable_baselines3 import SAC
 
     candidates = [c for c in folder.checkpoints() if c[0] <= ckpt[0]]
     for steps, model_zip, buffer_pkl in candidates:
         if steps != ckpt[0] and checkpoint_damage(model_zip, buffer_pkl) is not None:
             continue  # already reported by resume_checkpoint
         try:
-            model = SAC.load(model_zip, env=env, device=device)
+            model = load_sac(model_zip, env=env, device=device)
             model.load_replay_buffer(buffer_pkl)
         except Exception as exc:  # SB3 / pickle / torch raise a zoo of errors for broken files
             line = f"checkpoint at {steps} steps does not load, skipped: {exc!r}"

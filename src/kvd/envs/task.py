@@ -164,16 +164,14 @@ def step_reward(
     out_of_range: bool,
     success_reward: float,
     boundary_penalty: float,
-    distance_to_path_px: float,
-    remaining_px: float,
-    distance_to_target_px: float,
-    w1: float,
-    w2: float,
-    euclidean_weight: float,
+    **shaping: float,
 ) -> tuple[float, dict[str, float]]:
     """Paper's r(t): R_s on success, else R_bp out of range, else the continuous terms.
 
     Both reward models share the terminal cases, so the ablation varies the shaping only.
+
+    Args:
+        shaping: The keywords of :func:`continuous_reward` (distances, weights).
 
     Returns:
         ``(reward, terms)``; every name of :data:`REWARD_TERMS` is present (0 when unused).
@@ -184,17 +182,7 @@ def step_reward(
     elif out_of_range:
         terms["reward_boundary"] = float(boundary_penalty)
     else:
-        terms.update(
-            continuous_reward(
-                model,
-                distance_to_path_px=distance_to_path_px,
-                remaining_px=remaining_px,
-                distance_to_target_px=distance_to_target_px,
-                w1=w1,
-                w2=w2,
-                euclidean_weight=euclidean_weight,
-            )
-        )
+        terms.update(continuous_reward(model, **shaping))
     return float(sum(terms.values())), terms
 
 

@@ -10,7 +10,6 @@ The protocol cannot leak: the phantom seeds a policy trained on are in its confi
 
 from __future__ import annotations
 
-import json
 import math
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
@@ -19,6 +18,7 @@ from typing import Any
 
 import numpy as np
 
+from kvd import atomic
 from kvd.agents.run_folder import RunFolder, training_seed_ranges
 from kvd.config import TrainConfig, from_dict
 from kvd.constants import ANY_TARGET, ARCH_TYPES, SUCCESS_REGIONS, TARGETS
@@ -414,10 +414,9 @@ class GeneralizationReport:
             "summary": self.summary(),
             "episodes": [asdict(r) for r in self.records],
         }
-        j = out / "report.json"
-        j.write_text(json.dumps(to_jsonable(data), indent=1), encoding="utf-8")
-        md = out / "report.md"
-        md.write_text(self.markdown(), encoding="utf-8")
+        # report.md first: report.json is the done marker a resumed selection trusts.
+        md = atomic.write_text(out / "report.md", self.markdown())
+        j = atomic.write_json(out / "report.json", to_jsonable(data), indent=1)
         return j, md
 
 

@@ -12,6 +12,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from kvd import atomic
 from kvd.hardware.base import logger
 from kvd.hardware.errors import (
     EndOfReplayError,
@@ -316,8 +317,11 @@ class FrameRecorder:
     def write(self, frame: np.ndarray) -> Path:
         """Save one frame; returns its path."""
         path = self.folder / f"frame_{self.count:06d}.png"
-        if not cv2.imwrite(str(path), frame):
-            raise HardwareError(f"cannot write frame {path}")
+        ok, png = cv2.imencode(".png", frame)
+        if not ok:
+            raise HardwareError(f"cannot encode frame {path}")
+        # A replay source reads the frames back: never a half-written one under its name.
+        atomic.write_bytes(path, png.tobytes(), fsync=False)
         self.count += 1
         return path
 
