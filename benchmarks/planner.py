@@ -11,10 +11,11 @@ in the image plane: the paper's criterion), ``median_steps_section_T`` / ``media
 the tip's start distance to the target along the centreline tree, up to the section),
 ``retraction_mm_T`` (mean pulled back, up to the section), ``missed_T`` (seeds), and the
 planner's ``decisions_per_s`` and seconds per decision (the process's CPU time: mean, p90, max;
-and wall time, which other work on the machine inflates), overall and for the decisions aimed at
-the section and at the point (after the section). Every miss gets a picture ``SEED_TARGET.png`` under ``--out``
-(the tip's path, the wire at its closest approach and at the end, over the first frame) and a
-``closest_T`` line (nearest approach to the section and to the point, mm).
+and wall time, which other work on the machine inflates), overall and for the decisions aimed
+at the section and at the point (after the section). Every miss gets a picture
+``SEED_TARGET.png`` under ``--out`` (the tip's path, the wire at its closest approach and at the
+end, over the first frame) and a ``closest_T`` line (nearest approach to the section and to the
+point, mm; inf for the section: never in the target branch).
 
 Run by hand: ``nice -n 10 python -m benchmarks.planner [--phantoms 20] [--first-seed 5000]
 [--arch-types I II] [--targets LSA LCA BCA] [--steps 50] [--workers 1] [--out DIR]``; keep seeds
