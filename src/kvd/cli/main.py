@@ -46,6 +46,13 @@ def build_parser() -> argparse.ArgumentParser:
     from kvd import __version__
 
     parser.add_argument("--version", action="version", version=f"kvd {__version__}")
+    parser.add_argument(
+        "--trust-pickle",
+        action="store_true",
+        help="load pickled weight files (YOLOv8 .pt) from anywhere: unpickling runs whatever "
+        "code a file holds, so kvd otherwise loads only the shipped weights and those this "
+        "machine's kvd trained",
+    )
     top = parser.add_subparsers(dest="command", metavar="COMMAND")
     groups: dict[str, argparse._SubParsersAction] = {}
     for module_name, group, help_text in _COMMAND_MODULES:
@@ -75,6 +82,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         if not getattr(args, "accepts_settings", False):
             parser.parse_args(argv)  # argparse's own error for the unknown arguments
         args.settings = extra  # `kvd train --section.field VALUE`
+    if getattr(args, "trust_pickle", False):
+        os.environ["KVD_TRUST_PICKLE"] = "1"  # kvd.perception.trust; subprocesses inherit it
     func = getattr(args, "func", None)
     if func is None:
         group_parser = getattr(args, "_group_parser", None)

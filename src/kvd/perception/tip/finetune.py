@@ -22,6 +22,7 @@ from kvd.perception.tip.dataset import (
     make_crops,
     yolo_label,
 )
+from kvd.perception.trust import register_trusted
 
 #: Phantom seeds of the sim frames ``--mix-sim`` adds (below the reserved 10000-99999).
 MIX_SIM_PHANTOM_SEED0 = 6000
@@ -318,6 +319,7 @@ def finetune_tip_detector(
             data_yaml, out, tc, init_weights=init, resume=resume, keep="last", validate=bool(val)
         )
         commit_temp_file(weights, round1)  # fsync, then rename: round1.pt is trusted on resume
+        register_trusted(round1)
     weights, n_hard = round1, 0
     if config.mining_epochs > 0:
         last2 = out / "run2" / "weights" / "last.pt"
@@ -344,6 +346,7 @@ def finetune_tip_detector(
     final = out / "tip_yolov8n.pt"
     if weights != final:
         write_bytes(final, weights.read_bytes())
+        register_trusted(final)  # written by this machine's kvd
     weights = final
     seconds = time.perf_counter() - t0
     summary: dict = {

@@ -14,6 +14,7 @@ from kvd.atomic import write_bytes
 from kvd.perception.tip.base import SHEATH_RADIUS_MM, TipDetector
 from kvd.perception.tip.dataset import FrameSample
 from kvd.perception.tip.tracker import TipTracker
+from kvd.perception.trust import check_trusted, register_trusted
 
 
 @dataclass(frozen=True)
@@ -104,6 +105,8 @@ def train_tip_model(
     if resume and last.is_file():
         ultralytics.YOLO(str(last), task="detect").train(resume=True)
         return _copy_best(out, keep, run_name)
+    if init_weights is not None:
+        check_trusted(init_weights, "starting YOLOv8 weights")  # ultralytics unpickles them
     model = ultralytics.YOLO(str(init_weights or config.model_cfg), task="detect")
     model.train(
         data=str(Path(data_yaml).resolve()),
@@ -137,6 +140,7 @@ def _copy_best(out: Path, keep: str = "best", run_name: str = "run") -> Path:
     best = run / "best.pt" if keep == "best" and (run / "best.pt").exists() else run / "last.pt"
     final = out / "tip_yolov8n.pt"
     write_bytes(final, best.read_bytes())  # atomic: a killed copy leaves no half file
+    register_trusted(final)  # written by this machine's kvd: loads without --trust-pickle
     return final
 
 

@@ -13,6 +13,7 @@ import numpy as np
 
 from kvd.perception.tip.base import TipDetection, TipDetector
 from kvd.perception.tip.dataset import crop_window, shrink_frame
+from kvd.perception.trust import check_trusted
 
 DEFAULT_WEIGHTS = Path(__file__).resolve().parents[2] / "assets" / "models" / "tip_yolov8n.pt"
 _PIP_LINE = "pip install 'kvd[yolo]'  (or: pip install ultralytics)"
@@ -142,6 +143,8 @@ class YoloTipDetector(TipDetector):
     Raises:
         ImportError: ultralytics is missing (the message has the pip line).
         FileNotFoundError: The weights file does not exist (the message names it).
+        UntrustedWeightsError: The file is neither shipped nor trained by this machine's kvd,
+            and loading it (unpickling) was not trusted (:mod:`kvd.perception.trust`).
     """
 
     def __init__(self, weights: str | Path | None = None, config: YoloTipConfig | None = None):
@@ -151,6 +154,7 @@ class YoloTipDetector(TipDetector):
             hint = " (train it with `kvd perception train-tip`)" if weights is None else ""
             raise FileNotFoundError(f"tip detector weights not found: {path}{hint}")
         self.weights = path
+        check_trusted(path)  # ultralytics unpickles the file
         ultralytics = import_ultralytics_offline()
         import torch
 
