@@ -14,12 +14,12 @@ from kvd.phantom.pool import (
     PhantomPool,
     StalePhantomError,
     check_phantom,
-    check_training_seeds,
     file_name,
     generator_fingerprint,
     parse_phantoms,
     source_digest,
 )
+from kvd.seeds import check_training_seeds
 
 
 def test_fingerprint_ignores_docstrings_and_comments_but_not_code():
