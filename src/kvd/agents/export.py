@@ -247,6 +247,16 @@ def model_card(
             if env.task.success_region == "section"
             else "the tip within delta of the target point (the paper's)"
         ),
+        "- **Learned by**: "
+        + (
+            f"DAgger from the privileged lookahead planner (`kvd.experts.lookahead`): "
+            f"{config.dagger.rounds} rounds of {config.dagger.episodes} episodes, the planner's "
+            f"action executed with probability {config.dagger.beta:g} x "
+            f"{config.dagger.beta_decay:g}^(round - 1) after round 0 (`kvd.agents.dagger`); "
+            "only the actor is trained"
+            if config.algorithm == "dagger"
+            else "SAC from the reward"
+        ),
         "- **Demonstrations**: "
         + (
             f"{run.demo_episodes} episodes of the ground-truth scripted controller, run "
