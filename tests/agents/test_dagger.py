@@ -29,7 +29,7 @@ def _config(**run):
 
 
 def test_labels_are_the_planners_actions_and_the_student_regresses_on_them(tmp_path):
-    from kvd.agents.dagger import fit_actor, label_episodes
+    from kvd.agents.dagger import label_episodes
     from kvd.agents.train import train
 
     cfg = _config()
@@ -46,29 +46,40 @@ def test_labels_are_the_planners_actions_and_the_student_regresses_on_them(tmp_p
     rows = folder.evaluated_checkpoints()
     assert [r[0] for r in rows] == [p["timesteps"] for p in progress]
     assert folder.read_config().algorithm == "dagger" and res.final_model.is_file()
-    # The regression moves the actor towards the labels.
-    from stable_baselines3 import SAC
+    episodes = json.loads((tmp_path / "dagger" / "round_0.json").read_text())
+    assert len(episodes) == 1 and episodes[0]["target"] == "LSA"
 
-    model = SAC.load(res.final_model)
-    with np.load(tmp_path / "dagger" / "round_0.npz") as f:
-        obs, actions = f["obs"], f["actions"]
+
+def test_one_round_on_a_three_phantom_pool_raises_agreement_on_held_out_states(tmp_path):
+    import dataclasses
+
     import torch
+
+    from kvd.agents.dagger import collect_round, fit_actor, label_episodes
+    from kvd.agents.envs import make_env
+    from kvd.agents.run_folder import RunFolder
+    from kvd.agents.train import make_model
+
+    base = _config()
+    cfg = dataclasses.replace(
+        base,
+        env=base.env.replace(phantoms={"seeds": (0, 3)}, task={"max_episode_steps": 5}),
+        dagger=dataclasses.replace(base.dagger, episodes=3, epochs=150, batch_size=16),
+    )
+    train = collect_round(cfg, 0, None, progress=False)
+    held = label_episodes(cfg, [123_456], beta=1.0, student_zip=None)  # states of another seed
+    env = make_env(cfg)
+    model = make_model(cfg, env, RunFolder(tmp_path), "cpu")
 
     def err():
         with torch.no_grad():
-            pred = model.policy.actor(torch.as_tensor(obs), deterministic=True).numpy()
-        return float(np.mean((pred - actions) ** 2))
+            x = torch.as_tensor(held["obs"])
+            pred = model.policy.actor(x, deterministic=True).numpy()
+        return float(np.mean((pred - held["actions"]) ** 2))
 
     before = err()
-    fit_actor(model, obs, actions, _more_epochs())
+    fit_actor(model, train["obs"], train["actions"], cfg)
     assert err() < before
-
-
-def _more_epochs():
-    import dataclasses
-
-    cfg = _config()
-    return dataclasses.replace(cfg, dagger=dataclasses.replace(cfg.dagger, epochs=100))
 
 
 def test_a_killed_run_resumes_after_its_last_round(tmp_path):

@@ -10,7 +10,8 @@ checkpoints load, export, fine-tune (``run.init_from``) and are chosen (``kvd se
 like those of ``kvd train``'s SAC runs; only its actor is trained here.
 
 Run folder (:class:`kvd.agents.run_folder.RunFolder`): the round's labels in
-``dagger/round_K.npz``, progress in ``dagger/progress.json``, the student after round K as
+``dagger/round_K.npz`` (each episode's outcome in ``round_K.json``), progress in
+``dagger/progress.json``, the student after round K as
 ``checkpoints/sac_N_steps.zip`` (N: labelled steps so far) with its evaluation in
 ``eval/evaluations.npz``; a killed run resumes after its last finished round.
 """
@@ -294,6 +295,8 @@ def train_dagger(
                 executed=data["executed"],
                 episode=data["episode"],
             )
+        # Each episode's outcome (target, phantom, success, steps): what the round's misses were.
+        write_json(_round_file(folder, k).with_suffix(".json"), data["episodes"], indent=1)
         obs, actions = _aggregate(folder, k)
         loss = fit_actor(model, obs, actions, config)
         model.num_timesteps = int(len(obs))
