@@ -98,7 +98,7 @@ def label_episodes(
                 nav.target_name,
                 limits=task.limits,
                 steps_left=task.max_episode_steps - steps,
-                region=task.success_region,
+                region=task.success_region or "section",  # resolved by EnvConfig
             )
             teacher = student is None or rng.random() < beta
             action = (

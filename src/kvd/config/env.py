@@ -372,9 +372,7 @@ class EnvConfig:
         if self.task.success_region is None:
             generalist = self.task.target == ANY_TARGET or self.phantoms.seeds is not None
             region = "section" if generalist else "point"
-            object.__setattr__(
-                self, "task", dataclasses.replace(self.task, success_region=region)
-            )
+            object.__setattr__(self, "task", dataclasses.replace(self.task, success_region=region))
         if self.task.remaining != "geodesic" and "slack" in self.observation.state_features:
             raise ValueError(
                 "observation.state_features 'slack' needs task.remaining: geodesic (the slack is "

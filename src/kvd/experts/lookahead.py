@@ -119,11 +119,15 @@ class LookaheadConfig:
                     f"LookaheadConfig.{name} must be a non-empty tuple of angles in [-360, 360], "
                     f"got {value!r}"
                 )
-        for name, lo, hi in (("rollout_moves", 0, 50), ("max_rehearsed", 1, 10000)):
+        ints: tuple[tuple[str, int, int], ...] = (
+            ("rollout_moves", 0, 50),
+            ("max_rehearsed", 1, 10000),
+        )
+        for name, ilo, ihi in ints:
             value = getattr(self, name)
-            if not (isinstance(value, int) and lo <= value <= hi):
+            if not (isinstance(value, int) and ilo <= value <= ihi):
                 raise ValueError(
-                    f"LookaheadConfig.{name} must be an int in [{lo}, {hi}], got {value!r}"
+                    f"LookaheadConfig.{name} must be an int in [{ilo}, {ihi}], got {value!r}"
                 )
         for name, lo, hi in (
             ("rollout_push_mm", 0.5, 100.0),
