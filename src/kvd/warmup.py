@@ -11,6 +11,11 @@ from __future__ import annotations
 import os
 import time
 
+from kvd.phantom import Phantom
+from kvd.phantom.geometry import NAMED_PARAMS
+from kvd.planning import BDAStarPlanner
+from kvd.sim import CameraConfig, SimPlatform
+
 
 def warm_numba_caches() -> float:
     """Run every numba kernel once on a small scene: phantom (lumen SDF), guidewire moves
@@ -18,11 +23,6 @@ def warm_numba_caches() -> float:
     os.environ.setdefault("NUMBA_NUM_THREADS", "1")
     t0 = time.perf_counter()
     import numpy as np
-
-    from kvd.phantom import Phantom
-    from kvd.phantom.geometry import NAMED_PARAMS
-    from kvd.planning import BDAStarPlanner
-    from kvd.sim import CameraConfig, SimPlatform
 
     phantom = Phantom.from_params(NAMED_PARAMS["arch-I"])  # the lumen SDF kernels
     platform = SimPlatform(phantom, camera=CameraConfig(width_px=306, height_px=256))

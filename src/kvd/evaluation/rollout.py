@@ -13,6 +13,7 @@ from typing import Any
 
 import numpy as np
 
+from kvd.atomic import write_json
 from kvd.platform import MotionReport, Platform, PlatformWrapper
 
 # ----------------------------------------------------------------------------- JSON helpers
@@ -207,8 +208,6 @@ class Trajectory:
 
     def save(self, path: str | Path) -> Path:
         """Write the trajectory (with its summary) as JSON."""
-        from kvd.atomic import write_json
-
         return write_json(path, self.to_dict(), indent=1)
 
     @classmethod

@@ -9,6 +9,8 @@ import sys
 from collections.abc import Mapping
 from pathlib import Path
 
+from kvd.atomic import write_text
+
 
 def file_sha256(path: str | Path, length: int = 12) -> str:
     """The first ``length`` hex digits of a file's SHA-256 (to name the exact weights)."""
@@ -73,6 +75,4 @@ def write_model_card(
         lines += ["| metric | value |", "|---|---|"]
         lines += [f"| {k} | {v:.4g} |" for k, v in metrics.items()]
         lines.append("")
-    from kvd.atomic import write_text
-
     return write_text(path, "\n".join(lines))

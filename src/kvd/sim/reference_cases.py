@@ -26,6 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from kvd.phantom.navigation import vessel_at
 from kvd.phantom.sdf import SDFGrid
 from kvd.sim.rod import Guidewire, RodConfig
 
@@ -277,8 +278,6 @@ def roof_push(
     On ``arch-I`` the first hard contact is the arch roof beside the LSA ostium, where the
     unconverged solver of kvd 0.1 held the tip with a spurious normal force.
     """
-    from kvd.phantom.navigation import vessel_at
-
     cfg = RodConfig(contact_stiffness_n_per_mm=contact_stiffness_n_per_mm)
     rod = Guidewire(
         phantom.sdf,  # type: ignore[attr-defined]

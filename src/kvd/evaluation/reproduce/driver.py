@@ -10,6 +10,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from kvd.device import DeviceError, resolve_device
 from kvd.evaluation.reproduce.backends import Backend, BackendError, make_backend
 from kvd.evaluation.reproduce.estimate import Estimator, SpeedProbe, fmt_s, probe_speed
 from kvd.evaluation.reproduce.plan import ReproduceConfig, RunSpec, describe_training, make_plan
@@ -61,8 +62,6 @@ def _check_writable(out: Path) -> None:
 
 def _probe_device(config: ReproduceConfig) -> str:
     """The device the driver's speed probe runs on (a Ray driver may have no GPU)."""
-    from kvd.device import DeviceError, resolve_device
-
     try:
         return resolve_device(config.device)
     except DeviceError:

@@ -22,6 +22,7 @@ from kvd.config import SCHEMA_VERSION, ConfigError, TrainConfig, from_dict
 from kvd.config.migrate import LEGACY_TRAIN_KEYS, legacy_env
 from kvd.config.variants import PAPER_VARIANTS, VARIANT_NAMES
 from kvd.constants import TARGETS
+from kvd.device import DeviceError, check_device_spec
 from kvd.envs.observables import entry_names
 
 # Training budgets of the paper ("Experiments"): env steps per target.
@@ -89,8 +90,6 @@ class ReproduceConfig:
     max_retries: int = 3
 
     def __post_init__(self) -> None:
-        from kvd.device import DeviceError, check_device_spec
-
         bad = [t for t in self.targets if t not in TARGETS]
         if not self.targets or bad:
             raise ValueError(f"ReproduceConfig.targets must be some of {TARGETS}, got {bad}")

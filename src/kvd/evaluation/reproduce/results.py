@@ -13,8 +13,12 @@ from typing import Any
 from kvd.agents.run_folder import RunFolder
 from kvd.atomic import write_json, write_text
 from kvd.config.variants import VARIANT_NAMES
+from kvd.evaluation.claims import claims_section, means_of
 from kvd.evaluation.reproduce.plan import TARGETS, TEST_DIR, describe_training, saved_config
 from kvd.evaluation.reproduce.task import ATTEMPTS_FILE
+from kvd.evaluation.rollout import to_jsonable
+from kvd.evaluation.seeds import aggregate_seeds, means
+from kvd.evaluation.tables import ablation_table, seed_table
 
 
 def _log(msg: str) -> None:
@@ -138,11 +142,6 @@ def remake_table(
     Raises:
         FileNotFoundError: No saved test under ``out_dir`` (of ``seeds``).
     """
-    from kvd.evaluation.claims import claims_section, means_of
-    from kvd.evaluation.rollout import to_jsonable
-    from kvd.evaluation.seeds import aggregate_seeds, means
-    from kvd.evaluation.tables import ablation_table, seed_table
-
     out = Path(out_dir)
     runs = collect_runs(out, seeds)
     per_seed = by_seed(runs)

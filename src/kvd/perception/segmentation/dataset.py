@@ -9,7 +9,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from kvd.atomic import atomic_write
+from kvd.phantom import Phantom
 from kvd.seeds import SEGMENTATION_EVAL_PHANTOM_SEED
+from kvd.sim.camera import AppearanceConfig, CameraConfig, SimCamera, clear_cache
 
 # Held-out phantoms: fixed seeds, so every model is scored on the same 20 frames, and far
 # from any training seed (training uses seed * 1000 + i, see `training_seeds`).
@@ -84,9 +87,6 @@ def sim_frame(seed: int, frame_scale: float = 1.0) -> tuple[np.ndarray, np.ndarr
     Returns:
         ``(frame uint8 (H, W), lumen mask bool (H, W))``.
     """
-    from kvd.phantom import Phantom
-    from kvd.sim.camera import AppearanceConfig, CameraConfig, SimCamera
-
     rng = np.random.default_rng([seed, 17])
     phantom = Phantom.random(seed)
     appearance = AppearanceConfig().sample(rng)
@@ -104,8 +104,6 @@ def sim_frames(
     seeds: Sequence[int], frame_scale: float = 1.0, progress: bool = False, desc: str = "frames"
 ) -> list[tuple[np.ndarray, np.ndarray]]:
     """:func:`sim_frame` for each seed, with an optional tqdm bar."""
-    from kvd.sim.camera import clear_cache
-
     seq: Sequence[int] = seeds
     if progress:
         from tqdm import tqdm
@@ -132,8 +130,6 @@ def cached_working_frames(
     The cache is written atomically (:mod:`kvd.atomic`): it is trusted on the next start, so a
     run killed while writing it must not leave a truncated file under its name.
     """
-    from kvd.atomic import atomic_write
-
     cache = Path(cache)
     if cache.exists():
         data = np.load(cache)

@@ -12,6 +12,9 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
+from kvd.phantom import Phantom
+from kvd.sim import AppearanceConfig, SimPlatform
+
 CLASS_NAMES = ("tip",)
 
 
@@ -363,9 +366,6 @@ def sim_episodes(config: SimDriveConfig, camera: Any = None) -> Iterator[list[Fr
     Yields:
         One list of :class:`FrameSample` per episode.
     """
-    from kvd.phantom import Phantom
-    from kvd.sim import AppearanceConfig, SimPlatform
-
     rng = np.random.default_rng(config.seed)
     for pseed in config.phantom_seeds:
         plat = SimPlatform(
