@@ -28,7 +28,6 @@ NOT_TRUSTED = {
     ("atomic.py", "commit_temp_file", "os.replace"): "the implementation",
     ("agents/run_folder.py", "trim_partial_last_line", ".open"): "truncates a cut row of a log",
     ("agents/train.py", "restore_evaluations", "shutil.move"): "moves a damaged file aside",
-    ("cli/train.py", "_temporary_yaml.__enter__", "yaml.safe_dump"): "a temporary file, read once",
     ("config/io.py", "parse", "yaml.safe_dump"): "a temporary file, read once",
     ("cli/demo.py", "run_demo", "cv2.imwrite"): "an image for people",
     ("cli/knowledge.py", "draw_knowledge", ".savefig"): "a figure",

@@ -206,14 +206,18 @@ def _phantoms(spec: str | None, pool: str | None) -> dict[str, Any]:
     return {"seeds": list(chosen.seeds), "pool": str(Path(folder).resolve())}
 
 
-def build_config(args: argparse.Namespace, settings: list[str]) -> TrainConfig:
-    """The run's config: ``--config`` (or the defaults), the shortcuts, then the settings.
+def build_config(
+    args: argparse.Namespace, settings: list[str], base: TrainConfig | None = None
+) -> TrainConfig:
+    """The run's config: ``base`` (else ``--config``, else the defaults), the shortcuts, then
+    the settings.
 
     Raises:
         ConfigError: An unreadable file, an unknown setting, or a config that does not
             validate (the message names the setting).
     """
-    base: Any = load(args.config) if args.config is not None else TrainConfig()
+    if base is None:
+        base = load(args.config) if args.config is not None else TrainConfig()
     data = to_dict(base)
     for option, path in SHORTCUTS.items():
         value = getattr(args, option, None)
@@ -256,34 +260,11 @@ def resume_config(args: argparse.Namespace, settings: list[str]) -> TrainConfig:
     saved = folder.read_config()
     if args.config is not None:
         return build_config(args, settings)
-    ns = argparse.Namespace(**{**vars(args), "config": None})
-    data = to_dict(saved)
+    ns = argparse.Namespace(**vars(args))
     init = args.init_from
     if init is not None and str(Path(init).resolve()) == saved.run.init_from:
         ns.init_from = None  # the run's own starting weights, given again
-    with _temporary_yaml(data) as path:
-        ns.config = path
-        return build_config(ns, settings)
-
-
-class _temporary_yaml:
-    """A YAML file of ``data`` for the life of a ``with`` block."""
-
-    def __init__(self, data: dict[str, Any]) -> None:
-        self.data = data
-
-    def __enter__(self) -> Path:
-        import tempfile
-
-        import yaml
-
-        self._f = tempfile.NamedTemporaryFile("w", suffix=".yaml", delete=False)
-        yaml.safe_dump(self.data, self._f)
-        self._f.close()
-        return Path(self._f.name)
-
-    def __exit__(self, *exc: Any) -> None:
-        Path(self._f.name).unlink(missing_ok=True)
+    return build_config(ns, settings, base=saved)
 
 
 def prepare_phantoms(config: TrainConfig) -> int:
