@@ -180,13 +180,9 @@ def fit_actor(model: Any, obs: np.ndarray, actions: np.ndarray, config: TrainCon
     projection not yet fitted is fitted on ``obs`` first. Returns the last epoch's mean loss."""
     d = config.dagger
     policy = model.policy
-    for m in policy.modules():
+    for m in policy.modules():  # actor, critics and target critics: the same map
         if isinstance(m, ProjectedFeatures) and not m.fitted:
             m.fit(obs)
-    for critic in (policy.critic, policy.critic_target):  # they share the fitted map
-        for m in critic.modules():
-            if isinstance(m, ProjectedFeatures) and not m.fitted:
-                m.fit(obs)
     actor = policy.actor
     optimizer = torch.optim.Adam(actor.parameters(), lr=d.learning_rate)
     x = torch.as_tensor(obs, dtype=torch.float32, device=model.device)
@@ -208,7 +204,6 @@ def fit_actor(model: Any, obs: np.ndarray, actions: np.ndarray, config: TrainCon
             n += len(idx)
         loss_mean = total / max(n, 1)
     policy.set_training_mode(False)
-    # The critics' input maps follow the actor's (a later SAC fine-tune starts from them).
     return loss_mean
 
 
