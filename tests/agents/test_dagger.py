@@ -96,3 +96,30 @@ def test_a_killed_run_resumes_after_its_last_round(tmp_path):
     other = dataclasses.replace(_config(), env=_config().env.replace(task={"target": "BCA"}))
     with pytest.raises(ResumeError, match="another config"):
         train(other, tmp_path, resume=True)
+
+
+def test_ray_tasks_collect_the_same_labels_as_this_process(tmp_path):
+    import dataclasses
+
+    ray = pytest.importorskip("ray")
+    from kvd.agents.dagger import collect_round
+    from kvd.agents.envs import make_env
+    from kvd.agents.train import make_model
+
+    base = _config()
+    one = dataclasses.replace(base, dagger=dataclasses.replace(base.dagger, episodes=3))
+    student = tmp_path / "student.zip"  # untrained: round 1 mixes its actions and the planner's
+    make_model(one, make_env(one), RunFolder(tmp_path), "cpu").save(student)
+    on_ray = dataclasses.replace(one, dagger=dataclasses.replace(one.dagger, backend="ray"))
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    try:
+        theirs = collect_round(on_ray, 1, str(student), progress=False)
+    finally:
+        ray.shutdown()
+    ours = collect_round(one, 1, str(student), progress=False)
+    for key in ("obs", "actions", "executed", "episode"):
+        np.testing.assert_array_equal(theirs[key], ours[key])
+    assert theirs["episodes"] == ours["episodes"] and len(ours["episodes"]) == 3
+    assert not ours["executed"].all()  # beta 0.5: the student drove some steps
+    # a run may resume on another backend: where the labels are collected is not the run
+    assert on_ray.same_run(one)

@@ -531,3 +531,29 @@ def test_success_region_section_counts_a_tip_on_the_wall_at_the_target_depth():
     env.knowledge.update = lambda frame: None  # no new detection: the tip stays where it is
     _, _, terminated, _, info = env.step(np.zeros(2, dtype=np.float32))
     assert terminated and info["is_success"] and info["success_point"] is False
+
+
+def test_state_history_stacks_the_last_states_newest_first(sim_platform):
+    base = legacy_env_config(target="LCA", knowledge_state=True)
+    cfg = dataclasses.replace(
+        base, observation=dataclasses.replace(base.observation, state_history=3)
+    )
+    env = nav_env(cfg, platform=sim_platform)
+    n = len(STATE_FEATURES)
+    assert env.state_features[:n] == STATE_FEATURES
+    assert env.state_features[n] == f"{STATE_FEATURES[0]}@-1" and len(env.state_features) == 3 * n
+    obs, _ = env.reset(seed=3)
+    assert obs["state"].shape == (3 * n,) and env.observation_space.contains(obs)
+    s = obs["state"].reshape(3, n)
+    assert (s[0] == s[1]).all() and (s[0] == s[2]).all()  # a reset repeats its first state
+    states = [s[0]]
+    for _ in range(3):
+        obs, *_ = env.step(np.array([0.5, 0.3], dtype=np.float32))
+        states.insert(0, obs["state"][:n])
+        expected = (states + [states[-1]] * 2)[:3]  # the reset's state fills the rest
+        np.testing.assert_array_equal(obs["state"].reshape(3, n), np.stack(expected))
+    with pytest.raises(ValueError, match="state_history"):
+        dataclasses.replace(
+            legacy_env_config(),
+            observation=dataclasses.replace(base.observation, variant="kvd", state_history=2),
+        )

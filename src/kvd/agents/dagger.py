@@ -21,6 +21,7 @@ from __future__ import annotations
 import json
 import multiprocessing
 import os
+import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -132,10 +133,60 @@ def label_episodes(
     }
 
 
+#: Installs Ray for ``dagger.backend: ray``.
+RAY_INSTALL = 'pip install -e ".[ray]"  (or: pip install "ray>=2.9")'
+
+
 def _label_worker(job: tuple[dict[str, Any], list[int], float, str | None]) -> dict[str, Any]:
     data, seeds, beta, student = job
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     return label_episodes(from_dict(TrainConfig, data), seeds, beta, student)
+
+
+def _ray_label_worker(
+    data: dict[str, Any], seeds: list[int], beta: float, student: bytes | None
+) -> dict[str, Any]:
+    """A Ray task: the student travels as the zip's bytes (a node may not see this
+    machine's files); the phantoms are built on the node from their seeds."""
+    if student is None:
+        return _label_worker((data, seeds, beta, None))
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "student.zip"
+        path.write_bytes(student)
+        return _label_worker((data, seeds, beta, str(path)))
+
+
+def _collect_with_ray(
+    config: TrainConfig, jobs: list[tuple[dict[str, Any], list[int], float, str | None]], bar: Any
+) -> list[dict[str, Any]]:
+    """The jobs as Ray tasks (one CPU each, at most ``dagger.workers`` at once), in order."""
+    try:
+        import ray
+    except ImportError as exc:
+        raise RuntimeError(
+            f"dagger.backend ray needs Ray, which is not installed: {RAY_INSTALL}"
+        ) from exc
+    if not ray.is_initialized():
+        address = config.dagger.ray_address or os.environ.get("RAY_ADDRESS") or "local"
+        ray.init(address=address, log_to_driver=False, include_dashboard=False)
+    remote = ray.remote(_ray_label_worker).options(
+        num_cpus=1, runtime_env={"env_vars": {"OMP_NUM_THREADS": "1", "NUMBA_NUM_THREADS": "1"}}
+    )
+    student = None if jobs[0][3] is None else Path(jobs[0][3]).read_bytes()
+    student_ref: Any = None if student is None else ray.put(student)  # once, not per task
+    results: dict[int, dict[str, Any]] = {}
+    queue = list(enumerate(jobs))
+    running: dict[Any, int] = {}
+    while queue or running:
+        while queue and len(running) < config.dagger.workers:
+            i, (data, seeds, beta, _) = queue.pop(0)
+            running[remote.remote(data, seeds, beta, student_ref)] = i
+        ready, _ = ray.wait(list(running), num_returns=1)
+        for ref in ready:
+            part = ray.get(ref)
+            results[running.pop(ref)] = part
+            bar.update(len(part["episodes"]))
+    return [results[i] for i in range(len(jobs))]
 
 
 def collect_round(
@@ -146,26 +197,30 @@ def collect_round(
     platform_factory: PlatformFactory | None = None,
     progress: bool = True,
 ) -> dict[str, Any]:
-    """One round's labelled episodes, on ``dagger.workers`` processes (in this process with
-    one worker or a test platform)."""
+    """One round's labelled episodes, on ``dagger.workers`` processes or as Ray tasks
+    (``dagger.backend``; in this process with one local worker or a test platform). The
+    labels do not depend on where they were collected."""
     seeds = round_seeds(config, round_index)
     beta = config.dagger.beta_of(round_index) if student_zip is not None else 1.0
     workers = min(config.dagger.workers, len(seeds))
-    if workers <= 1 or platform_factory is not None:
+    ray = config.dagger.backend == "ray"
+    if platform_factory is not None or (workers <= 1 and not ray):
         parts = [label_episodes(config, seeds, beta, student_zip, platform_factory)]
     else:
         # Episodes in chunks of about two per job, so the bar moves and the cores stay busy.
         chunks = [seeds[i : i + 2] for i in range(0, len(seeds), 2)]
         jobs = [(to_dict(config), c, beta, student_zip) for c in chunks]
-        ctx = multiprocessing.get_context("spawn")  # no forked torch / numba threads
-        parts = []
-        with (
-            ctx.Pool(workers) as pool,
-            tqdm(total=len(seeds), desc=f"round {round_index} labels", disable=not progress) as bar,
-        ):
-            for part in pool.imap(_label_worker, jobs):
-                parts.append(part)
-                bar.update(len(part["episodes"]))
+        desc = f"round {round_index} labels"
+        with tqdm(total=len(seeds), desc=desc, disable=not progress) as bar:
+            if ray:
+                parts = _collect_with_ray(config, jobs, bar)
+            else:
+                ctx = multiprocessing.get_context("spawn")  # no forked torch / numba threads
+                parts = []
+                with ctx.Pool(workers) as pool:
+                    for part in pool.imap(_label_worker, jobs):
+                        parts.append(part)
+                        bar.update(len(part["episodes"]))
     return {
         "obs": np.concatenate([p["obs"] for p in parts]),
         "actions": np.concatenate([p["actions"] for p in parts]),

@@ -218,8 +218,10 @@ def model_card(
         f"- **What it is**: the actor of a SAC policy (stable-baselines3, {list(sac.net_arch)} "
         "ReLU, deterministic mean in test mode), input "
         + (
-            f"the {len(entry_names(obs.state_features))}-entry knowledge state vector "
-            f"(observables {', '.join(obs.state_features)}: `kvd.envs.observables`)"
+            f"the {len(entry_names(obs.state_features)) * obs.state_history}-entry knowledge "
+            f"state vector (observables {', '.join(obs.state_features)}: `kvd.envs.observables`"
+            + (f"; of the last {obs.state_history} steps" if obs.state_history > 1 else "")
+            + ")"
             if not config.variant.image
             else f"the `{variant}` observation (encoder {obs.encoder})"
             + (

@@ -327,6 +327,15 @@ def _train(args: argparse.Namespace) -> int:
                     f"env.observation.encoder must be one of {sorted(ENCODERS)}, got {obs.encoder!r}"
                 )
             resolve_weights(ENCODERS[obs.encoder], obs.encoder_weights)
+        if config.algorithm == "dagger" and config.dagger.backend == "ray":
+            import importlib.util
+
+            from kvd.agents.dagger import RAY_INSTALL
+
+            if importlib.util.find_spec("ray") is None:
+                raise ValueError(
+                    f"dagger.backend ray needs Ray, which is not installed: {RAY_INSTALL}"
+                )
     except (ValueError, FileNotFoundError) as exc:
         print(f"kvd train: {exc}", file=sys.stderr)
         return 2

@@ -223,6 +223,8 @@ class ObservationConfig:
         encoder_weights: Its weights file; None looks it up (nothing is downloaded).
         state_features: The knowledge state vector's observables by name, in order
             (``kvd.envs.observables``), for the variants that observe it.
+        state_history: The state vector of this many steps, the current one first, then the
+            one before, and so on (a reset repeats its first); 1: the current step's alone.
         lookahead_mm: How far along the path the state's ``path_dir`` looks.
         mark_tip: ``current`` marks the tracked tip in the explicit observation; ``initial``
             the path start (the paper's P_g, "the initial guidewire tip position").
@@ -235,6 +237,7 @@ class ObservationConfig:
     encoder: str = "efficientnet-lite0"
     encoder_weights: str | None = None
     state_features: tuple[str, ...] = BASE_STATE_FEATURES
+    state_history: int = spec(1, ge=1, le=16, integer=True)
     lookahead_mm: float = spec(10.0, gt=0)
     mark_tip: str = spec("current", choices=("current", "initial"))
     marks: ExplicitMarks = field(default_factory=ExplicitMarks)
@@ -250,6 +253,11 @@ class ObservationConfig:
         if names != BASE_STATE_FEATURES and not VARIANTS[self.variant].knowledge_state:
             raise ValueError(
                 f"ObservationConfig.state_features: the {self.variant!r} variant does not observe "
+                "the knowledge state vector (use state or kvd+state)"
+            )
+        if self.state_history > 1 and not VARIANTS[self.variant].knowledge_state:
+            raise ValueError(
+                f"ObservationConfig.state_history: the {self.variant!r} variant does not observe "
                 "the knowledge state vector (use state or kvd+state)"
             )
         if isinstance(self.marks, dict):

@@ -158,7 +158,12 @@ class DAggerConfig:
         epochs: Passes over the aggregated data per retraining.
         batch_size: Minibatch of the regression.
         learning_rate: Adam learning rate of the regression.
-        workers: Processes collecting episodes (one env and planner each).
+        workers: Processes collecting episodes (one env and planner each; with ``ray``:
+            how many Ray tasks run at once at most).
+        backend: ``processes`` (this machine) or ``ray`` (one Ray task per two episodes, on
+            this machine or the cluster ``ray_address`` names; needs ``pip install -e ".[ray]"``).
+        ray_address: Cluster to join (``auto``, ``HOST:PORT``); None: the one ``RAY_ADDRESS``
+            names, else a new Ray instance on this machine.
         planner: Settings of the planner (``kvd.experts.lookahead.LookaheadConfig`` fields).
     """
 
@@ -169,7 +174,9 @@ class DAggerConfig:
     epochs: int = spec(30, ge=1, integer=True)
     batch_size: int = spec(256, ge=1, integer=True)
     learning_rate: float = spec(1e-3, gt=0, lt=1)
-    workers: int = spec(2, ge=1, le=64, integer=True)
+    workers: int = spec(2, ge=1, le=1024, integer=True)
+    backend: str = spec("processes", choices=("processes", "ray"))
+    ray_address: str | None = None
     planner: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -185,6 +192,9 @@ class DAggerConfig:
 #: Run fields that may differ when a run is resumed (``run.steps`` extends it; so does
 #: ``dagger.rounds`` a DAgger run).
 RESUMABLE_RUN_FIELDS = ("steps", "progress", "device")
+#: DAgger fields that may differ when a run is resumed (how many rounds, and where the
+#: labels are collected: the labels do not depend on it).
+RESUMABLE_DAGGER_FIELDS = ("rounds", "workers", "backend", "ray_address")
 
 
 @dataclass(frozen=True)
@@ -239,11 +249,12 @@ class TrainConfig:
 
     def same_run(self, other: TrainConfig) -> bool:
         """Whether ``other`` describes this run, up to :data:`RESUMABLE_RUN_FIELDS` and
-        ``dagger.rounds``."""
+        :data:`RESUMABLE_DAGGER_FIELDS`."""
         keep = {k: getattr(self.run, k) for k in RESUMABLE_RUN_FIELDS}
+        keep_dagger = {k: getattr(self.dagger, k) for k in RESUMABLE_DAGGER_FIELDS}
         other = dataclasses.replace(
             other,
             run=dataclasses.replace(other.run, **keep),
-            dagger=dataclasses.replace(other.dagger, rounds=self.dagger.rounds),
+            dagger=dataclasses.replace(other.dagger, **keep_dagger),
         )
         return other == self

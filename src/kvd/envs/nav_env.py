@@ -8,6 +8,7 @@ encoder and the state-only view are wrappers (:mod:`kvd.envs.wrappers`), compose
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import math
 from dataclasses import dataclass
@@ -181,6 +182,7 @@ class GuidewireNavEnv(gym.Env):
         self._last_action = np.zeros(2)
         self._tip_delta_px = np.zeros(2)
         self._heading = np.zeros(2)
+        self._history: collections.deque[np.ndarray] = collections.deque()
 
     # ------------------------------------------------------------------ building
     @property
@@ -349,7 +351,7 @@ class GuidewireNavEnv(gym.Env):
         info.update(phantom=getattr(phantom, "name", None), phantom_seed=self.phantom_seed)
         if drawn is not None:
             info["randomization"] = drawn
-        return self._observation(info), info
+        return self._observation(info, reset=True), info
 
     def _randomize(self, rng: np.random.Generator) -> dict[str, Any]:
         """Draw this episode's randomization and apply it to the platform and the detector."""
@@ -444,16 +446,27 @@ class GuidewireNavEnv(gym.Env):
         )
         return self._observation(info), reward, terminated, truncated, info
 
-    def _observation(self, info: dict[str, Any]) -> Any:
+    def _observation(self, info: dict[str, Any], *, reset: bool = False) -> Any:
         assert self._obs is not None
         if not self.variant.knowledge_state:
             return self._obs
-        return {"image": self._obs, "state": self.knowledge_state(info)}
+        state = self.knowledge_state(info)
+        n = self.config.observation.state_history
+        if n > 1:  # the last n state vectors, newest first; a reset repeats its first
+            if reset:
+                self._history = collections.deque([state] * n, maxlen=n)
+            else:
+                self._history.appendleft(state)
+            state = np.concatenate(list(self._history))
+        return {"image": self._obs, "state": state}
 
     @property
     def state_features(self) -> tuple[str, ...]:
-        """Names of the state vector's entries under this config."""
-        return entry_names(self.config.observation.state_features)
+        """Names of the state vector's entries under this config (with ``state_history`` N > 1,
+        the entries of k steps before are suffixed ``@-k``)."""
+        names = entry_names(self.config.observation.state_features)
+        past = range(1, self.config.observation.state_history)
+        return names + tuple(f"{name}@-{k}" for k in past for name in names)
 
     def _tip_heading(self, frame: np.ndarray) -> np.ndarray:
         """Where the tip points (the ``tip_heading`` observable), zeros when not observed."""

@@ -415,7 +415,7 @@ def make_plan(config: ReproduceConfig, out: Path) -> list[RunSpec]:
 def describe_training(config: TrainConfig) -> str:
     """One line saying how a run was sized (policy, input, batch, update ratio, buffer)."""
     v, obs, sac = config.variant, config.env.observation, config.sac
-    n_state = len(entry_names(obs.state_features))
+    n_state = len(entry_names(obs.state_features)) * obs.state_history
     w, h = obs.size_px
     state = f" + {n_state}-entry knowledge state" if v.knowledge_state else ""
     if not v.image:
