@@ -48,6 +48,12 @@ def test_labels_are_the_planners_actions_and_the_student_regresses_on_them(tmp_p
     assert folder.read_config().algorithm == "dagger" and res.final_model.is_file()
     episodes = json.loads((tmp_path / "dagger" / "round_0.json").read_text())
     assert len(episodes) == 1 and episodes[0]["target"] == "LSA"
+    from kvd.cli.main import main
+
+    assert main(["export-policy", str(tmp_path), "--out", str(tmp_path / "student.pt")]) == 0
+    card = (tmp_path / "student.md").read_text()
+    assert "DAgger from the privileged lookahead planner" in card
+    assert f"on {res.num_timesteps} labelled states" in card and "SAC from its own" not in card
 
 
 def test_one_round_on_a_three_phantom_pool_raises_agreement_on_held_out_states(tmp_path):

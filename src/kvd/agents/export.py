@@ -232,7 +232,11 @@ def model_card(
         )
         + ", output (push/pull, rotation) in [-1, 1]^2.",
         f"- **Recipe**: `kvd train --config {recipe}`, then `kvd export-policy` of the run.",
-        f"- **Trained** for {num_timesteps} steps on {phantoms}",
+        (
+            f"- **Trained** on {num_timesteps} labelled states on {phantoms}"
+            if config.algorithm == "dagger"
+            else f"- **Trained** for {num_timesteps} steps on {phantoms}"
+        ),
         f"- **Tip source in training**: {env.knowledge.tip_source}"
         + (
             f", oracle noise {env.knowledge.tip_noise_px:g} full-res px"
@@ -265,6 +269,8 @@ def model_card(
             "through the training env, in the replay buffer before learning started "
             "(`run.demo_episodes`, `kvd.agents.demos`)"
             if run.demo_episodes
+            else "the planner's labels of every state its rollouts visited (`dagger/round_K.npz`)"
+            if config.algorithm == "dagger"
             else "none (SAC from its own experience only)"
         ),
         "- **Initial weights**: "
