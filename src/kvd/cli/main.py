@@ -10,7 +10,9 @@ from __future__ import annotations
 import argparse
 import importlib
 import os
+import signal
 import sys
+import threading
 from collections.abc import Sequence
 
 # (module, group name or None for top-level commands). A module that fails to import
@@ -89,12 +91,23 @@ def main(argv: Sequence[str] | None = None) -> int:
         group_parser = getattr(args, "_group_parser", None)
         (group_parser or parser).print_help()
         return 2
+    # `kill` (a scheduler's SIGTERM) stops a command the way Ctrl-C does: its checkpoints are
+    # written and its worker processes are stopped with it, not left running.
+    main_thread = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGTERM, _interrupt) if main_thread else None
     try:
         result = func(args)
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
     return int(result or 0)
+
+
+def _interrupt(signum: int, frame: object) -> None:
+    raise KeyboardInterrupt
 
 
 if __name__ == "__main__":
