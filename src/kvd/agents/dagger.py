@@ -33,7 +33,7 @@ from kvd.agents.envs import PlatformFactory, make_env
 from kvd.agents.policies import ProjectedFeatures
 from kvd.agents.run_folder import RunFolder
 from kvd.agents.safe_load import load_sac
-from kvd.atomic import atomic_write, write_json
+from kvd.atomic import atomic_write, write_bytes, write_json
 from kvd.config import TrainConfig, from_dict, to_dict
 from kvd.experts.lookahead import LookaheadConfig, LookaheadPlanner
 from kvd.seeds import EXPERT_EPISODE_SEED, TRAINING_EVAL_EPISODE_SEED
@@ -152,7 +152,7 @@ def _ray_label_worker(
         return _label_worker((data, seeds, beta, None))
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "student.zip"
-        path.write_bytes(student)
+        write_bytes(path, student)
         return _label_worker((data, seeds, beta, str(path)))
 
 
