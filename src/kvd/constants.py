@@ -41,3 +41,9 @@ PAPER_BOUNDARY_WEIGHT = 2.0
 #: What a success is counted at: the paper's target point, or the target's cross-section of
 #: the lumen (``kvd.envs.task``).
 SUCCESS_REGIONS: tuple[str, ...] = ("point", "section")
+
+#: Installs Ray (the optional extra of `kvd reproduce --backend ray` and `dagger.backend: ray`).
+RAY_INSTALL = 'pip install -e ".[ray]"  (or: pip install "ray>=2.9")'
+#: The environment of a worker process: one thread each (FINDINGS.md: two OpenMP threads
+#: thrash when the other core is busy).
+THREAD_ENV = {"OMP_NUM_THREADS": "1", "OMP_WAIT_POLICY": "PASSIVE", "NUMBA_NUM_THREADS": "1"}

@@ -35,6 +35,7 @@ from kvd.agents.run_folder import RunFolder
 from kvd.agents.safe_load import load_sac
 from kvd.atomic import atomic_write, write_bytes, write_json
 from kvd.config import TrainConfig, from_dict, to_dict
+from kvd.constants import RAY_INSTALL, THREAD_ENV
 from kvd.experts.lookahead import LookaheadConfig, LookaheadPlanner
 from kvd.seeds import EXPERT_EPISODE_SEED, TRAINING_EVAL_EPISODE_SEED
 
@@ -133,10 +134,6 @@ def label_episodes(
     }
 
 
-#: Installs Ray for ``dagger.backend: ray``.
-RAY_INSTALL = 'pip install -e ".[ray]"  (or: pip install "ray>=2.9")'
-
-
 def _label_worker(job: tuple[dict[str, Any], list[int], float, str | None]) -> dict[str, Any]:
     data, seeds, beta, student = job
     os.environ.setdefault("OMP_NUM_THREADS", "1")
@@ -169,9 +166,7 @@ def _collect_with_ray(
     if not ray.is_initialized():
         address = config.dagger.ray_address or os.environ.get("RAY_ADDRESS") or "local"
         ray.init(address=address, log_to_driver=False, include_dashboard=False)
-    remote = ray.remote(_ray_label_worker).options(
-        num_cpus=1, runtime_env={"env_vars": {"OMP_NUM_THREADS": "1", "NUMBA_NUM_THREADS": "1"}}
-    )
+    remote = ray.remote(_ray_label_worker).options(num_cpus=1, runtime_env={"env_vars": THREAD_ENV})
     student = None if jobs[0][3] is None else Path(jobs[0][3]).read_bytes()
     student_ref: Any = None if student is None else ray.put(student)  # once, not per task
     results: dict[int, dict[str, Any]] = {}

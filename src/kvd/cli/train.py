@@ -330,7 +330,7 @@ def _train(args: argparse.Namespace) -> int:
         if config.algorithm == "dagger" and config.dagger.backend == "ray":
             import importlib.util
 
-            from kvd.agents.dagger import RAY_INSTALL
+            from kvd.constants import RAY_INSTALL
 
             if importlib.util.find_spec("ray") is None:
                 raise ValueError(

@@ -20,14 +20,12 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from kvd.constants import RAY_INSTALL, THREAD_ENV
 from kvd.evaluation.reproduce.task import RunOutcome, RunTask, node_info, run_task, worker_init
 
-RAY_INSTALL = 'pip install -e ".[ray]"  (or: pip install "ray>=2.9")'
 OnDone = Callable[[RunTask, RunOutcome], None]
 OnFailed = Callable[[RunTask, str], None]
 OnPoll = Callable[[], None]
-# One thread per run (FINDINGS.md: two OpenMP threads thrash when the other core is busy).
-THREAD_ENV = {"OMP_NUM_THREADS": "1", "OMP_WAIT_POLICY": "PASSIVE", "NUMBA_NUM_THREADS": "1"}
 WRITE_CHECK_DIR = ".kvd_write_check"
 
 
