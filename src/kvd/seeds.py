@@ -23,7 +23,8 @@ Two independent spaces of integers:
   ``[10_000, 20_000)``      evaluations during training (``10_000 + run seed``)
   ``[20_000, 1_000_000)``   validation episodes (``kvd select-checkpoint``)
   ``[1_000_000, ...)``      scripted demonstrations (``run seed + 1_000_000 + i``)
-                            and expert-labelled rollouts (``run seed + 2_000_000 + i``)
+                            and expert-labelled rollouts (``2_000_000 + run seed *
+                            1_000_000 + round * 10_000 + i``)
   ========================  =====================================================
 
   Training episodes draw from the run's own generator (seeded with the run seed, reseeded with

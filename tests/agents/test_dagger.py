@@ -1,5 +1,6 @@
 """DAgger: the planner's labels, the student's regression, the run folder, resume."""
 
+import dataclasses
 import json
 
 import numpy as np
@@ -129,3 +130,15 @@ def test_ray_tasks_collect_the_same_labels_as_this_process(tmp_path):
     assert not ours["executed"].all()  # beta 0.5: the student drove some steps
     # a run may resume on another backend: where the labels are collected is not the run
     assert on_ray.same_run(one)
+
+
+def test_runs_of_different_seeds_share_no_episode():
+    from kvd.agents.dagger import round_seeds
+
+    def seeds(run_seed):
+        cfg = _config(seed=run_seed)
+        cfg = dataclasses.replace(cfg, dagger=dataclasses.replace(cfg.dagger, episodes=60))
+        return {s for k in range(4) for s in round_seeds(cfg, k)}
+
+    assert len(seeds(0)) == 240  # no two episodes of a run share a seed either
+    assert not seeds(0) & seeds(1)

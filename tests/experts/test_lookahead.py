@@ -99,6 +99,21 @@ def test_pulls_back_out_of_a_wrong_branch_and_reaches_the_target(plat):
     assert res.retraction_mm > 20.0
 
 
+def test_feeds_a_wedged_tip_in_small_steps_instead_of_leaving_the_target_branch():
+    # On this type III arch the tip wedges 20 mm into the LCA, where a 10 or 20 mm push throws
+    # it back out into the aorta. Scored there by its distance alone, leaving looked better
+    # than the wedge, and the planner cycled between the two for the whole episode (closest
+    # 17 mm to the section); small pushes get it through.
+    from kvd.phantom import Phantom
+
+    plat = SimPlatform(phantom=Phantom.random(5013), camera=SMALL)
+    plat.reset(seed=0)
+    planner = LookaheadPlanner()
+    res = run_episode(plat, "LCA", planner, limits=ENV_LIMITS, max_steps=50, regions=("section",))
+    assert res.steps_section is not None, f"closest {res.closest_section_mm:.1f} mm"
+    assert min(t for t in res.translations_mm if t > 0) <= 4.0 + 1e-6
+
+
 def test_action_scaling_is_the_envs():
     assert action_to_move(np.array([0.5, -1.0], np.float32), ENV_LIMITS) == (10.0, -90.0)
     with pytest.raises(ValueError, match=r"\[-1, 1\]"):

@@ -39,13 +39,16 @@ from kvd.constants import RAY_INSTALL, THREAD_ENV
 from kvd.experts.lookahead import LookaheadConfig, LookaheadPlanner
 from kvd.seeds import EXPERT_EPISODE_SEED, TRAINING_EVAL_EPISODE_SEED
 
-#: Episodes per round are numbered from here (a round's episode i: ``+ round * 10_000 + i``).
+#: A round's episode i has the reset seed ``EXPERT_EPISODE_SEED + run seed * RUN_SEED_STRIDE +
+#: round * ROUND_SEED_STRIDE + i``: runs of different seeds share no episode (at most 100
+#: rounds of at most 10_000 episodes, ``kvd.config.DAggerConfig``).
 ROUND_SEED_STRIDE = 10_000
+RUN_SEED_STRIDE = 100 * ROUND_SEED_STRIDE
 
 
 def round_seeds(config: TrainConfig, round_index: int) -> list[int]:
     """Reset seeds of a round's episodes (``kvd.seeds``: expert-labelled rollouts)."""
-    base = EXPERT_EPISODE_SEED + config.run.seed + round_index * ROUND_SEED_STRIDE
+    base = EXPERT_EPISODE_SEED + config.run.seed * RUN_SEED_STRIDE + round_index * ROUND_SEED_STRIDE
     return [base + i for i in range(config.dagger.episodes)]
 
 

@@ -168,7 +168,7 @@ class DAggerConfig:
     """
 
     rounds: int = spec(4, ge=1, le=100, integer=True)
-    episodes: int = spec(40, ge=1, integer=True)
+    episodes: int = spec(40, ge=1, le=10_000, integer=True)  # a round's seed stride
     beta: float = spec(0.5, ge=0, le=1)
     beta_decay: float = spec(0.5, ge=0, le=1)
     epochs: int = spec(30, ge=1, integer=True)

@@ -7,7 +7,9 @@ the target along the vessel tree (the way back out of a wrong branch counted) pl
 they took, and returns the first action of the best, in a nav env's action space: ``[-1, 1]^2``
 scaled by the per-step limits S and R, inside the movement range, within the steps left. When
 no candidate gets on (a tip jammed at a branch opening, or in a wrong branch), it tries longer
-manoeuvres: a pull-back over several steps with a turn, then small pushes.
+manoeuvres: a pull-back over several steps with a turn, then small pushes. A try that throws
+the tip back out of the target branch counts as a wrong turn: a wedged tip that a long push
+flips out is fed on in short pushes instead.
 
 It reads the simulator's ground truth, so it is a teacher and a ceiling for policies, not a
 policy for a bench. A decision depends on the bench and the arguments only, never on earlier
@@ -86,7 +88,7 @@ class LookaheadConfig:
             (:class:`kvd.phantom.navigation.Locator`).
     """
 
-    pushes_mm: tuple[float, ...] = (20.0, 10.0)
+    pushes_mm: tuple[float, ...] = (20.0, 10.0, 4.0)
     rotations_deg: tuple[float, ...] = (0.0, 45.0, -45.0, 90.0, -90.0, 135.0, -135.0, 180.0)
     pulls_mm: tuple[float, ...] = (10.0, 20.0)
     rollout_moves: int = 4
@@ -103,8 +105,8 @@ class LookaheadConfig:
     slack_weight: float = 0.5
     stuck_pulls_mm: tuple[float, ...] = (20.0, 40.0)
     stuck_rotations_deg: tuple[float, ...] = (90.0, -90.0, 180.0, 0.0)
-    stuck_pushes_mm: tuple[float, ...] = (10.0, 5.0)
-    max_rehearsed: int = 60
+    stuck_pushes_mm: tuple[float, ...] = (10.0, 4.0)
+    max_rehearsed: int = 100
     commit_mm: float = 4.0
 
     def __post_init__(self) -> None:
@@ -460,6 +462,7 @@ class LookaheadPlanner:
         _, g = dec.geodesic(tip)
         g_start = g
         was_wrong = where.status in ("wrong", "passed")
+        in_target = started_in_target = where.vessel == loc.target
         gate = self._gate(loc, where)
         event = "open"
         n_max = min(dec.steps_left, len(first) + cfg.rollout_moves)
@@ -489,9 +492,14 @@ class LookaheadPlanner:
             g_prev = g
             _, g = dec.geodesic(tip)
             wrong = where.status in ("wrong", "passed")
-            if wrong and not was_wrong:
+            # A push that throws the tip back out of the target branch (the shaft buckles and
+            # the tip flips out) is a wrong turn too: scored at the parent vessel it would
+            # look closer than the wedge it left.
+            popped = in_target and t > 0 and where.vessel != loc.target
+            if (wrong and not was_wrong) or popped:
                 event = "wrong"
                 break
+            in_target = where.vessel == loc.target
             if not wrong and was_wrong:
                 was_wrong = False
                 gate = self._gate(loc, where)
@@ -514,6 +522,10 @@ class LookaheadPlanner:
                 break
         value = steps + dec.score(tip, wire) / dec.limits.max_translation_mm
         value += {"wrong": cfg.wrong_steps, "stall": cfg.stall_steps}.get(event, 0.0)
+        if started_in_target and where.vessel != loc.target and event != "wrong":
+            # Out of the target branch again: its way back in is not free (the wedge that made
+            # it leave may be where the tip ends up again), so it is not valued as open road.
+            value += cfg.wrong_steps
         out = _Try(value, move0, steps, event)
         self.last_tries.append(out)
         return out
